@@ -1,0 +1,139 @@
+"""The `dmil` command: train, inspect, and the synthetic demonstration."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import typing
+from typing import Any
+
+from .config import PRESETS, VARIANTS, AdaptConfig, TrainConfig, make_config
+
+
+def add_config_args(parser: argparse.ArgumentParser, cls: type = TrainConfig, prefix: str = "") -> None:
+    """One --flag per config field, with the field's help and default (flags left out keep the preset's value)."""
+    hints = typing.get_type_hints(cls)
+    group = parser.add_argument_group(f"{cls.__name__}: {cls.__doc__.strip().splitlines()[0]}")
+    for f in dataclasses.fields(cls):
+        kind = hints[f.name]
+        if dataclasses.is_dataclass(kind):
+            add_config_args(parser, kind, prefix=f"{prefix}{f.name}-")
+            continue
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        flag, dest = f"--{prefix}{f.name}".replace("_", "-"), f"{prefix}{f.name}".replace("-", "_")
+        help_text = f"{f.metadata.get('help', '')} (default: {default})"
+        if kind is bool:
+            group.add_argument(flag, dest=dest, action=argparse.BooleanOptionalAction, default=None, help=help_text)
+        else:
+            choices = {"variant": sorted(VARIANTS), "em": ["hard", "soft"]}.get(f.name)
+            group.add_argument(flag, dest=dest, type=kind, default=None, choices=choices, help=help_text)
+
+
+def config_from_args(args: argparse.Namespace, preset: str) -> TrainConfig:
+    def given(cls: type, prefix: str = "") -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for f in dataclasses.fields(cls):
+            if dataclasses.is_dataclass(typing.get_type_hints(cls)[f.name]):
+                out[f.name] = given(AdaptConfig, prefix=f"{f.name}_")
+            elif getattr(args, prefix + f.name, None) is not None:
+                out[f.name] = getattr(args, prefix + f.name)
+        return out
+
+    return make_config(preset, **given(TrainConfig))
+
+
+def _presets_epilog() -> str:
+    lines = ["presets (applied first; explicit flags override them):"]
+    lines += [f"  {name}: {json.dumps(values)}" for name, values in PRESETS.items()]
+    lines.append("variants: " + ", ".join(VARIANTS))
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="dmil",
+        description="Dual Meta Imitation Learning: meta-train a two-level policy on demonstrations, adapt it "
+        "to a new task from one demonstration, and deploy it.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    train = sub.add_parser(
+        "train",
+        help="meta-train a hierarchy and write a checkpoint (resumes if OUT holds one)",
+        description="Meta-train a DMIL hierarchy (or a baseline variant) and write a resumable checkpoint.",
+        epilog=_presets_epilog(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    train.add_argument("--suite", default="synthetic", choices=["synthetic"], help="training data (default: synthetic)")
+    train.add_argument("--demos-per-task", type=int, default=30, help="synthetic suite: demos per task (default: 30)")
+    train.add_argument("--out", required=True, help="checkpoint directory (an existing checkpoint is resumed)")
+    train.add_argument(
+        "--preset", default=None, choices=sorted(PRESETS), help="defaults: synthetic for the synthetic suite"
+    )
+    add_config_args(train)
+
+    info = sub.add_parser("info", help="print a checkpoint's configuration and provenance")
+    info.add_argument("checkpoint", help="checkpoint directory")
+
+    demo = sub.add_parser(
+        "demo",
+        help="the synthetic demonstration: meta-train DMIL and two baselines, adapt from one demo, compare",
+        description="Meta-trains DMIL, multi-task EM and multi-task BC on the synthetic point-mass family, adapts "
+        "each from ONE demonstration of held-out tasks, and prints query-set BC loss and segmentation agreement.",
+    )
+    demo.add_argument("--steps", type=int, default=None, help="meta-steps (default: the synthetic preset's)")
+    demo.add_argument("--seed", type=int, default=0, help="seed (default: 0)")
+    return parser
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from .envs import synthetic
+    from .training import Trainer
+
+    cfg = config_from_args(args, args.preset or "synthetic")
+    tasks = synthetic.make_dataset(synthetic.train_tasks(), args.demos_per_task, seed=cfg.seed)
+    trainer = Trainer(cfg, tasks, out_dir=args.out, extra={"suite": args.suite})
+    if trainer.step:
+        print(f"resuming {args.out} at step {trainer.step}/{cfg.steps}")
+    trainer.train()
+    print(f"wrote {args.out} (step {trainer.step}); log: {args.out}/train_log.csv")
+    return 0
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    from .checkpoint import load_checkpoint
+
+    ckpt = load_checkpoint(args.checkpoint)
+    summary = {
+        "step": ckpt.step,
+        "obs_dim": ckpt.obs_dim,
+        "act_dim": ckpt.act_dim,
+        "control_rate_hz": ckpt.control_rate_hz,
+        "tasks": ckpt.tasks,
+        "config": ckpt.config.to_dict(),
+        "provenance": {k: v for k, v in ckpt.extra.items() if k != "sampler_state"},
+    }
+    print(json.dumps(summary, indent=1))
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from .envs.synthetic import run_demo
+
+    run_demo(steps=args.steps, seed=args.seed)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return {"train": cmd_train, "info": cmd_info, "demo": cmd_demo}[args.command](args)
+    except (ValueError, FileNotFoundError) as err:
+        print(f"dmil {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

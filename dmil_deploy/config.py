@@ -1,0 +1,140 @@
+"""Typed configuration: one place for every default of training and test-time adaptation."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+# Variants of the paper and its baselines, all run by the same code (dmil_deploy/dmil.py).
+#   meta_high / meta_low: which level is adapted in the inner loop (and therefore meta-learned).
+#   A variant with inner_steps = 0 is not meta-learned at all: it is trained multi-task and fine-tuned at test time.
+VARIANTS: dict[str, dict[str, Any]] = {
+    "dmil": {"meta_high": True, "meta_low": True},
+    "dmil-high": {"meta_high": True, "meta_low": False},  # sub-skills trained without inner-loop adaptation
+    "dmil-low": {"meta_high": False, "meta_low": True},  # high level trained without inner-loop adaptation
+    "maml-bc": {"meta_high": False, "meta_low": True, "num_skills": 1},  # monolithic MAML behaviour cloning
+    "bc": {"meta_high": False, "meta_low": False, "num_skills": 1, "inner_steps": 0},  # multi-task BC
+    "em": {"meta_high": False, "meta_low": False, "inner_steps": 0},  # multi-task EM over K skills
+}
+
+
+def _f(default: Any, help: str) -> Any:
+    """A dataclass field with its --help text next to its default."""
+    return field(default=default, metadata={"help": help})
+
+
+@dataclass
+class AdaptConfig:
+    """Test-time few-shot adaptation: HI then LI on the k demonstrations, repeated `steps` times (plain SGD)."""
+
+    steps: int = _f(50, "HI+LI repetitions on the demonstrations")
+    lr: float = _f(0.01, "SGD learning rate of test-time adaptation")
+    seed: int = _f(0, "seed of test-time adaptation")
+
+
+@dataclass
+class TrainConfig:
+    """Meta-training of a DMIL hierarchy (Algorithm 1 of the paper)."""
+
+    variant: str = _f("dmil", f"one of {', '.join(VARIANTS)}")
+    num_skills: int = _f(3, "K, the number of sub-skills (forced to 1 by maml-bc and bc)")
+    hidden: int = _f(256, "width of every hidden layer of both levels")
+    depth: int = _f(3, "hidden layers per network (the paper's '4-layer' MLP has 3)")
+    tasks_per_step: int = _f(10, "tasks per meta-batch (m)")
+    trajs_per_batch: int = _f(4, "trajectory segments in each of tau1..tau4")
+    window: int = _f(100, "steps per trajectory segment")
+    inner_steps: int = _f(1, "HI+LI repetitions in the inner loop (0 = no meta-learning, as in bc and em)")
+    inner_lr: float = _f(5e-4, "alpha, the inner-loop SGD learning rate")
+    outer_lr: float = _f(1e-4, "beta, the meta (Adam) learning rate")
+    first_order: bool = _f(False, "first-order meta-gradients instead of second-order")
+    continuity: float = _f(0.1, "coefficient of the differentiable continuity loss (0 = off)")
+    em: str = _f("hard", "'hard' (argmin labels, argmax assignment) or 'soft' EM")
+    soft_temperature: float = _f(1.0, "soft EM: labels = softmax(-mse / temperature)")
+    steps: int = _f(2000, "meta-steps in total")
+    seed: int = _f(0, "seed of initialisation and batch sampling")
+    device: str = _f("cpu", "torch device, e.g. cpu or cuda")
+    log_every: int = _f(10, "meta-steps between rows of train_log.csv")
+    checkpoint_every: int = _f(200, "meta-steps between checkpoints")
+    adapt: AdaptConfig = field(default_factory=AdaptConfig, metadata={"help": "test-time adaptation defaults"})
+
+    def __post_init__(self) -> None:
+        if isinstance(self.adapt, dict):
+            self.adapt = AdaptConfig(**self.adapt)
+        if self.variant not in VARIANTS:
+            raise ValueError(f"unknown variant {self.variant!r}; choose one of {sorted(VARIANTS)}")
+        if self.em not in ("hard", "soft"):
+            raise ValueError(f"em must be 'hard' or 'soft', not {self.em!r}")
+        for key, value in VARIANTS[self.variant].items():
+            if key in ("num_skills", "inner_steps") and getattr(self, key) != value:
+                setattr(self, key, value)  # these variants are defined by K=1 or no inner loop
+        if self.num_skills < 1 or self.depth < 1 or self.hidden < 1:
+            raise ValueError("num_skills, depth and hidden must be positive")
+
+    @property
+    def hidden_sizes(self) -> tuple[int, ...]:
+        return (self.hidden,) * self.depth
+
+    @property
+    def meta_high(self) -> bool:
+        return bool(VARIANTS[self.variant]["meta_high"]) and self.num_skills > 1
+
+    @property
+    def meta_low(self) -> bool:
+        return bool(VARIANTS[self.variant]["meta_low"])
+
+    @property
+    def is_meta(self) -> bool:
+        return self.inner_steps > 0
+
+    @property
+    def adapt_high(self) -> bool:
+        """Which level few-shot adaptation changes: the meta-learned ones, or both for the non-meta baselines."""
+        return self.num_skills > 1 and (self.meta_high or not self.is_meta)
+
+    @property
+    def adapt_low(self) -> bool:
+        return self.meta_low or not self.is_meta
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"unknown config keys: {sorted(unknown)}")
+        return cls(**data)
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # The paper's sizes (appendix hyper-parameter table): a GPU job.
+    "paper": {"hidden": 512, "depth": 3, "trajs_per_batch": 16, "inner_steps": 3, "inner_lr": 5e-4, "outer_lr": 1e-4},
+    # Sized for a 2-core CPU (DESIGN 4.8: ~0.4 s per meta-step at this size).
+    "cpu": {"hidden": 256, "depth": 3, "trajs_per_batch": 4, "inner_steps": 1},
+    # The synthetic point-mass family (dmil_deploy/envs/synthetic.py): small networks, a strong inner loop.
+    "synthetic": {
+        "hidden": 64,
+        "depth": 2,
+        "tasks_per_step": 6,
+        "trajs_per_batch": 4,
+        "window": 30,
+        "inner_steps": 3,
+        "inner_lr": 0.3,
+        "outer_lr": 3e-3,
+        "steps": 1000,
+        "log_every": 50,
+        "adapt": {"steps": 30, "lr": 0.1},
+    },
+}
+
+
+def make_config(preset: str = "cpu", **overrides: Any) -> TrainConfig:
+    """A preset with some fields overridden; `adapt` overrides merge into the preset's adaptation settings."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
+    values = {**PRESETS[preset], **overrides}
+    if isinstance(overrides.get("adapt"), dict):
+        values["adapt"] = {**PRESETS[preset].get("adapt", {}), **overrides["adapt"]}
+    return TrainConfig(**values)

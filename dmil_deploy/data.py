@@ -1,0 +1,128 @@
+"""Demonstrations in memory, normalisation statistics, and the batch sampler of meta-training."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from .dmil import Batch, TaskBatches
+
+
+@dataclass
+class Demo:
+    """One demonstration: observations [T, obs_dim] and actions [T, act_dim] (float32), plus optional extras."""
+
+    observations: np.ndarray
+    actions: np.ndarray
+    info: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.observations = np.asarray(self.observations, dtype=np.float32)
+        self.actions = np.asarray(self.actions, dtype=np.float32)
+        if self.observations.ndim != 2 or self.actions.ndim != 2:
+            raise ValueError("a demonstration needs 2-D observations (T, obs_dim) and actions (T, act_dim)")
+        if len(self.observations) != len(self.actions):
+            raise ValueError(f"{len(self.observations)} observations but {len(self.actions)} actions")
+
+    def __len__(self) -> int:
+        return len(self.observations)
+
+
+@dataclass
+class Normalizer:
+    """Per-dimension mean/std of observations and actions; the networks see normalised values."""
+
+    obs_mean: np.ndarray
+    obs_std: np.ndarray
+    act_mean: np.ndarray
+    act_std: np.ndarray
+
+    @classmethod
+    def fit(cls, demos: list[Demo], min_std: float = 1e-3) -> Normalizer:
+        obs = np.concatenate([d.observations for d in demos]).astype(np.float64)
+        act = np.concatenate([d.actions for d in demos]).astype(np.float64)
+        as32 = lambda a: np.asarray(a, dtype=np.float32)  # noqa: E731
+        return cls(
+            as32(obs.mean(0)),
+            as32(np.maximum(obs.std(0), min_std)),
+            as32(act.mean(0)),
+            as32(np.maximum(act.std(0), min_std)),
+        )
+
+    def norm_obs(self, obs: np.ndarray) -> np.ndarray:
+        return ((obs - self.obs_mean) / self.obs_std).astype(np.float32)
+
+    def norm_act(self, act: np.ndarray) -> np.ndarray:
+        return ((act - self.act_mean) / self.act_std).astype(np.float32)
+
+    def denorm_act(self, act: np.ndarray) -> np.ndarray:
+        return (act * self.act_std + self.act_mean).astype(np.float32)
+
+    def to_dict(self) -> dict[str, list[float]]:
+        return {k: getattr(self, k).tolist() for k in ("obs_mean", "obs_std", "act_mean", "act_std")}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, list[float]]) -> Normalizer:
+        return cls(*(np.asarray(data[k], dtype=np.float32) for k in ("obs_mean", "obs_std", "act_mean", "act_std")))
+
+
+def demos_to_batch(demos: list[Demo], norm: Normalizer, window: int | None = None) -> Batch:
+    """Whole demonstrations as one padded batch (used for adaptation and evaluation)."""
+    length = window or max(len(d) for d in demos)
+    segments = [(norm.norm_obs(d.observations[:length]), norm.norm_act(d.actions[:length])) for d in demos]
+    return _pad(segments, length, demos[0].observations.shape[1], demos[0].actions.shape[1])
+
+
+def _pad(segments: list[tuple[np.ndarray, np.ndarray]], length: int, obs_dim: int, act_dim: int) -> Batch:
+    obs = np.zeros((len(segments), length, obs_dim), np.float32)
+    act = np.zeros((len(segments), length, act_dim), np.float32)
+    mask = np.zeros((len(segments), length), np.float32)
+    for i, (o, a) in enumerate(segments):
+        obs[i, : len(o)], act[i, : len(a)], mask[i, : len(o)] = o, a, 1.0
+    return Batch(torch.from_numpy(obs), torch.from_numpy(act), torch.from_numpy(mask))
+
+
+class TaskSampler:
+    """Samples the meta-batches of Algorithm 1: m tasks, and for each four batches tau1..tau4 of segments.
+
+    Demonstrations are normalised once up front. Segments are `window` steps from a random start (shorter
+    demonstrations are padded and masked). All randomness comes from one numpy Generator whose state is
+    JSON-serialisable, so a resumed run draws exactly the batches the interrupted one would have drawn.
+    """
+
+    def __init__(self, tasks: dict[str, list[Demo]], norm: Normalizer, seed: int = 0) -> None:
+        if not tasks:
+            raise ValueError("no tasks to train on")
+        empty = [name for name, demos in tasks.items() if not demos]
+        if empty:
+            raise ValueError(f"tasks without demonstrations: {empty}")
+        self.names = sorted(tasks)
+        self.norm = norm
+        self._data = {
+            n: [(norm.norm_obs(d.observations), norm.norm_act(d.actions)) for d in tasks[n]] for n in self.names
+        }
+        first = self._data[self.names[0]][0]
+        self.obs_dim, self.act_dim = first[0].shape[1], first[1].shape[1]
+        self.rng = np.random.default_rng(seed)
+
+    def segments(self, task: str, count: int, window: int) -> Batch:
+        demos = self._data[task]
+        out = []
+        for j in self.rng.integers(len(demos), size=count):
+            obs, act = demos[j]
+            start = int(self.rng.integers(max(1, len(obs) - window + 1)))
+            out.append((obs[start : start + window], act[start : start + window]))
+        return _pad(out, window, self.obs_dim, self.act_dim)
+
+    def meta_batch(self, num_tasks: int, trajs: int, window: int) -> list[TaskBatches]:
+        replace = num_tasks > len(self.names)
+        chosen = self.rng.choice(len(self.names), size=num_tasks, replace=replace)
+        return [TaskBatches(*(self.segments(self.names[i], trajs, window) for _ in range(4))) for i in chosen]
+
+    def get_state(self) -> dict:
+        return self.rng.bit_generator.state
+
+    def set_state(self, state: dict) -> None:
+        self.rng.bit_generator.state = state

@@ -1,0 +1,296 @@
+"""Dual Meta Imitation Learning, the paper's Algorithm 1, top to bottom.
+
+One meta-step, for every task i of a meta-batch (four batches tau1..tau4 of that task's demonstrations):
+
+    HI  labels z_t = argmin_k ||pi_k(s_t) - a_t||^2 (sub-skills frozen); cross-entropy (+ continuity) on pi_h;
+        lambda_h = theta_h - alpha * grad                                                     (tau1)
+    LI  the adapted pi_{lambda_h} assigns each state to a skill; each skill k takes the MSE on its own
+        states D_2k; lambda_k = theta_k - alpha * grad                                          (tau2)
+        (HI then LI, repeated `inner_steps` times)
+    HO  HI's loss with lambda_h, labels from the adapted skills -> meta-gradient for theta_h      (tau3)
+    LO  LI's loss with lambda_k, assignment by lambda_h -> meta-gradient for theta_k              (tau4)
+
+The meta-gradients of all tasks are averaged and applied to theta_h and all theta_k together, once per step.
+
+Labels (HI, HO) and assignments (LI, LO) are discrete (hard EM) or detached probabilities (soft EM): the paper
+freezes the other level in each step, so they carry no gradient and are computed outside the autograd graph.
+Each sub-skill is evaluated only on the states assigned to it in LI and LO (a K-fold saving over masking).
+Test-time adaptation (`adapt_params`) is the same inner loop, first-order, on the k demonstrations.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from .config import TrainConfig
+from .networks import Hierarchy, Params, high_logits, skill_actions
+
+
+@dataclass
+class Batch:
+    """Trajectory segments of one task, normalised: obs [B, L, obs], act [B, L, act], mask [B, L] (1 = real step)."""
+
+    obs: torch.Tensor
+    act: torch.Tensor
+    mask: torch.Tensor
+
+    @property
+    def flat_obs(self) -> torch.Tensor:
+        return self.obs.reshape(-1, self.obs.shape[-1])
+
+    @property
+    def flat_act(self) -> torch.Tensor:
+        return self.act.reshape(-1, self.act.shape[-1])
+
+    @property
+    def flat_mask(self) -> torch.Tensor:
+        return self.mask.reshape(-1)
+
+    def to(self, device: torch.device | str, dtype: torch.dtype | None = None) -> Batch:
+        return Batch(*(t.to(device=device, dtype=dtype or t.dtype) for t in (self.obs, self.act, self.mask)))
+
+
+@dataclass
+class TaskBatches:
+    """tau1..tau4 of one task (Algorithm 1 samples four batches per task)."""
+
+    tau1: Batch
+    tau2: Batch
+    tau3: Batch
+    tau4: Batch
+
+
+@dataclass
+class LevelParams:
+    """Parameters of both levels: theta (meta) or lambda (adapted)."""
+
+    high: Params
+    skills: Params
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Labels and assignments: outside the graph (the other level is frozen in each step).
+
+
+@torch.no_grad()
+def skill_errors(model: Hierarchy, skills: Params, batch: Batch) -> torch.Tensor:
+    """Per-step MSE of every sub-skill: [K, N]. All K skills in one batched call."""
+    pred = skill_actions(model, skills, batch.flat_obs)  # [K, N, act]
+    return (pred - batch.flat_act).pow(2).mean(-1)
+
+
+@torch.no_grad()
+def high_targets(model: Hierarchy, skills: Params, batch: Batch, cfg: TrainConfig) -> torch.Tensor:
+    """Self-supervised classes for the high level, [N, K]: one-hot of the best skill (hard) or soft weights."""
+    err = skill_errors(model, skills, batch)
+    if cfg.em == "soft":
+        return torch.softmax(-err.T / cfg.soft_temperature, dim=-1)
+    best = err.argmin(0)
+    # One-hot by comparison (not F.one_hot), so the same code runs under vmap.
+    return (best.unsqueeze(-1) == torch.arange(err.shape[0], device=err.device)).to(err.dtype)
+
+
+@torch.no_grad()
+def skill_assignment(model: Hierarchy, high: Params, batch: Batch, cfg: TrainConfig) -> torch.Tensor:
+    """Which skill each state belongs to by the high level: [N, K] weights (one-hot for hard EM)."""
+    logits = high_logits(model, high, batch.flat_obs)
+    if cfg.em == "soft":
+        return torch.softmax(logits, dim=-1)
+    return (logits.argmax(-1, keepdim=True) == torch.arange(logits.shape[-1], device=logits.device)).to(logits.dtype)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# The two losses.
+
+
+def continuity_loss(probs: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Expected skill-switch probability between consecutive states, 1 - sum_k p_t(k) p_{t+1}(k).
+
+    A differentiable form of the paper's auxiliary loss sum_t [z_{t+1} != z_t] / len(tau).
+    probs [B, L, K], mask [B, L].
+    """
+    pair = mask[:, 1:] * mask[:, :-1]
+    switch = 1.0 - (probs[:, 1:] * probs[:, :-1]).sum(-1)
+    return (switch * pair).sum() / pair.sum().clamp_min(1.0)
+
+
+def high_loss(model: Hierarchy, high: Params, batch: Batch, targets: torch.Tensor, continuity: float) -> torch.Tensor:
+    """L_h: cross-entropy of pi_h against the skill labels (eq. losshighadapt), plus the continuity term."""
+    logits = high_logits(model, high, batch.flat_obs)
+    mask = batch.flat_mask
+    ce = -(targets * F.log_softmax(logits, dim=-1)).sum(-1)
+    loss = (ce * mask).sum() / mask.sum().clamp_min(1.0)
+    if continuity:
+        probs = torch.softmax(logits, dim=-1).reshape(*batch.mask.shape, -1)
+        loss = loss + continuity * continuity_loss(probs, batch.mask)
+    return loss
+
+
+def low_loss(model: Hierarchy, skills: Params, batch: Batch, assignment: torch.Tensor, soft: bool) -> torch.Tensor:
+    """L_BC: sum over skills k of the MSE of skill k on its own states D_k (eq. losslowadapt, mean over N_k)."""
+    obs, act, mask = batch.flat_obs, batch.flat_act, batch.flat_mask
+    weights = assignment * mask.unsqueeze(-1)  # [N, K]
+    if soft:  # every skill on every state, weighted by the (detached) assignment probabilities
+        err = (skill_actions(model, skills, obs) - act).pow(2).mean(-1)  # [K, N]
+        return ((err * weights.T).sum(-1) / weights.sum(0).clamp_min(1e-8)).sum()
+    total = obs.new_zeros(())
+    for k in range(weights.shape[-1]):
+        idx = weights[:, k].nonzero().squeeze(-1)
+        if idx.numel():  # a skill with no states gets no loss and keeps its parameters
+            pred = skill_actions(model, skills, obs.index_select(0, idx), skill=k)
+            total = total + (pred - act.index_select(0, idx)).pow(2).mean()
+    return total
+
+
+# --------------------------------------------------------------------------------------------------------------
+# The four steps.
+
+
+def sgd_update(params: Params, loss: torch.Tensor, lr: float, create_graph: bool, track: bool) -> Params:
+    """lambda = theta - lr * grad. `create_graph`: second-order; `track=False`: cut from theta (test time)."""
+    if not loss.requires_grad:
+        return params
+    grads = torch.autograd.grad(loss, tuple(params.values()), create_graph=create_graph, allow_unused=True)
+    new = {n: p if g is None else p - lr * g for (n, p), g in zip(params.items(), grads, strict=True)}
+    if not track:
+        new = {n: p.detach().requires_grad_(True) for n, p in new.items()}
+    return new
+
+
+def hi_step(
+    model: Hierarchy, params: LevelParams, tau1: Batch, cfg: TrainConfig, lr: float, create_graph: bool, track: bool
+) -> Params:
+    """HI: label tau1 with the (frozen) sub-skills, take one SGD step of L_h on the high level."""
+    targets = high_targets(model, params.skills, tau1, cfg)
+    loss = high_loss(model, params.high, tau1, targets, cfg.continuity)
+    return sgd_update(params.high, loss, lr, create_graph, track)
+
+
+def li_step(
+    model: Hierarchy, params: LevelParams, tau2: Batch, cfg: TrainConfig, lr: float, create_graph: bool, track: bool
+) -> Params:
+    """LI: the (frozen, adapted) high level splits tau2 into D_2k; one SGD step of L_BC on every sub-skill."""
+    assignment = skill_assignment(model, params.high, tau2, cfg)
+    loss = low_loss(model, params.skills, tau2, assignment, cfg.em == "soft")
+    return sgd_update(params.skills, loss, lr, create_graph, track)
+
+
+def inner_loop(
+    model: Hierarchy,
+    theta: LevelParams,
+    tau1: Batch,
+    tau2: Batch,
+    cfg: TrainConfig,
+    *,
+    steps: int,
+    lr: float,
+    adapt_high: bool,
+    adapt_low: bool,
+    create_graph: bool,
+    track: bool = True,
+) -> LevelParams:
+    """HI then LI, `steps` times. A level that is not adapted keeps theta (DMIL-High / DMIL-Low)."""
+    lam = LevelParams(theta.high, theta.skills)
+    for _ in range(steps):
+        if adapt_high:
+            lam = LevelParams(hi_step(model, lam, tau1, cfg, lr, create_graph, track), lam.skills)
+        if adapt_low:
+            lam = LevelParams(lam.high, li_step(model, lam, tau2, cfg, lr, create_graph, track))
+    return lam
+
+
+def ho_loss(model: Hierarchy, lam: LevelParams, tau3: Batch, cfg: TrainConfig) -> torch.Tensor:
+    """HO: L_h(lambda_h, tau3), labels from the adapted skills; its gradient w.r.t. theta_h is the meta-gradient."""
+    targets = high_targets(model, lam.skills, tau3, cfg)
+    return high_loss(model, lam.high, tau3, targets, cfg.continuity)
+
+
+def lo_loss(model: Hierarchy, lam: LevelParams, tau4: Batch, cfg: TrainConfig) -> torch.Tensor:
+    """LO: L_BC(lambda_k, D_4k), assignment by lambda_h; its gradient w.r.t. theta_k is the meta-gradient."""
+    assignment = skill_assignment(model, lam.high, tau4, cfg)
+    return low_loss(model, lam.skills, tau4, assignment, cfg.em == "soft")
+
+
+def task_meta_loss(model: Hierarchy, theta: LevelParams, tb: TaskBatches, cfg: TrainConfig) -> tuple[torch.Tensor, ...]:
+    """Inner loop on tau1/tau2, then the outer losses (HO, LO) of one task."""
+    lam = inner_loop(
+        model,
+        theta,
+        tb.tau1,
+        tb.tau2,
+        cfg,
+        steps=cfg.inner_steps,
+        lr=cfg.inner_lr,
+        adapt_high=cfg.meta_high,
+        adapt_low=cfg.meta_low,
+        create_graph=not cfg.first_order,
+    )
+    return ho_loss(model, lam, tb.tau3, cfg), lo_loss(model, lam, tb.tau4, cfg), lam
+
+
+def meta_gradients(model: Hierarchy, tasks: list[TaskBatches], cfg: TrainConfig) -> dict[str, float]:
+    """Accumulate the mean meta-gradient of all tasks into the parameters' .grad; return loss statistics."""
+    theta = LevelParams(*model.split_params())
+    ho_sum = lo_sum = 0.0
+    for tb in tasks:
+        ho, lo, _ = task_meta_loss(model, theta, tb, cfg)
+        loss = (ho + lo) / len(tasks)
+        if loss.requires_grad:  # backward per task frees that task's graph before the next one
+            loss.backward()
+        ho_sum += float(ho.detach())
+        lo_sum += float(lo.detach())
+    return {"ho_loss": ho_sum / len(tasks), "lo_loss": lo_sum / len(tasks)}
+
+
+def meta_step(model: Hierarchy, optimizer: torch.optim.Optimizer, tasks: list[TaskBatches], cfg: TrainConfig):
+    """One iteration of Algorithm 1: both levels updated together, once."""
+    optimizer.zero_grad(set_to_none=True)
+    stats = meta_gradients(model, tasks, cfg)
+    optimizer.step()
+    return stats
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Few-shot adaptation at test time: the same inner loop, first-order, on the k demonstrations.
+
+
+def adapt_params(model: Hierarchy, demos: Batch, cfg: TrainConfig, steps: int, lr: float) -> LevelParams:
+    """HI then LI on the demonstrations (tau1 = tau2 = the demos), `steps` times. Returns detached lambda."""
+    theta = LevelParams(
+        {n: p.detach().clone().requires_grad_(True) for n, p in model.high.named_parameters()},
+        {n: p.detach().clone().requires_grad_(True) for n, p in model.skills.named_parameters()},
+    )
+    lam = inner_loop(
+        model,
+        theta,
+        demos,
+        demos,
+        cfg,
+        steps=steps,
+        lr=lr,
+        adapt_high=cfg.adapt_high,
+        adapt_low=cfg.adapt_low,
+        create_graph=False,
+        track=False,
+    )
+    return LevelParams({n: p.detach() for n, p in lam.high.items()}, {n: p.detach() for n, p in lam.skills.items()})
+
+
+@torch.no_grad()
+def hierarchy_actions(model: Hierarchy, params: LevelParams, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """z = argmax pi_h(s), a = pi_z(s) with given parameters: (actions [N, act], skills [N])."""
+    skill = high_logits(model, params.high, obs).argmax(-1)
+    all_actions = skill_actions(model, params.skills, obs)  # [K, N, act]
+    action = all_actions.gather(0, skill.view(1, -1, 1).expand(1, -1, all_actions.shape[-1])).squeeze(0)
+    return action, skill
+
+
+@torch.no_grad()
+def switch_rate(model: Hierarchy, high: Params, batch: Batch) -> float:
+    """Fraction of consecutive real steps where argmax pi_h changes skill."""
+    z = high_logits(model, high, batch.flat_obs).argmax(-1).reshape(batch.mask.shape)
+    pair = batch.mask[:, 1:] * batch.mask[:, :-1]
+    return float(((z[:, 1:] != z[:, :-1]).to(pair.dtype) * pair).sum() / pair.sum().clamp_min(1.0))

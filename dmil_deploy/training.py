@@ -1,0 +1,151 @@
+"""The training workspace: meta-trains a hierarchy on a dict of tasks, logs, checkpoints and resumes."""
+
+from __future__ import annotations
+
+import csv
+import random
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .checkpoint import Checkpoint, bounds_from_data, load_checkpoint, load_optimizer_state, make_model, save_checkpoint
+from .config import TrainConfig
+from .data import Demo, Normalizer, TaskSampler
+from .dmil import meta_step, skill_assignment, switch_rate
+from .networks import Hierarchy
+
+LOG_FIELDS = ["step", "ho_loss", "lo_loss", "switch_rate", "skill_usage", "seconds"]
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+class Trainer:
+    """Meta-training of one run. `out_dir` holds the checkpoint (resumable) and `train_log.csv`."""
+
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        tasks: dict[str, list[Demo]],
+        out_dir: str | Path | None = None,
+        act_bounds: tuple[list[float], list[float]] | None = None,
+        control_rate_hz: float = 10.0,
+        extra: dict | None = None,
+        progress: bool = True,
+    ) -> None:
+        self.cfg, self.out_dir, self.progress = cfg, Path(out_dir) if out_dir else None, progress
+        self.device = torch.device(cfg.device)
+        all_demos = [d for demos in tasks.values() for d in demos]
+        resume = self.out_dir is not None and (self.out_dir / "checkpoint.json").is_file()
+        seed_everything(cfg.seed)
+        if resume:
+            ckpt = load_checkpoint(self.out_dir)
+            self.norm, self.step = ckpt.normalizer, ckpt.step
+            self.model = ckpt.build_model()
+            self.obs_bounds = (ckpt.obs_low, ckpt.obs_high)
+            self.act_bounds = (ckpt.act_low, ckpt.act_high)
+            self.control_rate_hz, self.extra = ckpt.control_rate_hz, ckpt.extra
+        else:
+            self.norm, self.step = Normalizer.fit(all_demos), 0
+            self.model = make_model(cfg, all_demos[0].observations.shape[1], all_demos[0].actions.shape[1])
+            self.obs_bounds = bounds_from_data([d.observations for d in all_demos])
+            self.act_bounds = act_bounds or bounds_from_data([d.actions for d in all_demos])
+            self.control_rate_hz, self.extra = control_rate_hz, dict(extra or {})
+        self.model.to(self.device)
+        self.sampler = TaskSampler(tasks, self.norm, seed=cfg.seed)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.outer_lr)
+        if resume:
+            load_optimizer_state(self.out_dir, self.optimizer)
+            if "sampler_state" in self.extra:
+                self.sampler.set_state(self.extra["sampler_state"])
+            torch.manual_seed(cfg.seed + self.step)
+
+    def checkpoint(self) -> Checkpoint:
+        self.extra["sampler_state"] = self.sampler.get_state()
+        return Checkpoint(
+            config=self.cfg,
+            obs_dim=self.model.obs_dim,
+            act_dim=self.model.act_dim,
+            normalizer=self.norm,
+            obs_low=self.obs_bounds[0],
+            obs_high=self.obs_bounds[1],
+            act_low=self.act_bounds[0],
+            act_high=self.act_bounds[1],
+            control_rate_hz=self.control_rate_hz,
+            state_dict={k: v.detach().cpu() for k, v in self.model.state_dict().items()},
+            step=self.step,
+            tasks=self.sampler.names,
+            extra=self.extra,
+        )
+
+    def save(self) -> None:
+        if self.out_dir is not None:
+            save_checkpoint(self.checkpoint(), self.out_dir, self.optimizer)
+
+    def train(self, steps: int | None = None) -> Hierarchy:
+        """Run until `steps` (default: cfg.steps) meta-steps in total have been taken."""
+        cfg, total = self.cfg, steps if steps is not None else self.cfg.steps
+        log = self._open_log()
+        bar = tqdm(total=total, initial=self.step, desc=f"meta-train {cfg.variant}", disable=not self.progress)
+        start = time.perf_counter()
+        while self.step < total:
+            tasks = self.sampler.meta_batch(cfg.tasks_per_step, cfg.trajs_per_batch, cfg.window)
+            tasks = [_to_device(tb, self.device) for tb in tasks]
+            stats = meta_step(self.model, self.optimizer, tasks, cfg)
+            self.step += 1
+            bar.update(1)
+            if self.step % cfg.log_every == 0 or self.step == total:
+                row = self._log_row(stats, tasks, time.perf_counter() - start)
+                bar.set_postfix(ho=f"{row['ho_loss']:.3f}", lo=f"{row['lo_loss']:.3f}", sw=f"{row['switch_rate']:.3f}")
+                if log is not None:
+                    log.writerow(row)
+            if self.step % cfg.checkpoint_every == 0:
+                self.save()
+        bar.close()
+        self.save()
+        return self.model
+
+    def _log_row(self, stats: dict[str, float], tasks, seconds: float) -> dict:
+        high = dict(self.model.high.named_parameters())
+        tau4 = [tb.tau4 for tb in tasks]
+        usage = sum(skill_assignment(self.model, high, b, self.cfg).mul(b.flat_mask[:, None]).sum(0) for b in tau4)
+        usage = (usage / usage.sum().clamp_min(1.0)).tolist()
+        sw = float(np.mean([switch_rate(self.model, high, b) for b in tau4]))
+        return {
+            "step": self.step,
+            **stats,
+            "switch_rate": sw,
+            "skill_usage": " ".join(f"{u:.3f}" for u in usage),
+            "seconds": round(seconds, 2),
+        }
+
+    def _open_log(self):
+        if self.out_dir is None:
+            return None
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        path = self.out_dir / "train_log.csv"
+        new = not path.exists()
+        f = open(path, "a", newline="")  # noqa: SIM115 - kept open for the run, line-buffered by flush below
+        writer = csv.DictWriter(f, fieldnames=LOG_FIELDS)
+        if new:
+            writer.writeheader()
+        orig = writer.writerow
+
+        def writerow(row: dict) -> None:
+            orig(row)
+            f.flush()
+
+        writer.writerow = writerow  # type: ignore[method-assign]
+        return writer
+
+
+def _to_device(tb, device: torch.device):
+    from .dmil import TaskBatches
+
+    return TaskBatches(tb.tau1.to(device), tb.tau2.to(device), tb.tau3.to(device), tb.tau4.to(device))

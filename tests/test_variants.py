@@ -1,0 +1,68 @@
+"""Every variant runs from the same code, and the level a variant does not meta-learn is never adapted."""
+
+import pytest
+import torch
+
+from dmil_deploy.config import VARIANTS, TrainConfig
+from dmil_deploy.data import Normalizer, TaskSampler, demos_to_batch
+from dmil_deploy.dmil import LevelParams, adapt_params, meta_step, task_meta_loss
+from dmil_deploy.envs import synthetic
+from dmil_deploy.networks import Hierarchy
+
+
+def small(variant: str) -> TrainConfig:
+    return synthetic.synthetic_config(variant=variant, hidden=16, depth=1, tasks_per_step=2, inner_steps=2)
+
+
+@pytest.fixture(scope="module")
+def data():
+    tasks = synthetic.make_dataset(synthetic.train_tasks()[:3], 4, seed=0)
+    norm = Normalizer.fit([d for demos in tasks.values() for d in demos])
+    return tasks, norm
+
+
+def changed(before: dict, after: dict) -> bool:
+    return any(not torch.equal(before[n], after[n]) for n in before)
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_variant_trains_and_adapts(variant: str, data) -> None:
+    tasks, norm = data
+    cfg = small(variant)
+    torch.manual_seed(0)
+    model = Hierarchy(2, 2, cfg.num_skills, cfg.hidden_sizes, cfg.hidden_sizes)
+    before = {n: p.detach().clone() for n, p in model.named_parameters()}
+    sampler = TaskSampler(tasks, norm, seed=0)
+    batch = sampler.meta_batch(cfg.tasks_per_step, cfg.trajs_per_batch, cfg.window)
+    stats = meta_step(model, torch.optim.Adam(model.parameters(), lr=1e-2), batch, cfg)
+    assert all(torch.isfinite(torch.tensor(v)) for v in stats.values())
+    after = {n: p.detach() for n, p in model.named_parameters()}
+    assert changed({n: v for n, v in before.items() if n.startswith("skills")}, after), "sub-skills not trained"
+    if cfg.num_skills > 1:
+        assert changed({n: v for n, v in before.items() if n.startswith("high")}, after), "high level not trained"
+
+    theta = LevelParams(*model.split_params())
+    # Inner loop of meta-training.
+    _, _, lam = task_meta_loss(model, theta, batch[0], cfg)
+    assert changed(theta.high, lam.high) == (cfg.is_meta and cfg.meta_high)
+    assert changed(theta.skills, lam.skills) == (cfg.is_meta and cfg.meta_low)
+    # Test-time adaptation.
+    demo = demos_to_batch([tasks[sampler.names[0]][0]], norm)
+    adapted = adapt_params(model, demo, cfg, steps=3, lr=0.1)
+    assert changed(theta.high, adapted.high) == cfg.adapt_high
+    assert changed(theta.skills, adapted.skills) == cfg.adapt_low
+
+
+def test_variant_levels() -> None:
+    """The paper's appendix: DMIL-High adapts only the high level, DMIL-Low only the sub-skills."""
+    assert (small("dmil-high").adapt_high, small("dmil-high").adapt_low) == (True, False)
+    assert (small("dmil-low").adapt_high, small("dmil-low").adapt_low) == (False, True)
+    assert (small("dmil").adapt_high, small("dmil").adapt_low) == (True, True)
+    assert small("maml-bc").num_skills == 1 and small("bc").num_skills == 1 and small("bc").inner_steps == 0
+    assert small("em").num_skills == 3 and small("em").inner_steps == 0
+    assert (small("em").adapt_high, small("em").adapt_low) == (True, True)  # fine-tuned at test time
+
+
+def test_unknown_variant_is_refused() -> None:
+    with pytest.raises(ValueError, match="unknown variant 'dmill'"):
+        TrainConfig(variant="dmill")
