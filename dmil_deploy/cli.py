@@ -9,15 +9,20 @@ import sys
 import typing
 from typing import Any
 
+from .collect import CollectConfig
 from .config import PRESETS, VARIANTS, AdaptConfig, TrainConfig, make_config
 
 
-def add_config_args(parser: argparse.ArgumentParser, cls: type = TrainConfig, prefix: str = "") -> None:
+def add_config_args(
+    parser: argparse.ArgumentParser, cls: type = TrainConfig, prefix: str = "", skip: tuple[str, ...] = ()
+) -> None:
     """One --flag per config field, with the field's help and default (flags left out keep the preset's value)."""
     hints = typing.get_type_hints(cls)
-    group = parser.add_argument_group(f"{cls.__name__}: {cls.__doc__.strip().splitlines()[0]}")
+    group = parser.add_argument_group(f"{cls.__name__}: {cls.__doc__.strip().splitlines()[0].rstrip('.')}")
     for f in dataclasses.fields(cls):
         kind = hints[f.name]
+        if f.name in skip:
+            continue
         if dataclasses.is_dataclass(kind):
             add_config_args(parser, kind, prefix=f"{prefix}{f.name}-")
             continue
@@ -66,13 +71,29 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=_presets_epilog(),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    train.add_argument("--suite", default="synthetic", choices=["synthetic"], help="training data (default: synthetic)")
+    source = train.add_mutually_exclusive_group()
+    source.add_argument("--data", help="a demonstration directory in the documented format (docs/data-format.md)")
+    source.add_argument(
+        "--suite", default="synthetic", choices=["synthetic"], help="built-in data (default: synthetic)"
+    )
+    train.add_argument(
+        "--tasks", default=None, help="--data: comma list of tasks (default: the manifest's train split)"
+    )
     train.add_argument("--demos-per-task", type=int, default=30, help="synthetic suite: demos per task (default: 30)")
     train.add_argument("--out", required=True, help="checkpoint directory (an existing checkpoint is resumed)")
     train.add_argument(
         "--preset", default=None, choices=sorted(PRESETS), help="defaults: synthetic for the synthetic suite"
     )
     add_config_args(train)
+
+    collect = sub.add_parser(
+        "collect",
+        help="record scripted-expert demonstrations (parallel, resumable)",
+        description="Record success-filtered scripted-expert demonstrations in the documented on-disk format "
+        "(docs/data-format.md). An interrupted run continues where it stopped.",
+    )
+    collect.add_argument("env", choices=["metaworld"], help="simulator")
+    add_config_args(collect, CollectConfig, skip=("env",))
 
     info = sub.add_parser("info", help="print a checkpoint's configuration and provenance")
     info.add_argument("checkpoint", help="checkpoint directory")
@@ -89,16 +110,50 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from .envs import synthetic
     from .training import Trainer
 
-    cfg = config_from_args(args, args.preset or "synthetic")
-    tasks = synthetic.make_dataset(synthetic.train_tasks(), args.demos_per_task, seed=cfg.seed)
-    trainer = Trainer(cfg, tasks, out_dir=args.out, extra={"suite": args.suite})
+    if args.data:
+        from .dataset import load_split, read_manifest
+
+        cfg = config_from_args(args, args.preset or "cpu")
+        manifest = read_manifest(args.data)
+        names = args.tasks.split(",") if args.tasks else manifest.get("split", {}).get("train")
+        tasks = load_split(args.data, "train", names)
+        act_bounds = (manifest["act_low"], manifest["act_high"]) if "act_low" in manifest else None
+        extra = {"data": str(args.data), "suite": manifest.get("suite", "custom"), "env": manifest.get("env")}
+        trainer = Trainer(
+            cfg,
+            tasks,
+            out_dir=args.out,
+            act_bounds=act_bounds,
+            control_rate_hz=manifest.get("control_rate_hz", 10.0),
+            extra=extra,
+        )
+    else:
+        from .envs import synthetic
+
+        cfg = config_from_args(args, args.preset or "synthetic")
+        tasks = synthetic.make_dataset(synthetic.train_tasks(), args.demos_per_task, seed=cfg.seed)
+        trainer = Trainer(cfg, tasks, out_dir=args.out, extra={"suite": args.suite})
     if trainer.step:
         print(f"resuming {args.out} at step {trainer.step}/{cfg.steps}")
     trainer.train()
     print(f"wrote {args.out} (step {trainer.step}); log: {args.out}/train_log.csv")
+    return 0
+
+
+def cmd_collect(args: argparse.Namespace) -> int:
+    from .collect import collect
+
+    values = {
+        f.name: getattr(args, f.name)
+        for f in dataclasses.fields(CollectConfig)
+        if getattr(args, f.name, None) is not None
+    }
+    cfg = CollectConfig(**{**values, "env": args.env})
+    manifest = collect(cfg)
+    rates = {t: round(v["expert_success_rate"], 3) for t, v in manifest["tasks"].items()}
+    print(f"wrote {cfg.out}: {len(rates)} tasks; expert success rates: {rates}")
     return 0
 
 
@@ -129,7 +184,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return {"train": cmd_train, "info": cmd_info, "demo": cmd_demo}[args.command](args)
+        return {"train": cmd_train, "collect": cmd_collect, "info": cmd_info, "demo": cmd_demo}[args.command](args)
     except (ValueError, FileNotFoundError) as err:
         print(f"dmil {args.command}: error: {err}", file=sys.stderr)
         return 2

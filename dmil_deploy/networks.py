@@ -8,6 +8,7 @@ information across tasks (DESIGN 4.3).
 from __future__ import annotations
 
 import math
+from itertools import pairwise
 
 import torch
 from torch import nn
@@ -18,7 +19,7 @@ Params = dict[str, torch.Tensor]
 
 def _layer_sizes(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> list[tuple[int, int]]:
     sizes = [in_dim, *hidden, out_dim]
-    return list(zip(sizes[:-1], sizes[1:], strict=True))
+    return list(pairwise(sizes))
 
 
 class HighLevel(nn.Module):

@@ -82,7 +82,7 @@ def test_resume_continues_exactly(tmp_path, tasks) -> None:
 
 
 def test_checkpoint_refusals(tmp_path, tasks) -> None:
-    with pytest.raises(FileNotFoundError, match="checkpoint.json is missing"):
+    with pytest.raises(FileNotFoundError, match=r"checkpoint\.json is missing"):
         load_checkpoint(tmp_path)
     Trainer(quick_cfg(steps=1), tasks, out_dir=tmp_path, progress=False).train()
     meta = json.loads((tmp_path / "checkpoint.json").read_text())

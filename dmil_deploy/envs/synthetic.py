@@ -59,15 +59,18 @@ def expert_skill(task: PointTask, pos: np.ndarray) -> int:
     return task.first if progress(task.first, pos) < task.threshold else task.second
 
 
-def rollout_expert(task: PointTask, rng: np.random.Generator) -> Demo:
-    """One demonstration of LENGTH steps from a random start in the south-west corner."""
+def rollout_expert(task: PointTask, rng: np.random.Generator, noise: float = 0.0) -> Demo:
+    """One demonstration of LENGTH steps from a random start in the south-west corner.
+
+    `noise`: std of Gaussian noise on the recorded actions (an imperfect demonstrator).
+    """
     pos = rng.uniform(-1.0, -0.6, 2)
     obs, act, skills = [], [], []
     for _ in range(LENGTH):
         k = expert_skill(task, pos)
         a = skill_action(k, pos)
         obs.append(np.concatenate([pos, task.context]) if USE_CONTEXT else pos.copy())
-        act.append(a)
+        act.append(a + noise * rng.standard_normal(2) if noise else a)
         skills.append(k)
         pos = pos + a
     return Demo(np.array(obs), np.array(act), {"skills": np.array(skills), "task": task.name})
@@ -87,9 +90,9 @@ def test_tasks() -> list[PointTask]:
     return _tasks([(2, 1), (0, 1), (1, 2)], (-0.4, -0.2), seed=2)
 
 
-def make_dataset(tasks: list[PointTask], demos_per_task: int, seed: int) -> dict[str, list[Demo]]:
+def make_dataset(tasks: list[PointTask], demos_per_task: int, seed: int, noise: float = 0.0) -> dict[str, list[Demo]]:
     rng = np.random.default_rng(seed)
-    return {t.name: [rollout_expert(t, rng) for _ in range(demos_per_task)] for t in tasks}
+    return {t.name: [rollout_expert(t, rng, noise) for _ in range(demos_per_task)] for t in tasks}
 
 
 def segmentation_agreement(predicted: np.ndarray, true: np.ndarray, num_skills: int) -> float:
@@ -120,7 +123,7 @@ class FewShotResult:
 
 
 def evaluate_few_shot(
-    model, norm, cfg, tasks: list[PointTask], shots: int = 1, queries: int = 5, seed: int = 100
+    model, norm, cfg, tasks: list[PointTask], shots: int = 1, queries: int = 5, seed: int = 100, noise: float = 0.0
 ) -> list[FewShotResult]:
     """Adapt on `shots` demonstrations of each task; measure on `queries` fresh ones."""
     from ..data import demos_to_batch
@@ -130,8 +133,8 @@ def evaluate_few_shot(
     theta = LevelParams(*model.split_params())
     results = []
     for task in tasks:
-        support = demos_to_batch([rollout_expert(task, rng) for _ in range(shots)], norm)
-        query_demos = [rollout_expert(task, rng) for _ in range(queries)]
+        support = demos_to_batch([rollout_expert(task, rng, noise) for _ in range(shots)], norm)
+        query_demos = [rollout_expert(task, rng, noise) for _ in range(queries)]
         query = demos_to_batch(query_demos, norm)
         lam = adapt_params(model, support, cfg, cfg.adapt.steps, cfg.adapt.lr)
         valid = query.flat_mask.bool()

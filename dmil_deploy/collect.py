@@ -1,0 +1,229 @@
+"""`dmil collect`: scripted-expert demonstrations, in parallel, resumable, with a manifest.
+
+Work is split into chunks (one task, one split, a fixed range of seeds, a number of successes wanted), each
+written to its own file as it finishes, so an interrupted run continues where it stopped and gives the same
+data. Seeds come from fixed, disjoint ranges per role, recorded with every episode:
+
+    train    [0, 1_000_000)           meta-training demonstrations
+    fewshot  [1_000_000, 2_000_000)   the k demonstrations of few-shot adaptation
+    eval     [2_000_000, 3_000_000)   evaluation episodes (no demonstrations stored)
+
+Executed action = expert action + N(0, noise^2) (clipped to the bounds) while the clean expert action is
+recorded; only successful episodes are kept, trimmed `trim` steps after the first success.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import multiprocessing as mp
+import os
+import platform
+import time
+from dataclasses import asdict, dataclass, field
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from .data import Demo, Normalizer
+from .dataset import read_task_file, write_task_file
+
+SEED_BASE = {"train": 0, "fewshot": 1_000_000, "eval": 2_000_000}
+SEED_RANGE = 1_000_000
+CHUNK = 25  # successes per chunk
+CHUNK_SEEDS = 1_000  # seeds reserved per chunk (a chunk that exhausts them fails loudly)
+
+
+@dataclass
+class CollectConfig:
+    """Demonstration collection with scripted experts."""
+
+    env: str = field(default="metaworld", metadata={"help": "simulator: metaworld"})
+    suite: str = field(default="ML10", metadata={"help": "ML10, ML45, or a comma list of tasks"})
+    out: str = field(default="data/ML10", metadata={"help": "output directory"})
+    demos_per_task: int = field(default=100, metadata={"help": "successful training demos per task"})
+    fewshot_per_task: int = field(default=10, metadata={"help": "successful few-shot demos per task"})
+    noise: float = field(default=0.1, metadata={"help": "std of the Gaussian noise on executed actions"})
+    trim: int = field(default=10, metadata={"help": "steps kept after the first success"})
+    workers: int = field(default=os.cpu_count() or 1, metadata={"help": "parallel worker processes"})
+
+
+@dataclass(frozen=True)
+class Chunk:
+    env: str
+    task: str
+    split: str
+    index: int
+    count: int
+
+    @property
+    def seeds(self) -> range:
+        start = SEED_BASE[self.split] + self.index * CHUNK_SEEDS
+        return range(start, start + CHUNK_SEEDS)
+
+    def path(self, root: Path) -> Path:
+        return root / ".chunks" / self.split / self.task / f"{self.index:04d}.npz"
+
+
+def make_adapter(env: str, task: str):
+    if env == "metaworld":
+        from .envs.metaworld_env import MetaworldAdapter
+
+        return MetaworldAdapter(task)
+    raise ValueError(f"unknown simulator {env!r}")
+
+
+def suite_split(env: str, suite: str) -> dict[str, list[str]]:
+    if env == "metaworld":
+        from .envs.metaworld_env import suite_tasks
+
+        return suite_tasks(suite)
+    raise ValueError(f"unknown simulator {env!r}")
+
+
+def record_episode(adapter, seed: int, noise: float, trim: int) -> tuple[Demo | None, int]:
+    """One expert episode from `seed`. Returns (the demo if it succeeded, steps taken)."""
+    rng = np.random.default_rng(seed)
+    obs = adapter.reset(seed)
+    observations, actions, first_success = [], [], -1
+    for t in range(adapter.max_steps):
+        clean = adapter.expert_action(obs)
+        executed = np.clip(clean + noise * rng.standard_normal(clean.shape), adapter.act_low, adapter.act_high)
+        observations.append(obs)
+        actions.append(clean)
+        obs, success = adapter.step(executed.astype(np.float32))
+        if success and first_success < 0:
+            first_success = t
+        if first_success >= 0 and t >= first_success + trim:
+            break
+    steps = len(actions)
+    if first_success < 0:
+        return None, steps
+    return Demo(np.array(observations), np.array(actions), {"seed": seed, "success_step": first_success}), steps
+
+
+def run_chunk(args: tuple[Chunk, str, float, int]) -> dict:
+    chunk, root, noise, trim = args
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    adapter = make_adapter(chunk.env, chunk.task)
+    demos, attempts, steps = [], 0, 0
+    for seed in chunk.seeds:
+        demo, n = record_episode(adapter, seed, noise, trim)
+        attempts, steps = attempts + 1, steps + n
+        if demo is not None:
+            demos.append(demo)
+            if len(demos) == chunk.count:
+                break
+    adapter.close()
+    if len(demos) < chunk.count:
+        raise RuntimeError(f"{chunk.task}: only {len(demos)} successes in {attempts} attempts ({chunk.split})")
+    write_task_file(chunk.path(Path(root)), demos)
+    stats = {"task": chunk.task, "split": chunk.split, "index": chunk.index, "attempts": attempts, "steps": steps}
+    Path(str(chunk.path(Path(root))) + ".json").write_text(json.dumps(stats))
+    return stats
+
+
+def plan_chunks(cfg: CollectConfig, tasks: list[str]) -> list[Chunk]:
+    chunks = []
+    for task in tasks:
+        for split, total in (("train", cfg.demos_per_task), ("fewshot", cfg.fewshot_per_task)):
+            for i, start in enumerate(range(0, total, CHUNK)):
+                chunks.append(Chunk(cfg.env, task, split, i, min(CHUNK, total - start)))
+    return chunks
+
+
+def collect(cfg: CollectConfig, progress: bool = True) -> dict:
+    """Collect (or finish collecting) a suite; returns the manifest, also written to <out>/manifest.json."""
+    root = Path(cfg.out)
+    split = suite_split(cfg.env, cfg.suite)
+    tasks = split["train"] + split["test"]
+    chunks = plan_chunks(cfg, tasks)
+    todo = [c for c in chunks if not Path(str(c.path(root)) + ".json").is_file()]
+    start = time.perf_counter()
+    bar = tqdm(
+        total=len(chunks),
+        initial=len(chunks) - len(todo),
+        desc=f"collect {cfg.suite}",
+        unit="chunk",
+        disable=not progress,
+    )
+    jobs = [(c, str(root), cfg.noise, cfg.trim) for c in todo]
+    if cfg.workers > 1 and len(jobs) > 1:
+        with mp.get_context("spawn").Pool(min(cfg.workers, len(jobs))) as pool:
+            for stats in pool.imap_unordered(run_chunk, jobs):
+                bar.update(1)
+                bar.set_postfix(task=stats["task"])
+    else:
+        for job in jobs:
+            stats = run_chunk(job)
+            bar.update(1)
+            bar.set_postfix(task=stats["task"])
+    bar.close()
+    manifest = merge_chunks(cfg, root, chunks, split, time.perf_counter() - start)
+    return manifest
+
+
+def merge_chunks(cfg: CollectConfig, root: Path, chunks: list[Chunk], split: dict, seconds: float) -> dict:
+    per_task: dict[str, dict] = {}
+    train_demos: list[Demo] = []
+    for task in split["train"] + split["test"]:
+        entry = per_task.setdefault(task, {"role": "train" if task in split["train"] else "test"})
+        attempts = successes = 0
+        for name in ("train", "fewshot"):
+            mine = sorted((c for c in chunks if c.task == task and c.split == name), key=lambda c: c.index)
+            demos = [d for c in mine for d in read_task_file(c.path(root))]
+            write_task_file(root / name / f"{task}.npz", demos)
+            stats = [json.loads(Path(str(c.path(root)) + ".json").read_text()) for c in mine]
+            attempts += sum(s["attempts"] for s in stats)
+            successes += len(demos)
+            entry[name] = {
+                "demos": len(demos),
+                "steps": int(sum(len(d) for d in demos)),
+                "seeds": [int(c.seeds.start) for c in mine],
+            }
+            if name == "train" and task in split["train"]:
+                train_demos += demos
+        entry["expert_success_rate"] = successes / max(attempts, 1)
+        entry["attempts"] = attempts
+    first = next(iter(per_task))
+    sample = read_task_file(root / "train" / f"{first}.npz")[0]
+    adapter_info = _adapter_info(cfg.env, first)
+    manifest = {
+        "format": "dmil-demos/1",
+        "env": cfg.env,
+        "suite": cfg.suite,
+        "split": split,
+        "obs_dim": int(sample.observations.shape[1]),
+        "act_dim": int(sample.actions.shape[1]),
+        **adapter_info,
+        "config": asdict(cfg),
+        "seed_ranges": {k: [v, v + SEED_RANGE] for k, v in SEED_BASE.items()},
+        "tasks": per_task,
+        "normalization": Normalizer.fit(train_demos or [sample]).to_dict(),
+        "versions": _versions(),
+        "collect_seconds_last_run": round(seconds, 1),
+    }
+    (root / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    return manifest
+
+
+def _adapter_info(env: str, task: str) -> dict:
+    adapter = make_adapter(env, task)
+    info = {
+        "act_low": adapter.act_low.tolist(),
+        "act_high": adapter.act_high.tolist(),
+        "control_rate_hz": adapter.control_rate_hz,
+        "max_steps": adapter.max_steps,
+    }
+    adapter.close()
+    return info
+
+
+def _versions() -> dict:
+    out = {"python": platform.python_version()}
+    for pkg in ("dmil-deploy", "numpy", "torch", "metaworld", "mujoco", "robosuite"):
+        with contextlib.suppress(metadata.PackageNotFoundError):
+            out[pkg] = metadata.version(pkg)
+    return out

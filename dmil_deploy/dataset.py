@@ -1,0 +1,83 @@
+"""The on-disk demonstration format: one `.npz` per task, readable with numpy alone.
+
+    <root>/manifest.json                  what was collected, how, and with which package versions
+    <root>/<split>/<task>.npz             split: "train" (meta-training demos) or "fewshot" (adaptation demos)
+        observations   float32 (N, obs_dim)   every episode's states, concatenated
+        actions        float32 (N, act_dim)   the actions to imitate (the clean expert actions)
+        episode_ends   int64   (E,)           exclusive end index of each episode in the arrays above
+        seeds          int64   (E,)           the seed each episode was drawn from
+        success_steps  int64   (E,)           first step at which the task succeeded (-1: not recorded)
+
+A user's own robot data in this layout (any obs_dim / act_dim; seeds and success_steps may be omitted) trains
+with `dmil train --data <root>`. Files are read with `allow_pickle=False`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .data import Demo
+
+SPLITS = ("train", "fewshot")
+
+
+def write_task_file(path: str | Path, demos: list[Demo]) -> None:
+    """Write atomically (temp file, fsync, rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = {
+        "observations": np.concatenate([d.observations for d in demos]).astype(np.float32),
+        "actions": np.concatenate([d.actions for d in demos]).astype(np.float32),
+        "episode_ends": np.cumsum([len(d) for d in demos]).astype(np.int64),
+        "seeds": np.array([d.info.get("seed", -1) for d in demos], dtype=np.int64),
+        "success_steps": np.array([d.info.get("success_step", -1) for d in demos], dtype=np.int64),
+    }
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, **arrays)
+    with open(tmp, "rb") as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def read_task_file(path: str | Path) -> list[Demo]:
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            obs, act, ends = f["observations"], f["actions"], f["episode_ends"]
+            seeds = f["seeds"] if "seeds" in f else np.full(len(ends), -1)
+            success = f["success_steps"] if "success_steps" in f else np.full(len(ends), -1)
+    except (KeyError, ValueError, OSError) as err:
+        raise ValueError(f"{path}: not a demonstration file ({err})") from err
+    if len(obs) != len(act) or (len(ends) and ends[-1] != len(obs)) or np.any(np.diff(ends, prepend=0) <= 0):
+        raise ValueError(f"{path}: observations, actions and episode_ends disagree")
+    starts = np.concatenate([[0], ends[:-1]])
+    return [
+        Demo(obs[s:e], act[s:e], {"seed": int(sd), "success_step": int(ss), "task": path.stem})
+        for s, e, sd, ss in zip(starts, ends, seeds, success, strict=True)
+    ]
+
+
+def load_split(root: str | Path, split: str = "train", tasks: list[str] | None = None) -> dict[str, list[Demo]]:
+    """{task: demos} for every task file of a split (or the named tasks)."""
+    directory = Path(root) / split
+    if not directory.is_dir():
+        raise FileNotFoundError(f"no {split!r} demonstrations under {root} (expected {directory}/<task>.npz)")
+    files = sorted(directory.glob("*.npz"))
+    if tasks is not None:
+        wanted = {t: directory / f"{t}.npz" for t in tasks}
+        missing = [t for t, p in wanted.items() if not p.is_file()]
+        if missing:
+            raise FileNotFoundError(f"{directory}: no demonstrations for {missing}")
+        files = list(wanted.values())
+    if not files:
+        raise FileNotFoundError(f"{directory} holds no <task>.npz files")
+    return {p.stem: read_task_file(p) for p in files}
+
+
+def read_manifest(root: str | Path) -> dict:
+    path = Path(root) / "manifest.json"
+    return json.loads(path.read_text()) if path.is_file() else {}
