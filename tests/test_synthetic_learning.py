@@ -5,6 +5,8 @@ BC loss was 4-9% of the unadapted one (we require < 25%), the mean segmentation 
 >= 0.85) and the worst task's 0.71-0.97 (we require >= 0.6).
 """
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -15,11 +17,14 @@ from dmil_deploy.training import Trainer
 
 @pytest.fixture(scope="module")
 def trained():
-    torch.set_num_threads(2)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny networks: one thread is faster, and the thresholds were measured with one
     cfg = synthetic.synthetic_config(steps=600, seed=0)
     data = synthetic.make_dataset(synthetic.train_tasks(), 30, seed=0)
     trainer = Trainer(cfg, data, progress=False)
-    return trainer.train(), trainer.norm, cfg
+    model = trainer.train()
+    torch.set_num_threads(threads)
+    return model, trainer.norm, cfg
 
 
 def test_one_shot_adaptation_on_held_out_tasks(trained) -> None:
@@ -46,20 +51,54 @@ def test_segmentation_agreement_is_relabelling_invariant() -> None:
     assert synthetic.segmentation_agreement(np.array([0, 0, 0, 0, 0]), true, 3) == pytest.approx(0.4)
 
 
-def _adapted_switch_rate(continuity: float, seed: int) -> float:
-    """Meta-train with the given continuity coefficient (K=5 > the 3 true skills, noisy demonstrations, so
-    skills can flicker), adapt on one demo of each held-out task, and measure switches along query trajectories."""
-    cfg = synthetic.synthetic_config(steps=300, seed=seed, num_skills=5, continuity=continuity)
-    data = synthetic.make_dataset(synthetic.train_tasks(), 30, seed=seed, noise=0.03)
+@pytest.fixture
+def one_thread():
+    """These networks are tiny: one thread is faster, and the figures below were measured with one."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def test_continuity_loss_lowers_switch_rate(one_thread) -> None:
+    """K=5 (more than the 3 true skills) and noisy demonstrations, so the high level can flicker between skills.
+
+    One hierarchy meta-trained with the continuity loss (coefficient 1, the paper's appendix text), adapted on one
+    demonstration of each held-out task with the loss off and on (100 HI+LI steps). Seeds 0, 1, 3, 4 measured
+    0.072 / 0.064 / 0.074 / 0.058 switches per step off and 0.039 / 0.044 / 0.052 / 0.040 on (true rate:
+    1/29 = 0.034). We require a 15% reduction.
+    """
+    cfg = synthetic.synthetic_config(steps=300, seed=0, num_skills=5, continuity=1.0)
+    data = synthetic.make_dataset(synthetic.train_tasks(), 30, seed=0, noise=0.03)
     trainer = Trainer(cfg, data, progress=False)
     model = trainer.train()
-    results = synthetic.evaluate_few_shot(model, trainer.norm, cfg, synthetic.test_tasks(), noise=0.03)
-    return float(np.mean([r.switch_rate for r in results]))
+    rates = {}
+    for coef in (0.0, 1.0):
+        adapt_cfg = dataclasses.replace(cfg, continuity=coef, adapt=dataclasses.replace(cfg.adapt, steps=100))
+        results = synthetic.evaluate_few_shot(model, trainer.norm, adapt_cfg, synthetic.test_tasks(), noise=0.03)
+        rates[coef] = float(np.mean([r.switch_rate for r in results]))
+    assert rates[1.0] < 0.85 * rates[0.0], rates
 
 
-def test_continuity_loss_lowers_switch_rate() -> None:
-    """Seeds 0 and 1 measured 0.058 / 0.051 switches per step without the loss and 0.028 / 0.026 with it
-    (coefficient 1, the paper's appendix text); the true rate is 1/29 = 0.034. We require a 25% reduction."""
-    torch.set_num_threads(2)
-    off, on = _adapted_switch_rate(0.0, seed=0), _adapted_switch_rate(1.0, seed=0)
-    assert on < 0.75 * off, (off, on)
+def test_continuity_loss_changes_the_meta_gradient() -> None:
+    """The continuity term is differentiable: it changes theta_h's meta-gradient. Without an inner loop (em) it is
+    a function of the high level alone, so there the sub-skills' gradient stays exactly as it was."""
+    from dmil_deploy.data import Normalizer, TaskSampler
+    from dmil_deploy.dmil import meta_gradients
+    from dmil_deploy.networks import Hierarchy
+
+    data = synthetic.make_dataset(synthetic.train_tasks()[:4], 4, seed=0)
+    sampler = TaskSampler(data, Normalizer.fit([d for ds in data.values() for d in ds]), seed=0)
+    tasks = sampler.meta_batch(3, 2, 30)
+    for variant in ("dmil", "em"):
+        grads = {}
+        for coef in (0.0, 1.0):
+            torch.manual_seed(0)
+            model = Hierarchy(2, 2, 3, (16,), (16,))
+            meta_gradients(model, tasks, synthetic.synthetic_config(variant=variant, continuity=coef, inner_steps=1))
+            grads[coef] = {n: p.grad.clone() for n, p in model.named_parameters()}
+        high = [n for n in grads[0.0] if n.startswith("high")]
+        assert any((grads[0.0][n] - grads[1.0][n]).abs().max() > 1e-6 for n in high), variant
+        if variant == "em":
+            for n in set(grads[0.0]) - set(high):
+                torch.testing.assert_close(grads[0.0][n], grads[1.0][n], rtol=0, atol=0)

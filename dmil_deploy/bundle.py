@@ -1,0 +1,268 @@
+"""Bundles: what training hands to the robot, and what the server loads.
+
+A bundle is a directory of exactly three files:
+
+    spec.json            format version, embodiment, dims, names, bounds, obs_keys, channels, hold_action, K,
+                         architecture, normalisation, control rate, default adaptation settings, provenance
+    weights.safetensors  the hierarchy's parameters (the meta-trained ones, or an adapted policy's)
+    hierarchy.onnx       one graph: raw observation -> normalisation, skill choice, the skill's action, clipping;
+                         outputs action, skill, skill_probs
+
+Loading needs only the runtime dependencies (numpy, torch, safetensors; onnxruntime for the ONNX backend), never
+a simulator, and refuses with a clear message: a missing or extra file, an unknown format version, dims that
+disagree between spec and weights, NaN weights, anything that would need pickle.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+import shutil
+import subprocess
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from .checkpoint import load_checkpoint
+from .config import TrainConfig
+from .data import Normalizer
+from .dmil import LevelParams
+from .embodiments import BY_ENV, EMBODIMENTS, Embodiment, generic
+from .networks import Hierarchy
+
+FORMAT = "dmil-bundle/1"
+FILES = ("spec.json", "weights.safetensors", "hierarchy.onnx")
+
+
+class BundleError(ValueError):
+    """A bundle that cannot be loaded; the message says which file and why."""
+
+
+@dataclass
+class Bundle:
+    path: Path | None
+    spec: dict[str, Any]
+    config: TrainConfig
+    model: Hierarchy
+    params: LevelParams
+    normalizer: Normalizer
+    act_low: np.ndarray
+    act_high: np.ndarray
+
+    @property
+    def name(self) -> str:
+        return self.spec["name"]
+
+    @property
+    def obs_dim(self) -> int:
+        return int(self.spec["obs_dim"])
+
+    @property
+    def act_dim(self) -> int:
+        return int(self.spec["act_dim"])
+
+    @property
+    def hold_action(self) -> np.ndarray:
+        return np.asarray(self.spec["hold_action"], dtype=np.float32)
+
+
+def code_version() -> str:
+    try:
+        here = Path(__file__).resolve().parent
+        out = subprocess.run(
+            ["git", "-C", str(here), "describe", "--always", "--dirty"], capture_output=True, text=True, timeout=5
+        )
+        if out.returncode == 0:
+            return out.stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        pass
+    from importlib.metadata import version
+
+    return f"dmil-deploy {version('dmil-deploy')}"
+
+
+def adaptation_defaults(cfg: TrainConfig) -> dict[str, Any]:
+    return {
+        "steps": cfg.adapt.steps,
+        "lr": cfg.adapt.lr,
+        "seed": cfg.adapt.seed,
+        "continuity": cfg.continuity,
+        "em": cfg.em,
+        "adapt_high": cfg.adapt_high,
+        "adapt_low": cfg.adapt_low,
+        "min_length": 2,
+        "max_length": 2000,
+    }
+
+
+def build_spec(
+    name: str,
+    cfg: TrainConfig,
+    emb: Embodiment,
+    norm: Normalizer,
+    obs_bounds,
+    act_bounds,
+    control_rate_hz: float,
+    provenance: dict[str, Any],
+) -> dict[str, Any]:
+    return {
+        "format": FORMAT,
+        "name": name,
+        **emb.to_spec(),
+        "obs_dim": emb.obs_dim,
+        "act_dim": len(emb.act_names),
+        "obs_bounds": {"low": list(obs_bounds[0]), "high": list(obs_bounds[1])},
+        "act_bounds": {"low": list(act_bounds[0]), "high": list(act_bounds[1])},
+        "num_skills": cfg.num_skills,
+        "architecture": {
+            "high_hidden": list(cfg.hidden_sizes),
+            "skill_hidden": list(cfg.hidden_sizes),
+            "activation": "relu",
+        },
+        "normalization": norm.to_dict(),
+        "control_rate_hz": control_rate_hz,
+        "adaptation": adaptation_defaults(cfg),
+        "training_config": cfg.to_dict(),
+        "provenance": provenance,
+    }
+
+
+def write_bundle(out: str | Path, spec: dict[str, Any], model: Hierarchy, params: LevelParams) -> Path:
+    """Write spec, weights and ONNX into a temp directory, then move it into place (no half-written bundle)."""
+    from .export import export_onnx
+
+    out = Path(out)
+    if out.exists() and any(out.iterdir()):
+        raise BundleError(f"{out} exists and is not empty; choose another --out or remove it")
+    norm = Normalizer.from_dict(spec["normalization"])
+    tensors = {f"high.{k}": v.detach().cpu().contiguous() for k, v in params.high.items()}
+    tensors |= {f"skills.{k}": v.detach().cpu().contiguous() for k, v in params.skills.items()}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        save_file(tensors, str(tmp / "weights.safetensors"))
+        export_onnx(params, norm, spec["act_bounds"]["low"], spec["act_bounds"]["high"], tmp / "hierarchy.onnx")
+        (tmp / "spec.json").write_text(json.dumps(spec, indent=1))
+        for f in FILES:
+            with open(tmp / f, "rb") as fh:
+                os.fsync(fh.fileno())
+        if out.exists():
+            out.rmdir()
+        os.replace(tmp, out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out
+
+
+def export_checkpoint(
+    checkpoint: str | Path,
+    out: str | Path,
+    name: str | None = None,
+    embodiment: str | None = None,
+    gripper_channels: tuple[int, ...] = (),
+) -> Path:
+    """`dmil export`: a checkpoint's meta-trained hierarchy as a bundle."""
+    ckpt = load_checkpoint(checkpoint)
+    if embodiment:
+        if embodiment not in EMBODIMENTS:
+            raise BundleError(f"unknown embodiment {embodiment!r}; known: {sorted(EMBODIMENTS)} (or leave it out)")
+        emb = EMBODIMENTS[embodiment]
+    else:
+        emb = BY_ENV.get(ckpt.extra.get("env") or ckpt.extra.get("suite", ""), None)
+        emb = emb or generic(ckpt.obs_dim, ckpt.act_dim, gripper_channels)
+    if emb.obs_dim != ckpt.obs_dim or len(emb.act_names) != ckpt.act_dim:
+        raise BundleError(
+            f"embodiment {emb.name} has obs/act dims {emb.obs_dim}/{len(emb.act_names)} but the checkpoint "
+            f"{ckpt.obs_dim}/{ckpt.act_dim}"
+        )
+    model = ckpt.build_model()
+    provenance = {
+        "suite": ckpt.extra.get("suite"),
+        "data": ckpt.extra.get("data"),
+        "checkpoint": str(checkpoint),
+        "checkpoint_step": ckpt.step,
+        "tasks": ckpt.tasks,
+        "code_version": code_version(),
+        "date": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+    }
+    spec = build_spec(
+        name or Path(out).name,
+        ckpt.config,
+        emb,
+        ckpt.normalizer,
+        (ckpt.obs_low, ckpt.obs_high),
+        (ckpt.act_low, ckpt.act_high),
+        ckpt.control_rate_hz,
+        provenance,
+    )
+    return write_bundle(out, spec, model, LevelParams(*model.split_params()))
+
+
+def load_bundle(path: str | Path) -> Bundle:
+    path = Path(path)
+    if not path.is_dir():
+        raise BundleError(f"{path}: not a bundle directory")
+    present = {p.name for p in path.iterdir() if not p.name.startswith(".")}
+    missing, extra = sorted(set(FILES) - present), sorted(present - set(FILES))
+    if missing:
+        raise BundleError(f"{path}: missing file(s) {missing} (a bundle holds exactly {list(FILES)})")
+    if extra:
+        raise BundleError(f"{path}: unexpected file(s) {extra} (a bundle holds exactly {list(FILES)}; no pickle)")
+    try:
+        spec = json.loads((path / "spec.json").read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise BundleError(f"{path / 'spec.json'}: not valid JSON ({err})") from err
+    if spec.get("format") != FORMAT:
+        raise BundleError(f"{path / 'spec.json'}: unknown format version {spec.get('format')!r} (expected {FORMAT!r})")
+    try:
+        tensors = load_file(str(path / "weights.safetensors"))
+    except (SafetensorError, OSError, ValueError) as err:
+        raise BundleError(f"{path / 'weights.safetensors'}: not a safetensors file ({err})") from err
+    return bundle_from_parts(spec, tensors, path)
+
+
+def bundle_from_parts(spec: dict[str, Any], tensors: dict[str, torch.Tensor], path: Path | None = None) -> Bundle:
+    where = path / "weights.safetensors" if path else "weights"
+    try:
+        cfg = TrainConfig.from_dict(spec["training_config"])
+        obs_dim, act_dim, k = int(spec["obs_dim"]), int(spec["act_dim"]), int(spec["num_skills"])
+        norm = Normalizer.from_dict(spec["normalization"])
+        low = np.asarray(spec["act_bounds"]["low"], np.float32)
+        high = np.asarray(spec["act_bounds"]["high"], np.float32)
+    except (KeyError, TypeError, ValueError) as err:
+        raise BundleError(f"spec.json: missing or malformed field ({err})") from err
+    if cfg.num_skills != k or len(low) != act_dim or len(high) != act_dim or len(norm.obs_mean) != obs_dim:
+        raise BundleError("spec.json: num_skills, bounds or normalisation disagree with obs_dim/act_dim")
+    if len(spec.get("hold_action", [])) != act_dim:
+        raise BundleError(f"spec.json: hold_action must have act_dim={act_dim} values")
+    model = Hierarchy(
+        obs_dim, act_dim, k, tuple(spec["architecture"]["high_hidden"]), tuple(spec["architecture"]["skill_hidden"])
+    )
+    expected = {f"high.{n}": p.shape for n, p in model.high.named_parameters()}
+    expected |= {f"skills.{n}": p.shape for n, p in model.skills.named_parameters()}
+    if set(tensors) != set(expected):
+        raise BundleError(
+            f"{where}: tensor names do not match the spec's architecture "
+            f"(missing {sorted(set(expected) - set(tensors))}, extra {sorted(set(tensors) - set(expected))})"
+        )
+    wrong = [n for n, shape in expected.items() if tuple(tensors[n].shape) != tuple(shape)]
+    if wrong:
+        raise BundleError(
+            f"{where}: shapes disagree with the spec (obs_dim={obs_dim}, act_dim={act_dim}, K={k}) for {wrong}"
+        )
+    bad = [n for n, t in tensors.items() if not bool(torch.isfinite(t).all())]
+    if bad:
+        raise BundleError(f"{where}: NaN or inf in {bad}")
+    params = LevelParams(
+        {n[len("high.") :]: t.float() for n, t in tensors.items() if n.startswith("high.")},
+        {n[len("skills.") :]: t.float() for n, t in tensors.items() if n.startswith("skills.")},
+    )
+    model.load_split_params(params.high, params.skills)
+    return Bundle(path, spec, cfg, model, LevelParams(*model.split_params()), norm, low, high)

@@ -1,0 +1,88 @@
+"""What a bundle's spec says about the robot: observation layout, action channels, and the hold action.
+
+`hold_action` is what a robot does with no fresh action (server late, stopped or gone): zero on the motion
+channels, and on each gripper channel the last gripper command kept (a zero there could open the hand and drop
+what it holds). `hold_action` below is the value before any command was sent.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+
+@dataclass(frozen=True)
+class Embodiment:
+    name: str
+    obs_keys: tuple[tuple[str, int], ...]  # (key, dim) in observation order
+    act_names: tuple[str, ...]
+    motion_channels: tuple[int, ...]
+    gripper_channels: tuple[int, ...]
+    hold_action: tuple[float, ...]
+
+    @property
+    def obs_dim(self) -> int:
+        return sum(dim for _, dim in self.obs_keys)
+
+    @property
+    def obs_names(self) -> list[str]:
+        return [f"{key}[{i}]" if dim > 1 else key for key, dim in self.obs_keys for i in range(dim)]
+
+    def to_spec(self) -> dict:
+        d = asdict(self)
+        return {
+            "embodiment": d["name"],
+            "obs_keys": [{"key": k, "dim": n} for k, n in self.obs_keys],
+            "obs_names": self.obs_names,
+            "act_names": list(self.act_names),
+            "channels": {"motion": list(self.motion_channels), "gripper": list(self.gripper_channels)},
+            "hold_action": list(self.hold_action),
+        }
+
+
+SAWYER_METAWORLD = Embodiment(
+    name="sawyer-metaworld",
+    # Meta-world v3: this frame (hand, gripper opening, two objects), the previous frame, and the goal.
+    obs_keys=(
+        ("hand_pos", 3),
+        ("gripper_distance", 1),
+        ("obj1_pos", 3),
+        ("obj1_quat", 4),
+        ("obj2_pos", 3),
+        ("obj2_quat", 4),
+        ("prev_hand_pos", 3),
+        ("prev_gripper_distance", 1),
+        ("prev_obj1_pos", 3),
+        ("prev_obj1_quat", 4),
+        ("prev_obj2_pos", 3),
+        ("prev_obj2_quat", 4),
+        ("goal_pos", 3),
+    ),
+    act_names=("dx", "dy", "dz", "grip"),  # grip: -1 open, +1 close
+    motion_channels=(0, 1, 2),
+    gripper_channels=(3,),
+    hold_action=(0.0, 0.0, 0.0, -1.0),
+)
+
+POINT_MASS = Embodiment(
+    name="point-mass-synthetic",
+    obs_keys=(("pos", 2),),
+    act_names=("dx", "dy"),
+    motion_channels=(0, 1),
+    gripper_channels=(),
+    hold_action=(0.0, 0.0),
+)
+
+EMBODIMENTS = {e.name: e for e in (SAWYER_METAWORLD, POINT_MASS)}
+BY_ENV = {"metaworld": SAWYER_METAWORLD, "synthetic": POINT_MASS}
+
+
+def generic(obs_dim: int, act_dim: int, gripper_channels: tuple[int, ...] = ()) -> Embodiment:
+    """A user's robot without a registered embodiment: flat observation, numbered action channels."""
+    return Embodiment(
+        name="generic",
+        obs_keys=(("state", obs_dim),),
+        act_names=tuple(f"a{i}" for i in range(act_dim)),
+        motion_channels=tuple(i for i in range(act_dim) if i not in gripper_channels),
+        gripper_channels=gripper_channels,
+        hold_action=(0.0,) * act_dim,
+    )

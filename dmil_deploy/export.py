@@ -1,0 +1,150 @@
+"""The whole hierarchy as one inference graph: raw observation in; action, skill and skill probabilities out.
+
+`InferenceHierarchy` folds the normalisation into the first and last layers (so a forward pass is exactly the
+networks' matmuls), runs the high level, picks `z = argmax p(z|s)`, runs every skill in one batched matmul,
+gathers skill z's action and clips it to the action bounds. It is what `hierarchy.onnx` contains, and the
+torch backend of the runtime.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from .data import Normalizer
+from .dmil import LevelParams
+
+
+def folded_layers(params: LevelParams, norm: Normalizer) -> tuple[list[tuple[np.ndarray, np.ndarray]], list]:
+    """Float32 numpy layers with the normalisation folded in.
+
+    high: [(W [in, out], b [out]), ...]; skills: [(W [K, in, out], b [K, out]), ...]. The raw observation enters the
+    first layers directly; the skills' last layer outputs raw (de-normalised) actions.
+    """
+    inv_std = 1.0 / norm.obs_std.astype(np.float64)
+    shift = -norm.obs_mean.astype(np.float64) * inv_std
+
+    def np64(t: torch.Tensor) -> np.ndarray:
+        return t.detach().cpu().double().numpy()
+
+    n_high = len(params.high) // 2
+    high = []
+    for i in range(n_high):
+        w, b = np64(params.high[f"net.{2 * i}.weight"]).T, np64(params.high[f"net.{2 * i}.bias"])
+        if i == 0:
+            w, b = w * inv_std[:, None], b + shift @ w
+        high.append((w, b))
+    n_skill = len(params.skills) // 2
+    skills = []
+    for i in range(n_skill):
+        w, b = np64(params.skills[f"weights.{i}"]), np64(params.skills[f"biases.{i}"])[:, 0]
+        if i == 0:
+            w, b = w * inv_std[None, :, None], b + np.einsum("i,kio->ko", shift, w)
+        if i == n_skill - 1:
+            std, mean = norm.act_std.astype(np.float64), norm.act_mean.astype(np.float64)
+            w, b = w * std, b * std + mean
+        skills.append((w, b))
+    as32 = lambda layers: [(w.astype(np.float32), b.astype(np.float32)) for w, b in layers]  # noqa: E731
+    return as32(high), as32(skills)
+
+
+class InferenceHierarchy(nn.Module):
+    """obs [N, obs_dim] (raw) -> action [N, act_dim] (raw, clipped), skill [N] (int64), probs [N, K]."""
+
+    def __init__(self, params: LevelParams, norm: Normalizer, act_low, act_high) -> None:
+        super().__init__()
+        high, skills = folded_layers(params, norm)
+        self.high_w = nn.ParameterList([nn.Parameter(torch.from_numpy(w), requires_grad=False) for w, _ in high])
+        self.high_b = nn.ParameterList([nn.Parameter(torch.from_numpy(b), requires_grad=False) for _, b in high])
+        self.skill_w = nn.ParameterList([nn.Parameter(torch.from_numpy(w), requires_grad=False) for w, _ in skills])
+        self.skill_b = nn.ParameterList(
+            [nn.Parameter(torch.from_numpy(b[:, None, :]).contiguous(), requires_grad=False) for _, b in skills]
+        )
+        self.num_skills = int(skills[0][0].shape[0])
+        self.register_buffer("low", torch.as_tensor(np.asarray(act_low, np.float32)))
+        self.register_buffer("high", torch.as_tensor(np.asarray(act_high, np.float32)))
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        h = obs
+        last = len(self.high_w) - 1
+        for i, (w, b) in enumerate(zip(self.high_w, self.high_b, strict=True)):
+            h = h @ w + b
+            h = h if i == last else torch.relu(h)
+        probs = torch.softmax(h, dim=-1)
+        skill = torch.argmax(probs, dim=-1)
+        k = self.num_skills
+        a = obs.unsqueeze(0).expand(k, -1, -1)
+        last = len(self.skill_w) - 1
+        for i, (w, b) in enumerate(zip(self.skill_w, self.skill_b, strict=True)):
+            a = torch.baddbmm(b, a, w)
+            a = a if i == last else torch.relu(a)
+        index = skill.view(1, -1, 1).expand(1, -1, a.shape[-1])
+        action = torch.gather(a, 0, index).squeeze(0)
+        return torch.clamp(action, self.low, self.high), skill, probs
+
+
+def onnx_model(params: LevelParams, norm: Normalizer, act_low, act_high):
+    """The same computation as `InferenceHierarchy`, built directly as an ONNX graph from the folded weights
+    (milliseconds, no tracing): observation [N, obs] -> action [N, act], skill [N] (int64), skill_probs [N, K]."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    high, skills = folded_layers(params, norm)
+    k, act_dim = skills[-1][0].shape[0], skills[-1][0].shape[2]
+    inits, nodes = [], []
+
+    def const(name: str, value: np.ndarray) -> str:
+        inits.append(numpy_helper.from_array(np.ascontiguousarray(value), name))
+        return name
+
+    def dense(x: str, w: np.ndarray, b: np.ndarray, tag: str, relu: bool) -> str:
+        nodes.append(helper.make_node("MatMul", [x, const(f"{tag}_w", w)], [f"{tag}_mm"]))
+        nodes.append(helper.make_node("Add", [f"{tag}_mm", const(f"{tag}_b", b)], [f"{tag}_z"]))
+        if not relu:
+            return f"{tag}_z"
+        nodes.append(helper.make_node("Relu", [f"{tag}_z"], [f"{tag}_h"]))
+        return f"{tag}_h"
+
+    h = "observation"
+    for i, (w, b) in enumerate(high):
+        h = dense(h, w, b, f"high{i}", relu=i < len(high) - 1)
+    nodes.append(helper.make_node("Softmax", [h], ["skill_probs"], axis=-1))
+    nodes.append(helper.make_node("ArgMax", [h], ["skill"], axis=1, keepdims=0))
+    nodes.append(helper.make_node("Unsqueeze", ["observation", const("axis0", np.array([0], np.int64))], ["obs_k"]))
+    a = "obs_k"
+    for i, (w, b) in enumerate(skills):  # every skill in one batched MatMul: [1, N, in] x [K, in, out]
+        a = dense(a, w, b[:, None, :], f"skill{i}", relu=i < len(skills) - 1)
+    nodes.append(helper.make_node("Unsqueeze", ["skill", const("axes02", np.array([0, 2], np.int64))], ["skill_idx"]))
+    nodes.append(helper.make_node("Shape", ["observation"], ["batch1"], start=0, end=1))
+    nodes.append(helper.make_node("Concat", [const("one", np.array([1], np.int64)), "batch1",
+                                             const("act_dim", np.array([act_dim], np.int64))], ["idx_shape"], axis=0))
+    nodes.append(helper.make_node("Expand", ["skill_idx", "idx_shape"], ["skill_idx_full"]))
+    nodes.append(helper.make_node("GatherElements", [a, "skill_idx_full"], ["chosen"], axis=0))
+    nodes.append(helper.make_node("Squeeze", ["chosen", "axis0"], ["raw_action"]))
+    nodes.append(helper.make_node("Min", ["raw_action", const("act_high", np.asarray(act_high, np.float32))], ["hi"]))
+    nodes.append(helper.make_node("Max", ["hi", const("act_low", np.asarray(act_low, np.float32))], ["action"]))
+    obs_dim = high[0][0].shape[0]
+    graph = helper.make_graph(
+        nodes,
+        "dmil_hierarchy",
+        [helper.make_tensor_value_info("observation", TensorProto.FLOAT, ["batch", obs_dim])],
+        [
+            helper.make_tensor_value_info("action", TensorProto.FLOAT, ["batch", act_dim]),
+            helper.make_tensor_value_info("skill", TensorProto.INT64, ["batch"]),
+            helper.make_tensor_value_info("skill_probs", TensorProto.FLOAT, ["batch", k]),
+        ],
+        inits,
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)], producer_name="dmil-deploy")
+    model.ir_version = 8
+    onnx.checker.check_model(model)
+    return model
+
+
+def export_onnx(params: LevelParams, norm: Normalizer, act_low, act_high, path: str | Path) -> None:
+    import onnx
+
+    onnx.save(onnx_model(params, norm, act_low, act_high), str(path))

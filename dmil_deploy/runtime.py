@@ -1,0 +1,331 @@
+"""The on-device adaptation runtime: `adapt(bundle, demonstrations, settings) -> AdaptedPolicy`.
+
+Adaptation is the library's test-time inner loop (`dmil.adapt_params`: HI then LI on the demonstrations, the
+same code meta-training's inner loop runs). The adapted policy acts on a fast path chosen by a quick
+measurement (numpy, onnxruntime or torch), validates every observation, and clips actions to the bounds.
+"""
+
+from __future__ import annotations
+
+import copy
+import datetime as dt
+import hashlib
+import time
+import warnings
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .bundle import Bundle, code_version, write_bundle
+from .data import Demo, demos_to_batch
+from .dmil import (
+    LevelParams,
+    adapt_params,
+    high_loss,
+    high_targets,
+    low_loss,
+    skill_assignment,
+    switch_rate,
+)
+from .export import InferenceHierarchy, folded_layers
+
+BACKENDS = ("numpy", "onnxruntime", "torch")
+
+
+class InputError(ValueError):
+    """Bad input (an observation or a demonstration). `code` is machine-readable (bad_size, non_finite, ...)."""
+
+    def __init__(self, code: str, detail: str) -> None:
+        super().__init__(detail)
+        self.code, self.detail = code, detail
+
+
+@dataclass
+class AdaptSettings:
+    """Per-call adaptation settings; None means the bundle's default."""
+
+    steps: int | None = None
+    lr: float | None = None
+    seed: int | None = None
+    clip_actions: bool = False  # out-of-bounds demo actions: clip with a warning (True) or refuse (False)
+    backend: str = "auto"  # act backend: auto (measured), numpy, onnxruntime, torch
+
+
+@dataclass
+class AdaptationReport:
+    steps: int
+    lr: float
+    seed: int
+    demos: int
+    demo_steps: int
+    high_loss_before: float
+    high_loss_after: float
+    low_loss_before: float
+    low_loss_after: float
+    skill_usage: list[float]
+    switch_rate: float
+    wall_time_s: float
+    demo_digest: str
+    clipped_actions: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Validation.
+
+
+def as_demos(demonstrations: list) -> list[Demo]:
+    out = []
+    for i, d in enumerate(demonstrations):
+        if isinstance(d, Demo):
+            out.append(d)
+            continue
+        obs, act = (d["observations"], d["actions"]) if isinstance(d, dict) else d
+        try:
+            out.append(Demo(np.asarray(obs, dtype=np.float32), np.asarray(act, dtype=np.float32)))
+        except (ValueError, TypeError) as err:
+            raise InputError("bad_shape", f"demonstration {i}: {err}") from err
+    return out
+
+
+def validate_demos(bundle: Bundle, demos: list[Demo], clip_actions: bool) -> tuple[list[Demo], int]:
+    """Check every demonstration against the spec before any work; returns (demos, number of clipped actions)."""
+    if not demos:
+        raise InputError("empty", "no demonstrations given (need at least one)")
+    limits = bundle.spec["adaptation"]
+    checked, clipped = [], 0
+    for i, d in enumerate(demos):
+        if len(d) == 0:
+            raise InputError("empty", f"demonstration {i} has no steps")
+        if d.observations.shape[1] != bundle.obs_dim:
+            raise InputError(
+                "bad_size",
+                f"demonstration {i}: observations have {d.observations.shape[1]} values per "
+                f"step; model {bundle.name!r} expects obs_dim={bundle.obs_dim}",
+            )
+        if d.actions.shape[1] != bundle.act_dim:
+            raise InputError(
+                "bad_size",
+                f"demonstration {i}: actions have {d.actions.shape[1]} values per step; "
+                f"model {bundle.name!r} expects act_dim={bundle.act_dim}",
+            )
+        if len(d) < limits["min_length"]:
+            raise InputError("too_short", f"demonstration {i} has {len(d)} steps; at least {limits['min_length']}")
+        if len(d) > limits["max_length"]:
+            raise InputError("too_long", f"demonstration {i} has {len(d)} steps; at most {limits['max_length']}")
+        for name, arr in (("observations", d.observations), ("actions", d.actions)):
+            if not np.isfinite(arr).all():
+                step = int(np.argwhere(~np.isfinite(arr))[0][0])
+                raise InputError("non_finite", f"demonstration {i}: {name} contain NaN or inf (first at step {step})")
+        outside = (d.actions < bundle.act_low) | (d.actions > bundle.act_high)
+        if outside.any():
+            if not clip_actions:
+                step, ch = (int(v) for v in np.argwhere(outside)[0])
+                raise InputError(
+                    "out_of_bounds",
+                    f"demonstration {i}: action {d.actions[step, ch]:.4g} at step {step}, "
+                    f"channel {ch} is outside [{bundle.act_low[ch]:.4g}, {bundle.act_high[ch]:.4g}] "
+                    "(set clip_actions to clip instead)",
+                )
+            clipped += int(outside.sum())
+            d = Demo(d.observations, np.clip(d.actions, bundle.act_low, bundle.act_high), d.info)
+        checked.append(d)
+    if clipped:
+        warnings.warn(f"clipped {clipped} demonstration action values to the action bounds", stacklevel=3)
+    return checked, clipped
+
+
+def demo_digest(demos: list[Demo]) -> str:
+    h = hashlib.sha256()
+    for d in demos:
+        h.update(np.ascontiguousarray(d.observations, np.float32).tobytes())
+        h.update(np.ascontiguousarray(d.actions, np.float32).tobytes())
+    return "sha256:" + h.hexdigest()
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Adaptation.
+
+
+def _losses(bundle: Bundle, params: LevelParams, batch, cfg) -> tuple[float, float]:
+    with torch.no_grad():
+        targets = high_targets(bundle.model, params.skills, batch, cfg)
+        hl = high_loss(bundle.model, params.high, batch, targets, cfg.continuity)
+        assign = skill_assignment(bundle.model, params.high, batch, cfg)
+        ll = low_loss(bundle.model, params.skills, batch, assign, cfg.em == "soft")
+    return float(hl), float(ll)
+
+
+def adapt(bundle: Bundle, demonstrations: list, settings: AdaptSettings | None = None) -> AdaptedPolicy:
+    """HI then LI on one (or a few) demonstrations. Deterministic for a given seed. Bad input raises InputError
+    before any work, and nothing about the bundle changes."""
+    settings = settings or AdaptSettings()
+    defaults = bundle.spec["adaptation"]
+    steps = int(defaults["steps"] if settings.steps is None else settings.steps)
+    lr = float(defaults["lr"] if settings.lr is None else settings.lr)
+    seed = int(defaults["seed"] if settings.seed is None else settings.seed)
+    if steps < 0 or not np.isfinite(lr) or lr <= 0:
+        raise InputError("bad_settings", f"steps must be >= 0 and lr > 0 (got steps={steps}, lr={lr})")
+    demos, clipped = validate_demos(bundle, as_demos(demonstrations), settings.clip_actions)
+    cfg = replace(bundle.config, continuity=defaults["continuity"], em=defaults["em"])
+    start = time.perf_counter()
+    torch.manual_seed(seed)
+    batch = demos_to_batch(demos, bundle.normalizer)
+    before = _losses(bundle, bundle.params, batch, cfg)
+    lam = adapt_params(bundle.model, batch, cfg, steps, lr)
+    after = _losses(bundle, lam, batch, cfg)
+    usage = skill_assignment(bundle.model, lam.high, batch, cfg).mul(batch.flat_mask[:, None]).sum(0)
+    report = AdaptationReport(
+        steps=steps,
+        lr=lr,
+        seed=seed,
+        demos=len(demos),
+        demo_steps=int(sum(len(d) for d in demos)),
+        high_loss_before=before[0],
+        high_loss_after=after[0],
+        low_loss_before=before[1],
+        low_loss_after=after[1],
+        skill_usage=(usage / usage.sum()).tolist(),
+        switch_rate=switch_rate(bundle.model, lam.high, batch),
+        wall_time_s=time.perf_counter() - start,
+        demo_digest=demo_digest(demos),
+        clipped_actions=clipped,
+    )
+    return AdaptedPolicy(bundle, lam, report, backend=settings.backend)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Acting.
+
+
+class AdaptedPolicy:
+    """The adapted hierarchy (or the bundle's base hierarchy when `report` is None), ready to act."""
+
+    def __init__(
+        self, bundle: Bundle, params: LevelParams, report: AdaptationReport | None = None, backend: str = "auto"
+    ) -> None:
+        self.bundle, self.params, self.report = bundle, params, report
+        self.obs_dim, self.act_dim = bundle.obs_dim, bundle.act_dim
+        self._low, self._high = bundle.act_low, bundle.act_high
+        high, skills = folded_layers(params, bundle.normalizer)
+        self._np_high = high[:-1]
+        self._np_logits = high[-1]
+        self._np_skills = skills
+        self._torch = InferenceHierarchy(params, bundle.normalizer, bundle.act_low, bundle.act_high).eval()
+        self._ort = None
+        self.backend_timings_us: dict[str, float] = {}
+        self.backend = self._choose_backend(backend)
+
+    # -- validation
+    def _check(self, obs: np.ndarray) -> np.ndarray:
+        obs = np.asarray(obs, dtype=np.float32)
+        if obs.shape != (self.obs_dim,):
+            raise InputError("bad_size", f"observation has shape {obs.shape}; expected ({self.obs_dim},)")
+        if not np.isfinite(obs).all():
+            raise InputError("non_finite", "observation contains NaN or inf")
+        return obs
+
+    # -- backends (raw forward passes, no validation)
+    def _numpy(self, obs: np.ndarray) -> tuple[np.ndarray, int]:
+        h = obs
+        for w, b in self._np_high:
+            h = np.maximum(h @ w + b, 0.0)
+        w, b = self._np_logits
+        z = int(np.argmax(h @ w + b))
+        a = obs
+        last = len(self._np_skills) - 1
+        for i, (w, b) in enumerate(self._np_skills):  # only the chosen skill runs
+            a = a @ w[z] + b[z]
+            if i < last:
+                a = np.maximum(a, 0.0)
+        return np.minimum(np.maximum(a, self._low), self._high), z
+
+    def _onnx(self, obs: np.ndarray) -> tuple[np.ndarray, int]:
+        action, skill, _ = self._ort_session().run(None, {"observation": obs[None]})
+        return action[0], int(skill[0])
+
+    def _torch_forward(self, obs: np.ndarray) -> tuple[np.ndarray, int]:
+        with torch.inference_mode():
+            action, skill, _ = self._torch(torch.from_numpy(obs[None]))
+        return action[0].numpy(), int(skill[0])
+
+    def _ort_session(self):
+        if self._ort is None:
+            import onnxruntime as ort
+
+            opts = ort.SessionOptions()
+            opts.intra_op_num_threads = 1
+            self._ort = ort.InferenceSession(self._onnx_bytes(), opts, providers=["CPUExecutionProvider"])
+        return self._ort
+
+    def _onnx_bytes(self) -> bytes:
+        from .export import onnx_model
+
+        return onnx_model(self.params, self.bundle.normalizer, self._low, self._high).SerializeToString()
+
+    def _available(self) -> list[str]:
+        try:
+            import onnxruntime  # noqa: F401
+
+            return list(BACKENDS)
+        except ImportError:
+            return ["numpy", "torch"]
+
+    def raw_forward(self, backend: str):
+        return {"numpy": self._numpy, "onnxruntime": self._onnx, "torch": self._torch_forward}[backend]
+
+    def _choose_backend(self, backend: str) -> str:
+        if backend != "auto":
+            if backend not in BACKENDS:
+                raise ValueError(f"unknown backend {backend!r}; choose auto or one of {BACKENDS}")
+            return backend
+        obs = np.asarray(self.bundle.normalizer.obs_mean, np.float32)
+        for name in self._available():
+            fn = self.raw_forward(name)
+            fn(obs)  # warm-up (builds the onnxruntime session)
+            times = []
+            for _ in range(30):
+                t = time.perf_counter()
+                fn(obs)
+                times.append(time.perf_counter() - t)
+            self.backend_timings_us[name] = float(np.median(times) * 1e6)
+        return min(self.backend_timings_us, key=self.backend_timings_us.get)
+
+    # -- the policy interface
+    def act(self, obs) -> tuple[np.ndarray, int]:
+        """One observation -> (action clipped to the bounds, chosen skill)."""
+        return self.raw_forward(self.backend)(self._check(obs))
+
+    def act_batch(self, obs) -> tuple[np.ndarray, np.ndarray]:
+        """Many observations [N, obs_dim] -> (actions [N, act_dim], skills [N])."""
+        obs = np.asarray(obs, dtype=np.float32)
+        if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
+            raise InputError("bad_size", f"observations have shape {obs.shape}; expected (N, {self.obs_dim})")
+        if not np.isfinite(obs).all():
+            raise InputError("non_finite", "observations contain NaN or inf")
+        with torch.inference_mode():
+            action, skill, _ = self._torch(torch.from_numpy(obs))
+        return action.numpy(), skill.numpy()
+
+    def save(self, out: str | Path, name: str | None = None) -> Path:
+        """This policy as a bundle of its own (runs with onnxruntime alone), with its parent's provenance."""
+        spec = copy.deepcopy(self.bundle.spec)
+        spec["name"] = name or Path(out).name
+        spec["provenance"] = {
+            "adapted_from": {"name": self.bundle.name, "provenance": self.bundle.spec["provenance"]},
+            "adaptation": self.report.to_dict() if self.report else None,
+            "demonstration_digest": self.report.demo_digest if self.report else None,
+            "code_version": code_version(),
+            "date": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        }
+        return write_bundle(out, spec, self.bundle.model, self.params)
+
+
+def base_policy(bundle: Bundle, backend: str = "auto") -> AdaptedPolicy:
+    """The bundle's meta-trained hierarchy, unadapted (what a robot gets before its first /adapt)."""
+    return AdaptedPolicy(bundle, bundle.params, None, backend)
