@@ -136,13 +136,16 @@ def low_loss(model: Hierarchy, skills: Params, batch: Batch, assignment: torch.T
     if soft:  # every skill on every state, weighted by the (detached) assignment probabilities
         err = (skill_actions(model, skills, obs) - act).pow(2).mean(-1)  # [K, N]
         return ((err * weights.T).sum(-1) / weights.sum(0).clamp_min(1e-8)).sum()
-    total = obs.new_zeros(())
-    for k in range(weights.shape[-1]):
-        idx = weights[:, k].nonzero().squeeze(-1)
-        if idx.numel():  # a skill with no states gets no loss and keeps its parameters
-            pred = skill_actions(model, skills, obs.index_select(0, idx), skill=k)
-            total = total + (pred - act.index_select(0, idx)).pow(2).mean()
-    return total
+    # Sort the real states by skill once; each skill then runs on its own contiguous block.
+    skill = weights.argmax(-1)
+    order = torch.argsort(skill[mask > 0], stable=True)
+    valid = (mask > 0).nonzero().squeeze(-1)[order]
+    counts = torch.bincount(skill[valid], minlength=weights.shape[-1])
+    pred = skill_actions(model, skills, obs.index_select(0, valid), counts=counts.tolist())
+    err = (pred - act.index_select(0, valid)).pow(2).mean(-1)
+    # mean over each skill's own N_k states, summed over skills (a skill with no states adds nothing)
+    per_state = 1.0 / counts.clamp_min(1).to(err.dtype)
+    return (err * per_state[skill[valid]]).sum()
 
 
 # --------------------------------------------------------------------------------------------------------------

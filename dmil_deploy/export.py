@@ -119,8 +119,14 @@ def onnx_model(params: LevelParams, norm: Normalizer, act_low, act_high):
         a = dense(a, w, b[:, None, :], f"skill{i}", relu=i < len(skills) - 1)
     nodes.append(helper.make_node("Unsqueeze", ["skill", const("axes02", np.array([0, 2], np.int64))], ["skill_idx"]))
     nodes.append(helper.make_node("Shape", ["observation"], ["batch1"], start=0, end=1))
-    nodes.append(helper.make_node("Concat", [const("one", np.array([1], np.int64)), "batch1",
-                                             const("act_dim", np.array([act_dim], np.int64))], ["idx_shape"], axis=0))
+    nodes.append(
+        helper.make_node(
+            "Concat",
+            [const("one", np.array([1], np.int64)), "batch1", const("act_dim", np.array([act_dim], np.int64))],
+            ["idx_shape"],
+            axis=0,
+        )
+    )
     nodes.append(helper.make_node("Expand", ["skill_idx", "idx_shape"], ["skill_idx_full"]))
     nodes.append(helper.make_node("GatherElements", [a, "skill_idx_full"], ["chosen"], axis=0))
     nodes.append(helper.make_node("Squeeze", ["chosen", "axis0"], ["raw_action"]))

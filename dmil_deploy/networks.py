@@ -42,7 +42,10 @@ class SkillBank(nn.Module):
     """K sub-skill MLPs pi_k(s) -> a with stacked weights.
 
     `forward(obs)` runs every skill on every state: [N, obs] -> [K, N, act].
-    `forward(obs, skill=k)` runs skill k only: [N, obs] -> [N, act] (used on the states assigned to k).
+    `forward(obs, skill=k)` runs skill k only: [N, obs] -> [N, act].
+    `forward(obs, counts=[n_0, .., n_K-1])` runs each skill on its own states, `obs` sorted by skill (the first n_0
+    rows are skill 0's, ...): [N, obs] -> [N, act]. Used in LI and LO: no state is run through a skill it is not
+    assigned to.
     """
 
     def __init__(self, obs_dim: int, act_dim: int, num_skills: int, hidden: tuple[int, ...]) -> None:
@@ -56,8 +59,20 @@ class SkillBank(nn.Module):
             self.weights.append(nn.Parameter(torch.empty(num_skills, n_in, n_out).uniform_(-bound, bound)))
             self.biases.append(nn.Parameter(torch.empty(num_skills, 1, n_out).uniform_(-bound, bound)))
 
-    def forward(self, obs: torch.Tensor, skill: int | None = None) -> torch.Tensor:
+    def forward(self, obs: torch.Tensor, skill: int | None = None, counts: list[int] | None = None) -> torch.Tensor:
         last = len(self.weights) - 1
+        if counts is not None:
+            # unbind once per layer: its backward stacks the K gradients instead of zero-filling K full tensors.
+            layers = [(w.unbind(0), b.unbind(0)) for w, b in zip(self.weights, self.biases, strict=True)]
+            outs = []
+            for k, h in enumerate(obs.split(counts)):
+                if not counts[k]:
+                    continue
+                for i, (ws, bs) in enumerate(layers):
+                    h = torch.addmm(bs[k], h, ws[k])
+                    h = h if i == last else torch.relu(h)
+                outs.append(h)
+            return torch.cat(outs)
         if skill is not None:
             h = obs
             for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
@@ -98,5 +113,7 @@ def high_logits(model: Hierarchy, params: Params, obs: torch.Tensor) -> torch.Te
     return functional_call(model.high, params, (obs,))
 
 
-def skill_actions(model: Hierarchy, params: Params, obs: torch.Tensor, skill: int | None = None) -> torch.Tensor:
-    return functional_call(model.skills, params, (obs,), {"skill": skill})
+def skill_actions(
+    model: Hierarchy, params: Params, obs: torch.Tensor, skill: int | None = None, counts: list[int] | None = None
+) -> torch.Tensor:
+    return functional_call(model.skills, params, (obs,), {"skill": skill, "counts": counts})
