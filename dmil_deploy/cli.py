@@ -95,6 +95,20 @@ def build_parser() -> argparse.ArgumentParser:
     collect.add_argument("env", choices=["metaworld"], help="simulator")
     add_config_args(collect, CollectConfig, skip=("env",))
 
+    export = sub.add_parser(
+        "export",
+        help="export a checkpoint as a bundle (spec.json + weights.safetensors + hierarchy.onnx)",
+        description="Export a checkpoint's meta-trained hierarchy as a bundle that the server (or onnxruntime "
+        "alone) can load.",
+    )
+    export.add_argument("checkpoint", help="checkpoint directory")
+    export.add_argument("--out", required=True, help="bundle directory to create (must not exist or be empty)")
+    export.add_argument("--name", default=None, help="model name in the spec (default: the --out directory's name)")
+    export.add_argument("--embodiment", default=None, help="embodiment (default: from the training data's simulator)")
+    export.add_argument(
+        "--gripper-channels", default="", help="generic robots: comma list of gripper action channels (e.g. 6)"
+    )
+
     info = sub.add_parser("info", help="print a checkpoint's configuration and provenance")
     info.add_argument("checkpoint", help="checkpoint directory")
 
@@ -157,6 +171,19 @@ def cmd_collect(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    from .bundle import export_checkpoint, load_bundle
+
+    grippers = tuple(int(c) for c in args.gripper_channels.split(",") if c.strip())
+    out = export_checkpoint(args.checkpoint, args.out, args.name, args.embodiment, grippers)
+    bundle = load_bundle(out)
+    print(
+        f"wrote bundle {out} (model {bundle.name!r}, {bundle.spec['embodiment']}, obs {bundle.obs_dim}, "
+        f"act {bundle.act_dim}, K={bundle.spec['num_skills']})"
+    )
+    return 0
+
+
 def cmd_info(args: argparse.Namespace) -> int:
     from .checkpoint import load_checkpoint
 
@@ -184,8 +211,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return {"train": cmd_train, "collect": cmd_collect, "info": cmd_info, "demo": cmd_demo}[args.command](args)
-    except (ValueError, FileNotFoundError) as err:
+        return {"train": cmd_train, "collect": cmd_collect, "export": cmd_export, "info": cmd_info, "demo": cmd_demo}[
+            args.command
+        ](args)
+    except (ValueError, FileNotFoundError) as err:  # BundleError and InputError are ValueErrors
         print(f"dmil {args.command}: error: {err}", file=sys.stderr)
         return 2
 

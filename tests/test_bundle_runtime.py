@@ -1,0 +1,253 @@
+"""Bundles (export, load, refusals) and the adaptation runtime (validation, determinism, backends, saving)."""
+
+import json
+import pickle
+import shutil
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+
+from dmil_deploy.bundle import BundleError, export_checkpoint, load_bundle
+from dmil_deploy.data import Demo, demos_to_batch
+from dmil_deploy.dmil import hierarchy_actions
+from dmil_deploy.envs import synthetic
+from dmil_deploy.runtime import AdaptSettings, InputError, adapt, base_policy
+from dmil_deploy.training import Trainer
+
+
+@pytest.fixture(scope="module")
+def bundle_dir(tmp_path_factory):
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("bundle")
+    cfg = synthetic.synthetic_config(steps=250, seed=0)
+    data = synthetic.make_dataset(synthetic.train_tasks(), 20, seed=0)
+    Trainer(cfg, data, out_dir=root / "ckpt", extra={"env": "synthetic", "suite": "synthetic"}, progress=False).train()
+    torch.set_num_threads(threads)
+    return export_checkpoint(root / "ckpt", root / "syn-model")
+
+
+@pytest.fixture
+def bundle(bundle_dir):
+    return load_bundle(bundle_dir)
+
+
+def held_out_demos(n: int, seed: int = 7) -> list[Demo]:
+    rng = np.random.default_rng(seed)
+    return [synthetic.rollout_expert(synthetic.test_tasks()[0], rng) for _ in range(n)]
+
+
+def copy_bundle(src, tmp_path):
+    dst = tmp_path / "copy"
+    shutil.copytree(src, dst)
+    return dst
+
+
+# ---------------------------------------------------------------------------------------------------- bundles
+
+
+def test_spec_carries_what_the_protocol_needs(bundle) -> None:
+    spec = bundle.spec
+    assert spec["format"] == "dmil-bundle/1" and spec["name"] == "syn-model"
+    assert spec["embodiment"] == "point-mass-synthetic" and (spec["obs_dim"], spec["act_dim"]) == (2, 2)
+    assert spec["obs_keys"] == [{"key": "pos", "dim": 2}] and spec["channels"] == {"motion": [0, 1], "gripper": []}
+    assert spec["hold_action"] == [0.0, 0.0] and spec["num_skills"] == 3
+    for key in ("normalization", "control_rate_hz", "adaptation", "training_config", "architecture"):
+        assert key in spec
+    assert {"suite", "code_version", "date", "checkpoint_step"} <= set(spec["provenance"])
+
+
+def test_round_trip_and_onnx_match_torch(bundle, bundle_dir) -> None:
+    policy = base_policy(bundle)
+    demo = held_out_demos(1)[0]
+    rng = np.random.default_rng(0)
+    states = np.concatenate([demo.observations, rng.uniform(-1.5, 1.5, (200, 2)).astype(np.float32)])
+    # The library's own hierarchy (normalise, act, de-normalise, clip) ...
+    a_ref, z_ref = hierarchy_actions(bundle.model, bundle.params, torch.from_numpy(bundle.normalizer.norm_obs(states)))
+    a_ref = np.clip(bundle.normalizer.denorm_act(a_ref.numpy()), bundle.act_low, bundle.act_high)
+    # ... the bundle's ONNX graph, on onnxruntime alone ...
+    session = ort.InferenceSession(str(bundle_dir / "hierarchy.onnx"), providers=["CPUExecutionProvider"])
+    a_onnx, z_onnx, probs = session.run(None, {"observation": states})
+    np.testing.assert_allclose(a_onnx, a_ref, atol=1e-5)
+    assert (z_onnx == z_ref.numpy()).all() and np.allclose(probs.sum(1), 1.0, atol=1e-6)
+    # ... and every runtime backend.
+    for backend in ("numpy", "onnxruntime", "torch"):
+        fwd = policy.raw_forward(backend)
+        got = np.array([fwd(s)[0] for s in states])
+        np.testing.assert_allclose(got, a_ref, atol=1e-5, err_msg=backend)
+    again = base_policy(load_bundle(bundle_dir))
+    assert np.array_equal(again.act_batch(states)[0], policy.act_batch(states)[0])
+
+
+def test_actions_are_clipped_to_the_bounds(bundle) -> None:
+    policy = base_policy(bundle)
+    far = np.array([[50.0, -50.0], [-80.0, 90.0]], np.float32)
+    for obs in far:
+        action, _ = policy.act(obs)
+        assert np.all(action >= bundle.act_low - 1e-7) and np.all(action <= bundle.act_high + 1e-7)
+
+
+@pytest.mark.parametrize(
+    ("damage", "message"),
+    [
+        (lambda d: (d / "hierarchy.onnx").unlink(), r"missing file\(s\) \['hierarchy.onnx'\]"),
+        (lambda d: (d / "policy.pkl").write_bytes(pickle.dumps({"a": 1})), r"unexpected file\(s\) \['policy.pkl'\]"),
+        (lambda d: _edit_spec(d, format="dmil-bundle/9"), r"unknown format version 'dmil-bundle/9'"),
+        (lambda d: _edit_spec(d, obs_dim=5), "disagree with obs_dim/act_dim"),
+        (lambda d: _edit_spec(d, num_skills=4), r"shapes disagree with the spec \(obs_dim=2, act_dim=2, K=4\)"),
+        (lambda d: _edit_weights(d, nan=True), r"NaN or inf in \['high.net.0.weight'\]"),
+        (lambda d: _edit_weights(d, drop=True), "tensor names do not match"),
+        (lambda d: (d / "weights.safetensors").write_bytes(pickle.dumps({"w": np.zeros(3)})), "not a safetensors file"),
+        (lambda d: (d / "spec.json").write_text("{not json"), "not valid JSON"),
+    ],
+)
+def test_bundle_refusals(bundle_dir, tmp_path, damage, message) -> None:
+    d = copy_bundle(bundle_dir, tmp_path)
+    damage(d)
+    with pytest.raises(BundleError, match=message):
+        load_bundle(d)
+
+
+def _edit_spec(d, **changes) -> None:
+    spec = json.loads((d / "spec.json").read_text())
+    spec.update(changes)
+    if "num_skills" in changes:
+        spec["training_config"]["num_skills"] = changes["num_skills"]
+    (d / "spec.json").write_text(json.dumps(spec))
+
+
+def _edit_weights(d, nan: bool = False, drop: bool = False) -> None:
+    tensors = load_file(str(d / "weights.safetensors"))
+    if nan:
+        tensors["high.net.0.weight"][0, 0] = float("nan")
+    if drop:
+        tensors.pop("skills.biases.0")
+    save_file(tensors, str(d / "weights.safetensors"))
+
+
+def test_export_refuses_a_non_empty_directory(bundle_dir, tmp_path) -> None:
+    (tmp_path / "x").mkdir()
+    (tmp_path / "x" / "keep.txt").write_text("mine")
+    ckpt = bundle_dir.parent / "ckpt"
+    with pytest.raises(BundleError, match="exists and is not empty"):
+        export_checkpoint(ckpt, tmp_path / "x")
+    assert (tmp_path / "x" / "keep.txt").read_text() == "mine"
+
+
+# ---------------------------------------------------------------------------------------------------- adaptation
+
+
+def bc_loss(policy, demo: Demo) -> float:
+    actions, _ = policy.act_batch(demo.observations)
+    return float(np.mean((actions - demo.actions) ** 2))
+
+
+def test_adaptation_lowers_held_out_loss_and_is_deterministic(bundle) -> None:
+    support, query = held_out_demos(2)
+    policy = adapt(bundle, [support], AdaptSettings(seed=3))
+    assert bc_loss(policy, query) < 0.5 * bc_loss(base_policy(bundle), query)
+    report = policy.report
+    assert report.high_loss_after < report.high_loss_before and report.low_loss_after < report.low_loss_before
+    assert report.demos == 1 and report.demo_steps == len(support) and report.wall_time_s > 0
+    assert abs(sum(report.skill_usage) - 1) < 1e-6 and 0 <= report.switch_rate <= 1
+    twice = adapt(bundle, [support], AdaptSettings(seed=3))
+    for part in ("high", "skills"):
+        a, b = getattr(policy.params, part), getattr(twice.params, part)
+        assert all(torch.equal(a[n], b[n]) for n in a)
+
+
+def test_adaptation_leaves_the_bundle_unchanged(bundle) -> None:
+    before = {n: t.detach().clone() for n, t in bundle.model.state_dict().items()}
+    adapt(bundle, held_out_demos(1))
+    assert all(torch.equal(before[n], t) for n, t in bundle.model.state_dict().items())
+
+
+def _demo(obs, act) -> Demo:
+    return Demo(np.asarray(obs, np.float32), np.asarray(act, np.float32))
+
+
+@pytest.mark.parametrize(
+    ("make", "code", "message"),
+    [
+        (lambda d: [], "empty", "no demonstrations"),
+        (lambda d: [_demo(np.zeros((0, 2)), np.zeros((0, 2)))], "empty", "has no steps"),
+        (lambda d: [_demo(np.zeros((10, 3)), np.zeros((10, 2)))], "bad_size", "expects obs_dim=2"),
+        (lambda d: [_demo(d.observations, np.zeros((len(d), 4)))], "bad_size", "expects act_dim=2"),
+        (
+            lambda d: [_demo(np.where(np.arange(len(d))[:, None] == 5, np.nan, d.observations), d.actions)],
+            "non_finite",
+            "first at step 5",
+        ),
+        (
+            lambda d: [_demo(d.observations, np.full_like(d.actions, np.inf))],
+            "non_finite",
+            "actions contain NaN or inf",
+        ),
+        (lambda d: [_demo(d.observations[:1], d.actions[:1])], "too_short", "at least 2"),
+        (lambda d: [_demo(np.zeros((2001, 2)), np.zeros((2001, 2)))], "too_long", "at most 2000"),
+        (lambda d: [_demo(d.observations, d.actions + 5.0)], "out_of_bounds", "outside"),
+        (lambda d: [([[0, 0], [1]], [[0, 0], [0, 0]])], "bad_shape", "demonstration 0"),
+    ],
+)
+def test_bad_demonstrations_are_refused_before_any_work(bundle, make, code, message) -> None:
+    with pytest.raises(InputError, match=message) as info:
+        adapt(bundle, make(held_out_demos(1)[0]))
+    assert info.value.code == code
+
+
+def test_out_of_bounds_actions_can_be_clipped_with_a_warning(bundle) -> None:
+    d = held_out_demos(1)[0]
+    with pytest.warns(UserWarning, match="clipped 2 demonstration action values"):
+        policy = adapt(
+            bundle,
+            [_demo(d.observations, np.where(np.arange(len(d))[:, None] == 3, 9.0, d.actions))],
+            AdaptSettings(clip_actions=True),
+        )
+    assert policy.report.clipped_actions == 2
+
+
+def test_bad_observations_are_refused(bundle) -> None:
+    policy = base_policy(bundle)
+    with pytest.raises(InputError, match=r"expected \(2,\)") as info:
+        policy.act(np.zeros(3))
+    assert info.value.code == "bad_size"
+    with pytest.raises(InputError, match="NaN or inf") as info:
+        policy.act(np.array([0.0, np.nan]))
+    assert info.value.code == "non_finite"
+
+
+def test_backend_is_measured_and_can_be_overridden(bundle) -> None:
+    policy = base_policy(bundle)
+    assert set(policy.backend_timings_us) == {"numpy", "onnxruntime", "torch"}
+    assert policy.backend == min(policy.backend_timings_us, key=policy.backend_timings_us.get)
+    assert base_policy(bundle, backend="torch").backend == "torch"
+    with pytest.raises(ValueError, match="unknown backend"):
+        base_policy(bundle, backend="tpu")
+
+
+def test_adapted_policy_saves_as_a_bundle_that_onnxruntime_runs_alone(bundle, tmp_path) -> None:
+    support, query = held_out_demos(2)
+    policy = adapt(bundle, [support])
+    out = policy.save(tmp_path / "adapted")
+    spec = json.loads((out / "spec.json").read_text())
+    assert spec["provenance"]["adapted_from"]["name"] == "syn-model"
+    assert spec["provenance"]["demonstration_digest"] == policy.report.demo_digest
+    session = ort.InferenceSession(str(out / "hierarchy.onnx"), providers=["CPUExecutionProvider"])
+    actions, skills, _ = session.run(None, {"observation": query.observations})
+    expected, expected_skills = policy.act_batch(query.observations)
+    np.testing.assert_allclose(actions, expected, atol=1e-5)
+    assert (skills == expected_skills).all()
+    reloaded = base_policy(load_bundle(out))
+    np.testing.assert_array_equal(reloaded.act_batch(query.observations)[0], expected)
+
+
+def test_real_demo_states_batch_helper_matches(bundle) -> None:
+    """act() on each state equals act_batch() on all of them (the two code paths agree)."""
+    policy = base_policy(bundle)
+    demo = held_out_demos(1)[0]
+    single = np.array([policy.act(o)[0] for o in demo.observations])
+    np.testing.assert_allclose(single, policy.act_batch(demo.observations)[0], atol=1e-5)
+    assert demos_to_batch([demo], bundle.normalizer).obs.shape == (1, len(demo), 2)
