@@ -161,14 +161,10 @@ def write_bundle(out: str | Path, spec: dict[str, Any], model: Hierarchy, params
     return out
 
 
-def export_checkpoint(
-    checkpoint: str | Path,
-    out: str | Path,
-    name: str | None = None,
-    embodiment: str | None = None,
-    gripper_channels: tuple[int, ...] = (),
-) -> Path:
-    """`dmil export`: a checkpoint's meta-trained hierarchy as a bundle."""
+def spec_from_checkpoint(
+    checkpoint: str | Path, name: str, embodiment: str | None = None, gripper_channels: tuple[int, ...] = ()
+) -> tuple[dict[str, Any], Hierarchy]:
+    """The bundle spec for a checkpoint, and its hierarchy."""
     ckpt = load_checkpoint(checkpoint)
     if embodiment:
         if embodiment not in EMBODIMENTS:
@@ -182,7 +178,6 @@ def export_checkpoint(
             f"embodiment {emb.name} has obs/act dims {emb.obs_dim}/{len(emb.act_names)} but the checkpoint "
             f"{ckpt.obs_dim}/{ckpt.act_dim}"
         )
-    model = ckpt.build_model()
     provenance = {
         "suite": ckpt.extra.get("suite"),
         "data": ckpt.extra.get("data"),
@@ -193,7 +188,7 @@ def export_checkpoint(
         "date": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
     }
     spec = build_spec(
-        name or Path(out).name,
+        name,
         ckpt.config,
         emb,
         ckpt.normalizer,
@@ -202,6 +197,26 @@ def export_checkpoint(
         ckpt.control_rate_hz,
         provenance,
     )
+    return spec, ckpt.build_model()
+
+
+def bundle_from_checkpoint(checkpoint: str | Path, name: str | None = None) -> Bundle:
+    """A checkpoint as an in-memory bundle (what `dmil evaluate` adapts and acts with)."""
+    spec, model = spec_from_checkpoint(checkpoint, name or Path(checkpoint).name)
+    tensors = {f"high.{k}": v for k, v in model.high.state_dict().items()}
+    tensors |= {f"skills.{k}": v for k, v in model.skills.state_dict().items()}
+    return bundle_from_parts(spec, tensors)
+
+
+def export_checkpoint(
+    checkpoint: str | Path,
+    out: str | Path,
+    name: str | None = None,
+    embodiment: str | None = None,
+    gripper_channels: tuple[int, ...] = (),
+) -> Path:
+    """`dmil export`: a checkpoint's meta-trained hierarchy as a bundle."""
+    spec, model = spec_from_checkpoint(checkpoint, name or Path(out).name, embodiment, gripper_channels)
     return write_bundle(out, spec, model, LevelParams(*model.split_params()))
 
 

@@ -11,6 +11,7 @@ from typing import Any
 
 from .collect import CollectConfig
 from .config import PRESETS, VARIANTS, AdaptConfig, TrainConfig, make_config
+from .evaluation import EvalConfig
 
 
 def add_config_args(
@@ -34,6 +35,11 @@ def add_config_args(
         else:
             choices = {"variant": sorted(VARIANTS), "em": ["hard", "soft"]}.get(f.name)
             group.add_argument(flag, dest=dest, type=kind, default=None, choices=choices, help=help_text)
+
+
+def given_fields(cls: type, args: argparse.Namespace) -> dict[str, Any]:
+    """The flat dataclass fields given on the command line (flags left out keep the dataclass defaults)."""
+    return {f.name: getattr(args, f.name) for f in dataclasses.fields(cls) if getattr(args, f.name, None) is not None}
 
 
 def config_from_args(args: argparse.Namespace, preset: str) -> TrainConfig:
@@ -109,6 +115,17 @@ def build_parser() -> argparse.ArgumentParser:
         "--gripper-channels", default="", help="generic robots: comma list of gripper action channels (e.g. 6)"
     )
 
+    evaluate = sub.add_parser(
+        "evaluate",
+        help="few-shot evaluation of a checkpoint: adapt on k demos per task, roll out, report success",
+        description="The paper's protocol: for each task and k, adapt on k few-shot demonstrations and roll out "
+        "fresh evaluation episodes; writes a JSON result and prints a summary.",
+    )
+    evaluate.add_argument("checkpoint", help="checkpoint directory")
+    evaluate.add_argument("--data", required=True, help="the collected suite (its fewshot/ split and manifest)")
+    evaluate.add_argument("--out", required=True, help="result JSON to write (e.g. docs/results/ml10-dmil.json)")
+    add_config_args(evaluate, EvalConfig)
+
     info = sub.add_parser("info", help="print a checkpoint's configuration and provenance")
     info.add_argument("checkpoint", help="checkpoint directory")
 
@@ -159,12 +176,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_collect(args: argparse.Namespace) -> int:
     from .collect import collect
 
-    values = {
-        f.name: getattr(args, f.name)
-        for f in dataclasses.fields(CollectConfig)
-        if getattr(args, f.name, None) is not None
-    }
-    cfg = CollectConfig(**{**values, "env": args.env})
+    cfg = CollectConfig(**{**given_fields(CollectConfig, args), "env": args.env})
     manifest = collect(cfg)
     rates = {t: round(v["expert_success_rate"], 3) for t, v in manifest["tasks"].items()}
     print(f"wrote {cfg.out}: {len(rates)} tasks; expert success rates: {rates}")
@@ -181,6 +193,18 @@ def cmd_export(args: argparse.Namespace) -> int:
         f"wrote bundle {out} (model {bundle.name!r}, {bundle.spec['embodiment']}, obs {bundle.obs_dim}, "
         f"act {bundle.act_dim}, K={bundle.spec['num_skills']})"
     )
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from .evaluation import evaluate, write_results
+
+    result = evaluate(args.checkpoint, args.data, EvalConfig(**given_fields(EvalConfig, args)))
+    path = write_results(result, args.out)
+    for key, row in result["summary"].items():
+        within = f"within 300 steps {row['success_300']:.3f}"
+        print(f"{key:<16} success {row['success']:.3f}  ({within}, {row['tasks']} tasks)")
+    print(f"wrote {path}")
     return 0
 
 
@@ -211,9 +235,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return {"train": cmd_train, "collect": cmd_collect, "export": cmd_export, "info": cmd_info, "demo": cmd_demo}[
-            args.command
-        ](args)
+        return {
+            "train": cmd_train,
+            "collect": cmd_collect,
+            "export": cmd_export,
+            "evaluate": cmd_evaluate,
+            "info": cmd_info,
+            "demo": cmd_demo,
+        }[args.command](args)
     except (ValueError, FileNotFoundError) as err:  # BundleError and InputError are ValueErrors
         print(f"dmil {args.command}: error: {err}", file=sys.stderr)
         return 2

@@ -92,6 +92,7 @@ class Trainer:
         """Run until `steps` (default: cfg.steps) meta-steps in total have been taken."""
         cfg, total = self.cfg, steps if steps is not None else self.cfg.steps
         log = self._open_log()
+        self._seconds_before = float(self.extra.get("train_seconds", 0.0))
         bar = tqdm(total=total, initial=self.step, desc=f"meta-train {cfg.variant}", disable=not self.progress)
         start = time.perf_counter()
         while self.step < total:
@@ -107,6 +108,7 @@ class Trainer:
                     log.writerow(row)
             if self.step % cfg.checkpoint_every == 0:
                 self.save()
+            self.extra["train_seconds"] = self._seconds_before + time.perf_counter() - start
         bar.close()
         self.save()
         return self.model

@@ -1,0 +1,161 @@
+"""Single-observation act latency per backend, and one-shot adaptation wall time.
+
+For the paper's network size (3x512) and the `cpu` preset's (3x256), K=3, Meta-world's Sawyer (39-d obs, 4-d
+actions): a bundle is exported and loaded through the real code path (weights as initialised: latency and
+adaptation time do not depend on the values). Observations are real Meta-world states from data/ML10 when it
+exists (`dmil collect metaworld --suite ML10 --out data/ML10`), else Gaussian. Reported:
+
+  raw forward p50/p99 of each backend (numpy: high level + the chosen skill only; onnxruntime and torch: the
+  whole graph) and `act()` p50/p99 (validation, the chosen backend, clipping): the goal is act within 10% of
+  the fastest raw backend; adaptation wall time (HI+LI at the bundle's default settings) for a 150-step and a
+  500-step demonstration: the goal is under 1 s for 150 steps.
+
+    python benchmarks/act_and_adapt.py [--calls 5000]
+
+Last line: one JSON object with the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dmil_deploy.bundle import build_spec, load_bundle, write_bundle
+from dmil_deploy.config import make_config
+from dmil_deploy.data import Demo, Normalizer
+from dmil_deploy.dataset import load_split
+from dmil_deploy.dmil import LevelParams
+from dmil_deploy.embodiments import SAWYER_METAWORLD
+from dmil_deploy.networks import Hierarchy
+from dmil_deploy.runtime import adapt, base_policy
+
+DATA = Path("data/ML10")
+
+
+def real_demos() -> list[Demo] | None:
+    if not (DATA / "fewshot").is_dir():
+        return None
+    return [d for demos in load_split(DATA, "fewshot").values() for d in demos]
+
+
+def demo_of_length(demos: list[Demo] | None, length: int, rng: np.random.Generator) -> Demo:
+    """A `length`-step demonstration: real demos laid end to end (or Gaussian states), cut to length."""
+    if demos is None:
+        return Demo(
+            rng.standard_normal((length, 39)).astype(np.float32), rng.uniform(-1, 1, (length, 4)).astype(np.float32)
+        )
+    obs, act = [], []
+    while sum(len(o) for o in obs) < length:
+        d = demos[int(rng.integers(len(demos)))]
+        obs.append(d.observations)
+        act.append(d.actions)
+    return Demo(np.concatenate(obs)[:length], np.concatenate(act)[:length])
+
+
+def make_bundle(preset: str, norm: Normalizer, root: Path):
+    cfg = make_config(preset)
+    torch.manual_seed(0)
+    model = Hierarchy(39, 4, cfg.num_skills, cfg.hidden_sizes, cfg.hidden_sizes)
+    spec = build_spec(
+        f"bench-{preset}",
+        cfg,
+        SAWYER_METAWORLD,
+        norm,
+        ([-10.0] * 39, [10.0] * 39),
+        ([-1.0] * 4, [1.0] * 4),
+        80.0,
+        {"benchmark": True},
+    )
+    return load_bundle(write_bundle(root / preset, spec, model, LevelParams(*model.split_params())))
+
+
+def percentiles(fn, states: np.ndarray, calls: int) -> tuple[float, float]:
+    for s in states[:50]:
+        fn(s)
+    times = np.empty(calls)
+    for i in range(calls):
+        s = states[i % len(states)]
+        t = time.perf_counter()
+        fn(s)
+        times[i] = time.perf_counter() - t
+    return float(np.percentile(times, 50) * 1e6), float(np.percentile(times, 99) * 1e6)
+
+
+def measure(preset: str, norm: Normalizer, demos, states, calls: int, root: Path) -> dict:
+    bundle = make_bundle(preset, norm, root)
+    policy = base_policy(bundle)
+    out: dict = {"backend": policy.backend}
+    cfg = make_config(preset)
+    print(f"{preset} size: {cfg.depth}x{cfg.hidden}, K={cfg.num_skills}; backend chosen: {policy.backend}")
+    for name in ("numpy", "onnxruntime", "torch"):
+        p50, p99 = percentiles(policy.raw_forward(name), states, calls)
+        out[f"raw_{name}_p50_us"], out[f"raw_{name}_p99_us"] = p50, p99
+        print(f"  raw {name:<12} p50 {p50:8.1f} us   p99 {p99:8.1f} us")
+    out["act_p50_us"], out["act_p99_us"] = percentiles(policy.act, states, calls)
+    out["fastest_backend_p50_us"] = min(out[f"raw_{n}_p50_us"] for n in ("numpy", "onnxruntime", "torch"))
+    ratio = out["act_p50_us"] / out["fastest_backend_p50_us"]
+    print(
+        f"  act()            p50 {out['act_p50_us']:8.1f} us   p99 {out['act_p99_us']:8.1f} us   "
+        f"({ratio:.2f}x the fastest raw backend)"
+    )
+    rng = np.random.default_rng(0)
+    defaults = bundle.spec["adaptation"]
+    for length in (150, 500):
+        demo = demo_of_length(demos, length, rng)
+        adapt(bundle, [demo])  # warm-up
+        walls = [adapt(bundle, [demo]).report.wall_time_s for _ in range(3)]
+        out[f"adapt_{length}_s"] = statistics.median(walls)
+        print(
+            f"  adapt {length}-step demo: {out[f'adapt_{length}_s']:.3f} s  "
+            f"({defaults['steps']} HI+LI steps, lr {defaults['lr']}, median of 3)"
+        )
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--calls", type=int, default=5000, help="act calls per measurement (default: 5000)")
+    args = parser.parse_args()
+    demos = real_demos()
+    rng = np.random.default_rng(0)
+    if demos is None:
+        print("data/ML10 not found: Gaussian observations and actions")
+        states = rng.standard_normal((2000, 39)).astype(np.float32)
+        norm = Normalizer(
+            np.zeros(39, np.float32), np.ones(39, np.float32), np.zeros(4, np.float32), np.ones(4, np.float32)
+        )
+    else:
+        states = np.concatenate([d.observations for d in demos])[:20000]
+        norm = Normalizer.fit(demos)
+        print(f"real Meta-world states from {DATA}/fewshot ({len(states)} states)")
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads for adaptation")
+    with tempfile.TemporaryDirectory() as tmp:
+        cpu = measure("cpu", norm, demos, states, args.calls, Path(tmp))
+        paper = measure("paper", norm, demos, states, args.calls, Path(tmp))
+    result = {
+        "act_p50_us": cpu["act_p50_us"],
+        "act_p99_us": cpu["act_p99_us"],
+        "fastest_backend_p50_us": cpu["fastest_backend_p50_us"],
+        "backend": cpu["backend"],
+        "adapt_150_s": cpu["adapt_150_s"],
+        "adapt_500_s": cpu["adapt_500_s"],
+        "act_over_fastest": cpu["act_p50_us"] / cpu["fastest_backend_p50_us"],
+        "paper": {
+            k: paper[k]
+            for k in ("act_p50_us", "act_p99_us", "fastest_backend_p50_us", "backend", "adapt_150_s", "adapt_500_s")
+        },
+        "cpu_raw": {k: v for k, v in cpu.items() if k.startswith("raw_")},
+        "paper_raw": {k: v for k, v in paper.items() if k.startswith("raw_")},
+    }
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,156 @@
+"""`dmil evaluate`: the paper's few-shot protocol on Meta-world.
+
+For each task of a split and each k in `shots`: draw k demonstrations from the task's few-shot file (seeds from the
+few-shot range), adapt (the runtime's `adapt`, the same function the server calls), then roll out `episodes`
+evaluation episodes on fresh variations (seeds from the evaluation range), up to `max_steps` steps; an episode
+succeeds if `info["success"]` is ever true. Success within 300 steps (the authors' limit) is recorded as well.
+Each (task, k) runs in its own worker process.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from .collect import SEED_BASE, make_adapter
+
+AUTHORS_LIMIT = 300
+
+
+@dataclass
+class EvalConfig:
+    """Few-shot evaluation of a checkpoint on a collected suite."""
+
+    shots: str = field(default="1,3", metadata={"help": "comma list of k (demonstrations per adaptation)"})
+    episodes: int = field(default=20, metadata={"help": "evaluation episodes per task and k"})
+    max_steps: int = field(default=500, metadata={"help": "episode limit (success within 300 is also recorded)"})
+    draw: int = field(default=0, metadata={"help": "which draw of few-shot demonstrations (seeds the choice)"})
+    workers: int = field(default=os.cpu_count() or 1, metadata={"help": "parallel worker processes"})
+    splits: str = field(default="train,test", metadata={"help": "which of the suite's task splits to evaluate"})
+
+
+@dataclass
+class EpisodeResult:
+    seed: int
+    success: bool  # within max_steps
+    success_300: bool  # within the authors' 300 steps
+    first_success: int  # step of the first success, -1 if none
+    steps: int
+    skills: list[int]
+
+
+def run_episode(adapter, act, seed: int, max_steps: int) -> EpisodeResult:
+    """One closed-loop episode: `act(obs) -> (action, skill)` drives the arm from a fresh variation."""
+    obs = adapter.reset(seed)
+    first, skills = -1, []
+    for t in range(min(max_steps, adapter.max_steps)):
+        action, skill = act(obs)
+        skills.append(int(skill))
+        obs, success = adapter.step(action)
+        if success and first < 0:
+            first = t
+            break
+    return EpisodeResult(seed, first >= 0, 0 <= first < AUTHORS_LIMIT, first, len(skills), skills)
+
+
+def choose_demos(demos: list, k: int, draw: int, task: str) -> list:
+    rng = np.random.default_rng([draw, k, *task.encode()])
+    return [demos[i] for i in sorted(rng.choice(len(demos), size=k, replace=False))]
+
+
+def eval_job(args: tuple) -> dict:
+    checkpoint, data, env, task, k, cfg = args
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import torch
+
+    torch.set_num_threads(1)
+    from .bundle import bundle_from_checkpoint
+    from .dataset import read_task_file
+    from .runtime import AdaptSettings, adapt
+
+    bundle = bundle_from_checkpoint(checkpoint)
+    demos = choose_demos(read_task_file(Path(data) / "fewshot" / f"{task}.npz"), k, cfg.draw, task)
+    policy = adapt(bundle, demos, AdaptSettings(seed=cfg.draw, backend="numpy"))
+    adapter = make_adapter(env, task)
+    start = time.perf_counter()
+    episodes = [run_episode(adapter, policy.act, SEED_BASE["eval"] + i, cfg.max_steps) for i in range(cfg.episodes)]
+    adapter.close()
+    return {
+        "task": task,
+        "k": k,
+        "success": float(np.mean([e.success for e in episodes])),
+        "success_300": float(np.mean([e.success_300 for e in episodes])),
+        "demo_seeds": [d.info.get("seed") for d in demos],
+        "adaptation": policy.report.to_dict(),
+        "episodes": [{kk: v for kk, v in asdict(e).items() if kk != "skills"} for e in episodes],
+        "rollout_seconds": time.perf_counter() - start,
+    }
+
+
+def evaluate(checkpoint: str | Path, data: str | Path, cfg: EvalConfig, progress: bool = True) -> dict:
+    from .checkpoint import load_checkpoint
+    from .dataset import read_manifest
+
+    manifest = read_manifest(data)
+    if not manifest:
+        raise FileNotFoundError(f"{data}/manifest.json is missing (collect with `dmil collect`)")
+    ckpt = load_checkpoint(checkpoint)
+    env = manifest["env"]
+    splits = [s.strip() for s in cfg.splits.split(",") if s.strip()]
+    tasks = [(split, t) for split in splits for t in manifest["split"].get(split, [])]
+    shots = [int(k) for k in cfg.shots.split(",")]
+    jobs = [(str(checkpoint), str(data), env, t, k, cfg) for _, t in tasks for k in shots]
+    start = time.perf_counter()
+    results = []
+    bar = tqdm(total=len(jobs), desc=f"evaluate {Path(checkpoint).name}", unit="task", disable=not progress)
+    if cfg.workers > 1 and len(jobs) > 1:
+        with mp.get_context("spawn").Pool(min(cfg.workers, len(jobs))) as pool:
+            for r in pool.imap_unordered(eval_job, jobs):
+                results.append(r)
+                bar.update(1)
+    else:
+        for job in jobs:
+            results.append(eval_job(job))
+            bar.update(1)
+    bar.close()
+    split_of = {t: s for s, t in tasks}
+    summary: dict = {}
+    for split in splits:
+        for k in shots:
+            rows = [r for r in results if split_of[r["task"]] == split and r["k"] == k]
+            if rows:
+                summary[f"{split}/{k}-shot"] = {
+                    "success": float(np.mean([r["success"] for r in rows])),
+                    "success_300": float(np.mean([r["success_300"] for r in rows])),
+                    "tasks": len(rows),
+                }
+    return {
+        "checkpoint": str(checkpoint),
+        "variant": ckpt.config.variant,
+        "train_config": ckpt.config.to_dict(),
+        "train_step": ckpt.step,
+        "train_seconds": ckpt.extra.get("train_seconds"),
+        "data": str(data),
+        "suite": manifest.get("suite"),
+        "eval_config": asdict(cfg),
+        "summary": summary,
+        "per_task": sorted(results, key=lambda r: (r["task"], r["k"])),
+        "eval_seconds": time.perf_counter() - start,
+    }
+
+
+def write_results(result: dict, out: str | Path) -> Path:
+    from .bundle import code_version
+
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    result = {**result, "code_version": code_version()}
+    out.write_text(json.dumps(result, indent=1))
+    return out

@@ -1,0 +1,160 @@
+"""A smoke run of the Meta-world chain on two tasks: collect, train, evaluate (real MuJoCo simulations)."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from dmil_deploy.collect import SEED_BASE, SEED_RANGE, CollectConfig, collect, record_episode
+from dmil_deploy.data import Demo
+from dmil_deploy.dataset import load_split, read_task_file, write_task_file
+from dmil_deploy.envs.metaworld_env import MetaworldAdapter, suite_tasks
+
+pytest.importorskip("metaworld")
+TASKS = "reach-v3,button-press-topdown-v3"
+
+
+@pytest.fixture(scope="module")
+def suite(tmp_path_factory):
+    root = tmp_path_factory.mktemp("mw") / "two"
+    cfg = CollectConfig(suite=TASKS, out=str(root), demos_per_task=4, fewshot_per_task=2, workers=1)
+    return root, collect(cfg, progress=False)
+
+
+def test_collection_files_manifest_and_disjoint_seeds(suite) -> None:
+    root, manifest = suite
+    assert manifest["obs_dim"] == 39 and manifest["act_dim"] == 4 and manifest["control_rate_hz"] == 80.0
+    assert set(manifest["tasks"]) == set(TASKS.split(","))
+    seeds = {}
+    for split in ("train", "fewshot"):
+        data = load_split(root, split)
+        assert sorted(data) == sorted(TASKS.split(","))
+        for task, demos in data.items():
+            assert len(demos) == (4 if split == "train" else 2)
+            assert all(d.observations.shape[1] == 39 and d.actions.shape[1] == 4 for d in demos)
+            assert all(d.info["success_step"] >= 0 for d in demos)  # only successes kept
+            assert all(len(d) <= d.info["success_step"] + 11 for d in demos)  # trimmed 10 steps after success
+            seeds.setdefault(split, set()).update(d.info["seed"] for d in demos)
+            assert 0 < manifest["tasks"][task]["expert_success_rate"] <= 1
+    lo, hi = SEED_BASE["train"], SEED_BASE["train"] + SEED_RANGE
+    assert all(lo <= s < hi for s in seeds["train"])
+    lo, hi = SEED_BASE["fewshot"], SEED_BASE["fewshot"] + SEED_RANGE
+    assert all(lo <= s < hi for s in seeds["fewshot"])
+    assert not seeds["train"] & seeds["fewshot"] and SEED_BASE["eval"] >= SEED_BASE["fewshot"] + SEED_RANGE
+
+
+def test_collection_resumes_without_redoing_work(suite) -> None:
+    root, manifest = suite
+    before = (root / "train" / "reach-v3.npz").read_bytes()
+    again = collect(
+        CollectConfig(suite=TASKS, out=str(root), demos_per_task=4, fewshot_per_task=2, workers=1), progress=False
+    )
+    assert again["tasks"] == manifest["tasks"]
+    assert (root / "train" / "reach-v3.npz").read_bytes() == before
+
+
+def test_demo_file_round_trip(tmp_path) -> None:
+    rng = np.random.default_rng(0)
+    demos = [
+        Demo(rng.normal(size=(n, 39)), rng.uniform(-1, 1, (n, 4)), {"seed": 10 + n, "success_step": n - 3})
+        for n in (5, 9, 3)
+    ]
+    write_task_file(tmp_path / "t.npz", demos)
+    back = read_task_file(tmp_path / "t.npz")
+    assert len(back) == 3
+    for a, b in zip(demos, back, strict=True):
+        assert np.array_equal(a.observations, b.observations) and np.array_equal(a.actions, b.actions)
+        assert (a.info["seed"], a.info["success_step"]) == (b.info["seed"], b.info["success_step"])
+    with np.load(tmp_path / "t.npz", allow_pickle=False) as f:  # plain numpy, no pickle
+        assert set(f.files) == {"observations", "actions", "episode_ends", "seeds", "success_steps"}
+
+
+def test_success_filter_drops_failures() -> None:
+    adapter = MetaworldAdapter("button-press-topdown-v3")
+    ok, _ = record_episode(adapter, seed=0, noise=0.1, trim=10)
+    assert ok is not None
+    adapter.max_steps = 5  # far too short to press the button: the episode fails and is dropped
+    failed, steps = record_episode(adapter, seed=0, noise=0.1, trim=10)
+    assert failed is None and steps == 5
+    adapter.close()
+
+
+def test_official_splits() -> None:
+    ml10 = suite_tasks("ML10")
+    assert len(ml10["train"]) == 10 and ml10["test"] == [
+        "drawer-open-v3",
+        "door-close-v3",
+        "shelf-place-v3",
+        "sweep-into-v3",
+        "lever-pull-v3",
+    ]
+    assert suite_tasks("ML45")["test"] == [
+        "bin-picking-v3",
+        "box-close-v3",
+        "hand-insert-v3",
+        "door-lock-v3",
+        "door-unlock-v3",
+    ]
+    with pytest.raises(ValueError, match="unknown Meta-world task"):
+        suite_tasks("reach-v2")
+
+
+def test_train_and_evaluate_commands(suite, tmp_path) -> None:
+    root, _ = suite
+    ckpt, out = tmp_path / "ckpt", tmp_path / "result.json"
+    dmil = [sys.executable, "-m", "dmil_deploy.cli"]
+    train = subprocess.run(
+        [
+            *dmil,
+            "train",
+            "--data",
+            str(root),
+            "--out",
+            str(ckpt),
+            "--steps",
+            "3",
+            "--hidden",
+            "32",
+            "--tasks-per-step",
+            "2",
+            "--window",
+            "40",
+            "--adapt-steps",
+            "3",
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert train.returncode == 0, train.stderr
+    ev = subprocess.run(
+        [
+            *dmil,
+            "evaluate",
+            str(ckpt),
+            "--data",
+            str(root),
+            "--out",
+            str(out),
+            "--episodes",
+            "2",
+            "--shots",
+            "1,2",
+            "--max-steps",
+            "60",
+            "--workers",
+            "1",
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert ev.returncode == 0, ev.stderr
+    result = json.loads(out.read_text())
+    assert set(result["summary"]) == {"train/1-shot", "train/2-shot"}
+    assert len(result["per_task"]) == 4 and result["variant"] == "dmil" and result["train_step"] == 3
+    for row in result["per_task"]:
+        assert len(row["episodes"]) == 2 and 0.0 <= row["success"] <= 1.0
+        assert all(SEED_BASE["eval"] <= e["seed"] < SEED_BASE["eval"] + SEED_RANGE for e in row["episodes"])
+        assert len(row["demo_seeds"]) == row["k"] and row["adaptation"]["steps"] == 3
+    assert "code_version" in result and result["train_seconds"] > 0
