@@ -126,6 +126,17 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--out", required=True, help="result JSON to write (e.g. docs/results/ml10-dmil.json)")
     add_config_args(evaluate, EvalConfig)
 
+    report = sub.add_parser("report", help="result JSON files -> the paper's Table 1 layout (Markdown)")
+    report.add_argument("results", nargs="+", help="result JSON files or directories of them")
+    report.add_argument("--within-300", action="store_true", help="success within 300 steps instead of 500")
+
+    plot = sub.add_parser("plot", help="PNG pictures: training curves, skill probabilities before/after adaptation")
+    plot.add_argument("--curves", nargs="*", default=[], help="run directories (their train_log.csv)")
+    plot.add_argument("--skills", default=None, help="a checkpoint: plot p(z|s) along few-shot demos")
+    plot.add_argument("--data", default=None, help="--skills: the collected suite")
+    plot.add_argument("--tasks", default=None, help="--skills: comma list of tasks (default: the test split)")
+    plot.add_argument("--out", required=True, help="PNG to write")
+
     info = sub.add_parser("info", help="print a checkpoint's configuration and provenance")
     info.add_argument("checkpoint", help="checkpoint directory")
 
@@ -208,6 +219,29 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    from .report import load_results, table
+
+    print(table(load_results(args.results), "success_300" if args.within_300 else "success"))
+    return 0
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from . import plots
+
+    if args.skills:
+        from .dataset import read_manifest
+
+        tasks = args.tasks.split(",") if args.tasks else read_manifest(args.data)["split"]["test"]
+        path = plots.plot_skill_probabilities(args.skills, args.data, tasks, args.out)
+    elif args.curves:
+        path = plots.plot_training_curves(args.curves, args.out)
+    else:
+        raise ValueError("give --curves RUN [RUN ...] or --skills CHECKPOINT --data DIR")
+    print(f"wrote {path}")
+    return 0
+
+
 def cmd_info(args: argparse.Namespace) -> int:
     from .checkpoint import load_checkpoint
 
@@ -240,6 +274,8 @@ def main(argv: list[str] | None = None) -> int:
             "collect": cmd_collect,
             "export": cmd_export,
             "evaluate": cmd_evaluate,
+            "report": cmd_report,
+            "plot": cmd_plot,
             "info": cmd_info,
             "demo": cmd_demo,
         }[args.command](args)

@@ -158,3 +158,5 @@ def test_train_and_evaluate_commands(suite, tmp_path) -> None:
         assert all(SEED_BASE["eval"] <= e["seed"] < SEED_BASE["eval"] + SEED_RANGE for e in row["episodes"])
         assert len(row["demo_seeds"]) == row["k"] and row["adaptation"]["steps"] == 3
     assert "code_version" in result and result["train_seconds"] > 0
+    report = subprocess.run([*dmil, "report", str(out)], capture_output=True, text=True)
+    assert report.returncode == 0 and "| DMIL |" in report.stdout and "DMIL (paper)" in report.stdout

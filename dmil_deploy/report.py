@@ -1,0 +1,71 @@
+"""`dmil report`: result JSON files -> the paper's Table 1 layout in Markdown."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+PAPER = {  # Table 1 of the paper (K=3): 1-shot / 3-shot success
+    "DMIL (paper)": {
+        "ML10/train": (0.775, 0.949),
+        "ML10/test": (0.396, 0.710),
+        "ML45/train": (0.590, 0.859),
+        "ML45/test": (0.376, 0.640),
+    },
+    "MIL (paper)": {
+        "ML10/train": (0.776, 0.869),
+        "ML10/test": (0.361, 0.689),
+        "ML45/train": (0.584, 0.745),
+        "ML45/test": (0.205, 0.510),
+    },
+    "OptionGAIL (paper)": {
+        "ML10/train": (0.455, 0.952),
+        "ML10/test": (0.241, 0.640),
+        "ML45/train": (0.506, 0.715),
+        "ML45/test": (0.220, 0.481),
+    },
+}
+COLUMNS = ["ML10/train", "ML10/test", "ML45/train", "ML45/test"]
+
+
+def method_name(result: dict) -> str:
+    cfg = result["train_config"]
+    name = {
+        "dmil": "DMIL",
+        "dmil-high": "DMIL-High",
+        "dmil-low": "DMIL-Low",
+        "maml-bc": "MAML-BC",
+        "bc": "multi-task BC + fine-tune",
+        "em": "multi-task EM + fine-tune",
+    }[cfg["variant"]]
+    extras = []
+    if cfg["variant"] not in ("bc", "maml-bc") and cfg["num_skills"] != 3:
+        extras.append(f"K={cfg['num_skills']}")
+    if cfg["continuity"] == 0 and cfg["variant"] not in ("bc", "maml-bc"):
+        extras.append("no continuity")
+    return name + (f" ({', '.join(extras)})" if extras else "")
+
+
+def table(results: list[dict], key: str = "success") -> str:
+    rows: dict[str, dict[str, tuple]] = {}
+    for r in results:
+        name = method_name(r)
+        for split, col in (("train", "train"), ("test", "test")):
+            one, three = r["summary"].get(f"{split}/1-shot"), r["summary"].get(f"{split}/3-shot")
+            if one or three:
+                rows.setdefault(name, {})[f"{r['suite']}/{col}"] = (
+                    one[key] if one else None,
+                    three[key] if three else None,
+                )
+    header = "| method | " + " | ".join(f"{c.replace('/', ' meta-')} 1-shot / 3-shot" for c in COLUMNS) + " |"
+    lines = [header, "|---" * (len(COLUMNS) + 1) + "|"]
+    fmt = lambda v: "—" if v is None else f"{v:.3f}"  # noqa: E731
+    for name, cells in [*rows.items(), *PAPER.items()]:
+        vals = [f"{fmt(cells[c][0])} / {fmt(cells[c][1])}" if c in cells else "not run" for c in COLUMNS]
+        lines.append(f"| {name} | " + " | ".join(vals) + " |")
+    return "\n".join(lines)
+
+
+def load_results(paths: list[str]) -> list[dict]:
+    files = [p for path in paths for p in (sorted(Path(path).glob("*.json")) if Path(path).is_dir() else [Path(path)])]
+    return [json.loads(p.read_text()) for p in files]
