@@ -1,0 +1,219 @@
+"""The robot side of the protocol (docs/protocol.md): `ActClient` over Zenoh and `ServerClient` over HTTP.
+
+`ActClient.act(obs)` never hangs and never repeats stale motion: it sends the observation with a fresh `seq`,
+waits at most `timeout` (default: one control period), discards late replies, and on a timeout, an error or
+"no server serves this robot" returns the model's hold action (zero motion, last gripper command kept) and
+counts the miss.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import urllib.error
+import urllib.parse
+import urllib.request
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+PREFIX = "dmil/@v1"
+
+
+@dataclass
+class ActResult:
+    action: np.ndarray
+    fresh: bool  # False: the hold action (see `reason`)
+    skill: int = -1
+    version: int = -1
+    stopped: bool = False
+    latency_us: float = 0.0  # round trip seen by the client
+    compute_us: float = 0.0  # server-side compute
+    reason: str = ""  # why the hold action: timeout, no_server, error:<code>
+
+
+@dataclass
+class ActStats:
+    sent: int = 0
+    fresh: int = 0
+    misses: Counter = field(default_factory=Counter)
+    latencies_us: list[float] = field(default_factory=list)
+
+    def percentile(self, q: float) -> float:
+        return float(np.percentile(self.latencies_us, q)) if self.latencies_us else float("nan")
+
+
+def open_session(endpoints: list[str] | None = None, mode: str = "client", config_file: str | None = None):
+    import zenoh
+
+    if config_file:
+        return zenoh.open(zenoh.Config.from_file(config_file))
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", json.dumps(mode))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("connect/endpoints", json.dumps(endpoints or ["tcp/127.0.0.1:7447"]))
+    return zenoh.open(cfg)
+
+
+class NoServer(RuntimeError):
+    pass
+
+
+class ActClient:
+    """One robot's action client: a reusable Zenoh querier with a timeout near the control period."""
+
+    def __init__(
+        self, session, robot_id: str, timeout: float | None = None, spec: dict | None = None, spec_timeout: float = 2.0
+    ) -> None:
+        self.session, self.robot_id = session, robot_id
+        self.spec = spec or self.fetch_spec(spec_timeout)
+        self.obs_dim, self.act_dim = int(self.spec["obs_dim"]), int(self.spec["act_dim"])
+        self.timeout = timeout if timeout is not None else 1.0 / float(self.spec["control_rate_hz"])
+        self.querier = session.declare_querier(f"{PREFIX}/robots/{robot_id}/act", timeout=self.timeout)
+        self.grippers = list(self.spec["channels"]["gripper"])
+        self.last_action = np.asarray(self.spec["hold_action"], dtype=np.float32)
+        self.seq = 0
+        self.stats = ActStats()
+
+    def fetch_spec(self, timeout: float) -> dict:
+        deadline = time.monotonic() + timeout
+        while True:
+            replies = list(self.session.get(f"{PREFIX}/robots/{self.robot_id}/spec", timeout=min(timeout, 1.0)))
+            for r in replies:
+                if r.ok is not None:
+                    return json.loads(r.ok.payload.to_bytes())
+            if time.monotonic() >= deadline:
+                raise NoServer(f"no server serves robot {self.robot_id!r} (no reply to its spec query)")
+            time.sleep(0.05)
+
+    def hold_action(self) -> np.ndarray:
+        hold = np.asarray(self.spec["hold_action"], dtype=np.float32).copy()
+        if self.grippers:
+            hold[self.grippers] = self.last_action[self.grippers]
+        return hold
+
+    def act(self, obs) -> ActResult:
+        obs = np.ascontiguousarray(obs, dtype="<f4")
+        if obs.shape != (self.obs_dim,):
+            raise ValueError(f"observation has shape {obs.shape}; the model expects ({self.obs_dim},)")
+        self.seq += 1
+        seq = self.seq
+        self.stats.sent += 1
+        start = time.perf_counter()
+        reason = "no_server"
+        try:
+            replies = self.querier.get(payload=obs.tobytes(), attachment=json.dumps({"seq": seq}).encode())
+            for reply in replies:
+                if reply.ok is None:
+                    err = json.loads(reply.err.payload.to_bytes())
+                    reason = f"error:{err.get('error')}"
+                    continue
+                meta = json.loads(reply.ok.attachment.to_bytes()) if reply.ok.attachment is not None else {}
+                if meta.get("seq") != seq:  # a late reply to an earlier query
+                    continue
+                action = np.frombuffer(reply.ok.payload.to_bytes(), dtype="<f4")
+                if action.shape != (self.act_dim,):
+                    reason = "error:bad_reply"
+                    continue
+                latency = (time.perf_counter() - start) * 1e6
+                if latency > self.timeout * 1e6:
+                    reason = "timeout"
+                    continue
+                self.last_action = action.copy()
+                self.stats.fresh += 1
+                self.stats.latencies_us.append(latency)
+                return ActResult(
+                    self.last_action,
+                    True,
+                    int(meta.get("skill", -1)),
+                    int(meta.get("version", -1)),
+                    bool(meta.get("stopped", False)),
+                    latency,
+                    float(meta.get("compute_us", 0.0)),
+                )
+            if (time.perf_counter() - start) >= self.timeout * 0.95 and reason == "no_server":
+                reason = "timeout"
+        except Exception as err:
+            reason = f"error:{type(err).__name__}"
+        self.stats.misses[reason] += 1
+        return ActResult(self.hold_action(), False, latency_us=(time.perf_counter() - start) * 1e6, reason=reason)
+
+    def close(self) -> None:
+        self.querier.undeclare()
+
+
+class HTTPError(RuntimeError):
+    def __init__(self, status: int, code: str, detail: str) -> None:
+        super().__init__(f"HTTP {status} {code}: {detail}")
+        self.status, self.code, self.detail = status, code, detail
+
+
+class ServerClient:
+    """register / adapt / stop / resume / rollback / delete over HTTP (the bearer token for each change)."""
+
+    def __init__(self, url: str = "http://127.0.0.1:8000", token: str | None = None, timeout: float = 300.0) -> None:
+        self.url, self.token, self.timeout = url.rstrip("/"), token, timeout
+
+    @staticmethod
+    def _robot(robot_id: str) -> str:
+        return "/robots/" + urllib.parse.quote(robot_id, safe="")
+
+    def _call(self, method: str, path: str, body: Any = None) -> Any:
+        data = None if body is None else json.dumps(body).encode()
+        req = urllib.request.Request(self.url + path, data=data, method=method)
+        if data is not None:
+            req.add_header("Content-Type", "application/json")
+        if self.token:
+            req.add_header("Authorization", f"Bearer {self.token}")
+        try:
+            with urllib.request.urlopen(req, timeout=self.timeout) as resp:
+                return json.loads(resp.read() or b"null")
+        except urllib.error.HTTPError as err:
+            try:
+                payload = json.loads(err.read())
+            except (json.JSONDecodeError, ValueError):
+                payload = {}
+            raise HTTPError(err.code, payload.get("error", "http_error"), payload.get("detail", str(err))) from None
+
+    def register(self, robot_id: str, model: str | None = None) -> dict:
+        return self._call("PUT", self._robot(robot_id), {"model": model} if model else {})
+
+    def adapt(
+        self, robot_id: str, demonstrations: list, model: str | None = None, settings: dict | None = None
+    ) -> dict:
+        demos = [
+            {
+                "observations": np.asarray(d[0] if isinstance(d, tuple) else d.observations).tolist(),
+                "actions": np.asarray(d[1] if isinstance(d, tuple) else d.actions).tolist(),
+            }
+            for d in demonstrations
+        ]
+        body = {"robot_id": robot_id, "demonstrations": demos}
+        if model:
+            body["model"] = model
+        if settings:
+            body["settings"] = settings
+        return self._call("POST", "/adapt", body)
+
+    def robot(self, robot_id: str) -> dict:
+        return self._call("GET", self._robot(robot_id))
+
+    def stop(self, robot_id: str) -> dict:
+        return self._call("POST", self._robot(robot_id) + "/stop", {})
+
+    def resume(self, robot_id: str) -> dict:
+        return self._call("POST", self._robot(robot_id) + "/resume", {})
+
+    def rollback(self, robot_id: str, version: int) -> dict:
+        return self._call("POST", self._robot(robot_id) + "/rollback", {"version": version})
+
+    def delete(self, robot_id: str) -> dict:
+        return self._call("DELETE", self._robot(robot_id))
+
+    def ready(self) -> bool:
+        try:
+            return bool(self._call("GET", "/v2/health/ready").get("ready"))
+        except (HTTPError, OSError):
+            return False

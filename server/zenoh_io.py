@@ -1,0 +1,168 @@
+"""The Zenoh side of the server: per-robot `act` and `spec` queryables and the server's liveliness token.
+
+Key space (protocol version 1, docs/protocol.md):
+    dmil/@v1/robots/<robot_id>/act     query: obs as raw little-endian float32; reply: action as float32
+    dmil/@v1/robots/<robot_id>/spec    reply: the model's spec as JSON
+    dmil/@v1/servers/<server_id>       liveliness token while the server is up
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import time
+from typing import TYPE_CHECKING
+
+import numpy as np
+import zenoh
+
+from dmil_deploy.runtime import InputError
+
+if TYPE_CHECKING:
+    from .metrics import Metrics
+    from .models import Registry, Robot
+
+PREFIX = "dmil/@v1"
+
+
+def act_key(robot_id: str) -> str:
+    return f"{PREFIX}/robots/{robot_id}/act"
+
+
+def spec_key(robot_id: str) -> str:
+    return f"{PREFIX}/robots/{robot_id}/spec"
+
+
+def server_key(server_id: str) -> str:
+    return f"{PREFIX}/servers/{server_id}"
+
+
+def zenoh_config(
+    mode: str = "peer",
+    listen: list[str] | None = None,
+    connect: list[str] | None = None,
+    config_file: str | None = None,
+) -> zenoh.Config:
+    """A Zenoh config from a file (TLS, authentication, ...) or from the mode and endpoints. Multicast
+    scouting is off: peers are found through the given endpoints only."""
+    cfg = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    if not config_file:
+        cfg.insert_json5("mode", json.dumps(mode))
+        cfg.insert_json5("scouting/multicast/enabled", "false")
+        if listen:
+            cfg.insert_json5("listen/endpoints", json.dumps(listen))
+        if connect:
+            cfg.insert_json5("connect/endpoints", json.dumps(connect))
+    return cfg
+
+
+def hold_action(robot: Robot, spec: dict) -> np.ndarray:
+    """Zero motion; each gripper channel keeps the last command sent (the spec's value before any)."""
+    hold = np.asarray(spec["hold_action"], dtype=np.float32).copy()
+    grippers = spec["channels"]["gripper"]
+    if robot.last_action is not None and grippers:
+        hold[grippers] = robot.last_action[grippers]
+    return hold
+
+
+class ZenohServer:
+    def __init__(self, session: zenoh.Session, registry: Registry, metrics: Metrics, server_id: str) -> None:
+        self.session, self.registry, self.metrics, self.server_id = session, registry, metrics, server_id
+        self.queryables: dict[str, list] = {}
+        self.token = session.liveliness().declare_token(server_key(server_id))
+
+    # -- robots
+    def serve(self, robot: Robot) -> None:
+        if robot.robot_id in self.queryables:
+            return
+        act = self.session.declare_queryable(act_key(robot.robot_id), lambda q, r=robot: self._on_act(q, r))
+        spec = self.session.declare_queryable(spec_key(robot.robot_id), lambda q, r=robot: self._on_spec(q, r))
+        self.queryables[robot.robot_id] = [act, spec]
+
+    def unserve(self, robot_id: str) -> None:
+        for q in self.queryables.pop(robot_id, []):
+            q.undeclare()
+
+    def close(self) -> None:
+        for robot_id in list(self.queryables):
+            self.unserve(robot_id)
+        self.token.undeclare()
+
+    # -- handlers (run on Zenoh's threads; never raise)
+    def _on_act(self, query: zenoh.Query, robot: Robot) -> None:
+        start = time.perf_counter()
+        seq = None
+        try:
+            if query.attachment is not None:
+                seq = json.loads(query.attachment.to_bytes()).get("seq")
+            spec = self.registry.models[robot.model].spec
+            raw = query.payload.to_bytes() if query.payload is not None else b""
+            obs_dim = spec["obs_dim"]
+            if len(raw) != 4 * obs_dim:
+                raise InputError(
+                    "bad_size",
+                    f"observation must be {obs_dim} little-endian float32 ({4 * obs_dim} bytes); got {len(raw)} bytes",
+                )
+            obs = np.frombuffer(raw, dtype="<f4")
+            active = robot.active  # one read: an adaptation installing a new version swaps this reference
+            if robot.stopped:
+                action, skill = hold_action(robot, spec), -1
+            else:
+                action, skill = active.policy.act(obs)
+            robot.last_action = action
+            compute_us = (time.perf_counter() - start) * 1e6
+            attachment = {
+                "seq": seq,
+                "version": active.version,
+                "skill": int(skill),
+                "compute_us": compute_us,
+                "stopped": robot.stopped,
+            }
+            query.reply(
+                query.key_expr, np.asarray(action, dtype="<f4").tobytes(), attachment=json.dumps(attachment).encode()
+            )
+            self.metrics.act(robot.robot_id, compute_us)
+        except InputError as err:
+            self._error(query, err.code, err.detail)
+        except (ValueError, AttributeError) as err:  # e.g. an attachment that is not JSON
+            self._error(query, "bad_request", str(err))
+        except Exception as err:
+            self._error(query, "internal", f"{type(err).__name__}: {err}")
+
+    def _error(self, query: zenoh.Query, code: str, detail: str) -> None:
+        self.metrics.error(code)
+        with contextlib.suppress(Exception):  # the querier may be gone
+            query.reply_err(json.dumps({"error": code, "detail": detail}).encode())
+
+    def _on_spec(self, query: zenoh.Query, robot: Robot) -> None:
+        try:
+            query.reply(query.key_expr, json.dumps(robot_spec(self.registry, robot)).encode())
+        except Exception as err:
+            self._error(query, "internal", f"{type(err).__name__}: {err}")
+
+
+def robot_spec(registry: Registry, robot: Robot) -> dict:
+    """What a robot needs to talk to the server: dims, bounds, hold action, control rate, version."""
+    spec = registry.models[robot.model].spec
+    keys = (
+        "name",
+        "embodiment",
+        "obs_dim",
+        "act_dim",
+        "obs_keys",
+        "obs_names",
+        "act_names",
+        "act_bounds",
+        "channels",
+        "hold_action",
+        "control_rate_hz",
+        "num_skills",
+    )
+    return {
+        "protocol": 1,
+        "robot_id": robot.robot_id,
+        "model": robot.model,
+        "version": robot.active.version,
+        "stopped": robot.stopped,
+        **{k: spec[k] for k in keys},
+    }
