@@ -1,0 +1,199 @@
+"""Act round trip over Zenoh on loopback: dmil-server against a raw Zenoh echo (the floor), side by side.
+
+Two processes: the server (a real `dmil-server`, or the echo queryable), and this client process holding the
+robots: one Zenoh session, one thread per robot, each sending an observation every 10 ms (100 Hz) and timing
+the reply. A reply later than 10 ms, or none, is a deadline miss. Runs 1 and 8 robots, for `--seconds` each,
+at the `cpu` preset's network size (the default bundle's) and at the paper's size. Bundles are exported through
+the real code path with initialised weights (latency does not depend on their values).
+
+    python benchmarks/act_latency.py [--seconds 60]
+
+Last line: one JSON object with the figures; "ratio_p50" / "ratio_p99" are ours over the echo's (cpu size),
+"miss_rate_8" our deadline-miss rate with 8 robots.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+from server_harness import ServerProcess, free_port
+
+from dmil_deploy.client import open_session
+
+OBS_DIM, ACT_DIM, PERIOD, DEADLINE = 39, 4, 0.010, 0.010
+
+
+def echo_server(endpoint: str) -> None:
+    """A Zenoh queryable per robot that answers with act_dim float32 and a like-sized attachment."""
+    import zenoh
+
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", '"peer"')
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    session = zenoh.open(cfg)
+    reply = np.zeros(ACT_DIM, "<f4").tobytes()
+
+    def on_query(q) -> None:
+        seq = json.loads(q.attachment.to_bytes()).get("seq") if q.attachment is not None else None
+        att = {"seq": seq, "version": 0, "skill": 0, "compute_us": 0.0, "stopped": False}
+        q.reply(q.key_expr, reply, attachment=json.dumps(att).encode())
+
+    queryables = [session.declare_queryable(f"bench/echo/robots/r{i}/act", on_query) for i in range(8)]
+    print("ready", flush=True)
+    sys.stdin.read()  # until the parent closes our stdin
+    for q in queryables:
+        q.undeclare()
+    session.close()
+
+
+def drive(session, keys: list[str], seconds: float, states: np.ndarray) -> dict:
+    """One thread per robot, paced at 100 Hz; returns latency percentiles and misses over all robots."""
+    results: list[list[float]] = [[] for _ in keys]
+    misses, sent = [0] * len(keys), [0] * len(keys)
+
+    def robot(i: int) -> None:
+        querier = session.declare_querier(keys[i], timeout=DEADLINE)
+        next_t, seq, end = time.perf_counter(), 0, time.perf_counter() + seconds
+        while next_t < end:
+            seq += 1
+            sent[i] += 1
+            payload = states[seq % len(states)].astype("<f4").tobytes()
+            t = time.perf_counter()
+            ok = False
+            for r in querier.get(payload=payload, attachment=json.dumps({"seq": seq}).encode()):
+                if r.ok is not None and json.loads(r.ok.attachment.to_bytes()).get("seq") == seq:
+                    ok = len(r.ok.payload.to_bytes()) == 4 * ACT_DIM
+            dt = time.perf_counter() - t
+            if ok:
+                results[i].append(dt * 1e6)
+            if not ok or dt > DEADLINE:
+                misses[i] += 1
+            next_t += PERIOD
+            time.sleep(max(0.0, next_t - time.perf_counter()))
+        querier.undeclare()
+
+    threads = [threading.Thread(target=robot, args=(i,)) for i in range(len(keys))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    lat = np.concatenate([np.array(r) for r in results]) if any(results) else np.array([np.nan])
+    sent = (
+        sum(len(r) for r in results)
+        + sum(m for m in misses)
+        - sum(int(np.sum(np.array(r) > DEADLINE * 1e6)) for r in results)
+    )
+    return {
+        "p50_us": float(np.percentile(lat, 50)),
+        "p99_us": float(np.percentile(lat, 99)),
+        "max_us": float(np.max(lat)),
+        "misses": int(sum(misses)),
+        "queries": int(sent),
+        "miss_rate": float(sum(misses) / max(sent, 1)),
+    }
+
+
+def make_bundles(root: Path) -> list[str]:
+    import torch
+
+    from dmil_deploy.bundle import build_spec, write_bundle
+    from dmil_deploy.config import make_config
+    from dmil_deploy.data import Normalizer
+    from dmil_deploy.dmil import LevelParams
+    from dmil_deploy.embodiments import SAWYER_METAWORLD
+    from dmil_deploy.networks import Hierarchy
+
+    norm = Normalizer(
+        np.zeros(OBS_DIM, np.float32),
+        np.ones(OBS_DIM, np.float32),
+        np.zeros(ACT_DIM, np.float32),
+        np.ones(ACT_DIM, np.float32),
+    )
+    out = []
+    for preset in ("cpu", "paper"):
+        cfg = make_config(preset)
+        torch.manual_seed(0)
+        model = Hierarchy(OBS_DIM, ACT_DIM, cfg.num_skills, cfg.hidden_sizes, cfg.hidden_sizes)
+        spec = build_spec(
+            preset,
+            cfg,
+            SAWYER_METAWORLD,
+            norm,
+            ([-10.0] * OBS_DIM, [10.0] * OBS_DIM),
+            ([-1.0] * ACT_DIM, [1.0] * ACT_DIM),
+            80.0,
+            {"benchmark": True},
+        )
+        out.append(f"{preset}={write_bundle(root / preset, spec, model, LevelParams(*model.split_params()))}")
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seconds", type=float, default=60.0, help="per measurement (default: 60)")
+    parser.add_argument("--echo-server", default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.echo_server:
+        echo_server(args.echo_server)
+        return
+    rng = np.random.default_rng(0)
+    states = rng.standard_normal((1000, OBS_DIM)).astype(np.float32)
+    out: dict = {"seconds": args.seconds, "period_ms": PERIOD * 1e3, "deadline_ms": DEADLINE * 1e3}
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        echo_endpoint = f"tcp/127.0.0.1:{free_port()}"
+        echo = subprocess.Popen(
+            [sys.executable, __file__, "--echo-server", echo_endpoint],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+            env={**os.environ, "OMP_NUM_THREADS": "1"},
+        )
+        assert echo.stdout.readline().strip() == "ready"
+        server = ServerProcess(make_bundles(tmp), tmp / "state", token=None, extra=["--insecure"]).wait_ready()
+        try:
+            for preset in ("cpu", "paper"):
+                for i in range(8):
+                    server.client.register(f"{preset}{i}", preset)
+            session = open_session([server.zenoh_endpoint, echo_endpoint], mode="peer")
+            time.sleep(1.0)
+            for n in (1, 8):
+                echo_r = drive(session, [f"bench/echo/robots/r{i}/act" for i in range(n)], args.seconds, states)
+                out[f"echo_{n}"] = echo_r
+                for preset in ("cpu", "paper"):
+                    ours = drive(session, [f"dmil/@v1/robots/{preset}{i}/act" for i in range(n)], args.seconds, states)
+                    out[f"{preset}_{n}"] = ours
+                for name in ("echo", "cpu", "paper"):
+                    r = out[f"{name}_{n}"]
+                    print(
+                        f"{n} robot(s) {name:<6} p50 {r['p50_us']:7.0f} us  p99 {r['p99_us']:7.0f} us  "
+                        f"max {r['max_us']:7.0f} us  misses {r['misses']}/{r['queries']} ({r['miss_rate']:.4%})",
+                        flush=True,
+                    )
+            session.close()
+        finally:
+            server.stop()
+            echo.stdin.close()
+            echo.wait(10)
+    out["ratio_p50"] = out["cpu_1"]["p50_us"] / out["echo_1"]["p50_us"]
+    out["ratio_p99"] = out["cpu_1"]["p99_us"] / out["echo_1"]["p99_us"]
+    out["miss_rate_8"] = out["cpu_8"]["miss_rate"]
+    out["ratio_p50_paper"] = out["paper_1"]["p50_us"] / out["echo_1"]["p50_us"]
+    out["miss_rate_8_paper"] = out["paper_8"]["miss_rate"]
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
