@@ -141,6 +141,7 @@ def evaluate(checkpoint: str | Path, data: str | Path, cfg: EvalConfig, progress
         "suite": manifest.get("suite"),
         "eval_config": asdict(cfg),
         "summary": summary,
+        "splits": {split: [t for s, t in tasks if s == split] for split in splits},
         "per_task": sorted(results, key=lambda r: (r["task"], r["k"])),
         "eval_seconds": time.perf_counter() - start,
     }

@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
+
 PAPER = {  # Table 1 of the paper (K=3): 1-shot / 3-shot success
     "DMIL (paper)": {
         "ML10/train": (0.775, 0.949),
@@ -46,20 +48,29 @@ def method_name(result: dict) -> str:
     return name + (f" ({', '.join(extras)})" if extras else "")
 
 
+def cell(result: dict, split: str, k: int, key: str) -> str | None:
+    """Mean success over the split's tasks, with its standard error over all evaluation episodes."""
+    names = set(result.get("splits", {}).get(split, []))
+    rows = [r for r in result["per_task"] if r["task"] in names and r["k"] == k]
+    if not rows:
+        return None
+    per_episode = [float(e[key]) for r in rows for e in r["episodes"]]
+    mean = float(np.mean([r[key] for r in rows]))
+    return f"{mean:.3f}±{np.std(per_episode) / np.sqrt(len(per_episode)):.3f}"
+
+
 def table(results: list[dict], key: str = "success") -> str:
+    """Cells: mean success over the tasks ± its standard error over the evaluation episodes."""
     rows: dict[str, dict[str, tuple]] = {}
     for r in results:
         name = method_name(r)
-        for split, col in (("train", "train"), ("test", "test")):
-            one, three = r["summary"].get(f"{split}/1-shot"), r["summary"].get(f"{split}/3-shot")
+        for split in ("train", "test"):
+            one, three = cell(r, split, 1, key), cell(r, split, 3, key)
             if one or three:
-                rows.setdefault(name, {})[f"{r['suite']}/{col}"] = (
-                    one[key] if one else None,
-                    three[key] if three else None,
-                )
+                rows.setdefault(name, {})[f"{r['suite']}/{split}"] = (one, three)
     header = "| method | " + " | ".join(f"{c.replace('/', ' meta-')} 1-shot / 3-shot" for c in COLUMNS) + " |"
     lines = [header, "|---" * (len(COLUMNS) + 1) + "|"]
-    fmt = lambda v: "—" if v is None else f"{v:.3f}"  # noqa: E731
+    fmt = lambda v: "—" if v is None else (v if isinstance(v, str) else f"{v:.3f}")  # noqa: E731
     for name, cells in [*rows.items(), *PAPER.items()]:
         vals = [f"{fmt(cells[c][0])} / {fmt(cells[c][1])}" if c in cells else "not run" for c in COLUMNS]
         lines.append(f"| {name} | " + " | ".join(vals) + " |")

@@ -1,0 +1,148 @@
+"""The closed-loop runner shared by every simulated arm: record a demo with the scripted expert (standing in for
+a human teleoperating the robot), post it to /adapt, then drive the arm with `act` queries over Zenoh.
+
+The arm talks to the server only through `ServerClient` (HTTP) and `ActClient` (Zenoh), exactly as a real robot
+would. Episodes are paced at the environment's control period unless `paced=False`.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dmil_deploy.client import ActClient, ServerClient, open_session
+from dmil_deploy.collect import SEED_BASE, record_episode
+
+
+@dataclass
+class SimConfig:
+    env: str
+    task: str
+    robot_id: str
+    episodes: int = 3
+    model: str | None = None
+    shots: int = 1
+    server: str = "http://127.0.0.1:8000"
+    zenoh: str = "tcp/127.0.0.1:7447"
+    token: str | None = None
+    paced: bool = True
+    max_steps: int = 500
+    out: str = "sim-out"
+    seed: int = 0
+
+
+@dataclass
+class SimReport:
+    task: str
+    robot_id: str
+    model: str
+    version: int
+    successes: int
+    episodes: int
+    act_p50_us: float
+    act_p99_us: float
+    deadline_misses: int
+    hold_actions: dict
+    steps: list[int] = field(default_factory=list)
+    skill_files: list[str] = field(default_factory=list)
+    adapt_seconds: float = 0.0
+
+    def summary(self) -> str:
+        verdict = (
+            ""
+            if self.successes == self.episodes
+            else ("  (a 1-shot task does not always succeed)" if self.successes else "  (no episode succeeded)")
+        )
+        return (
+            f"{self.task}: {self.successes}/{self.episodes} successes{verdict}; act latency p50 "
+            f"{self.act_p50_us / 1000:.2f} ms, p99 {self.act_p99_us / 1000:.2f} ms; deadline misses "
+            f"{self.deadline_misses}; skill sequences: {', '.join(self.skill_files)}"
+        )
+
+
+def run(cfg: SimConfig, make_adapter, progress=print) -> SimReport:
+    adapter = make_adapter(cfg.task)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    # 1. The demonstration: the scripted expert stands in for a person teleoperating the robot.
+    demos = []
+    for seed in range(SEED_BASE["fewshot"] + 1000 * cfg.seed, SEED_BASE["fewshot"] + 1000 * (cfg.seed + 1)):
+        demo, _ = record_episode(adapter, seed, noise=0.1, trim=10)
+        if demo is not None:
+            demos.append(demo)
+            if len(demos) == cfg.shots:
+                break
+    http = ServerClient(cfg.server, cfg.token)
+    start = time.perf_counter()
+    result = http.adapt(cfg.robot_id, demos, model=cfg.model)
+    adapt_s = time.perf_counter() - start
+    progress(
+        f"{cfg.task}: adapted robot {cfg.robot_id!r} on {len(demos)} demo(s) in {adapt_s:.1f} s "
+        f"-> version {result['version']}"
+    )
+    # 2. Closed loop over Zenoh.
+    session = open_session([cfg.zenoh])
+    client = ActClient(session, cfg.robot_id)
+    period = 1.0 / client.spec["control_rate_hz"]
+    successes, steps, files, late = 0, [], [], 0
+    for ep in range(cfg.episodes):
+        obs = adapter.reset(SEED_BASE["eval"] + 1000 * cfg.seed + ep)
+        skills, success, next_t = [], False, time.perf_counter()
+        for _t in range(min(cfg.max_steps, adapter.max_steps)):
+            r = client.act(obs)
+            if r.fresh and r.latency_us > period * 1e6:
+                late += 1
+            skills.append(r.skill)
+            obs, success = adapter.step(r.action)
+            if success:
+                break
+            if cfg.paced:
+                next_t += period
+                time.sleep(max(0.0, next_t - time.perf_counter()))
+        successes += int(success)
+        steps.append(len(skills))
+        files.append(str(write_skills(out / f"{cfg.task}-{cfg.robot_id}-ep{ep}", skills)))
+        progress(f"  episode {ep + 1}/{cfg.episodes}: {'success' if success else 'failure'} in {len(skills)} steps")
+    stats = client.stats
+    report = SimReport(
+        cfg.task,
+        cfg.robot_id,
+        result["model"],
+        result["version"],
+        successes,
+        cfg.episodes,
+        stats.percentile(50),
+        stats.percentile(99),
+        late + sum(stats.misses.values()),
+        dict(stats.misses),
+        steps,
+        files,
+        adapt_s,
+    )
+    client.close()
+    session.close()
+    adapter.close()
+    (out / f"{cfg.task}-{cfg.robot_id}-report.json").write_text(json.dumps(asdict(report), indent=1))
+    return report
+
+
+def write_skills(stem: Path, skills: list[int]) -> Path:
+    """The per-step skill sequence as JSON and as a PNG strip."""
+    stem.with_suffix(".json").write_text(json.dumps(skills))
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 1.2))
+    ax.imshow(np.array(skills)[None, :], aspect="auto", cmap="tab10", vmin=-1, vmax=9, interpolation="nearest")
+    ax.set_yticks([])
+    ax.set_xlabel("step (colour = sub-skill)")
+    fig.tight_layout()
+    fig.savefig(stem.with_suffix(".png"), dpi=100)
+    plt.close(fig)
+    return stem.with_suffix(".png")
