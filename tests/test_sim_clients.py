@@ -1,0 +1,117 @@
+"""Simulated arms close the loop through a real dmil-server, over HTTP and Zenoh only."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+from server_harness import TOKEN, ServerProcess
+
+from dmil_deploy.bundle import build_spec, write_bundle
+from dmil_deploy.client import ActClient, open_session
+from dmil_deploy.config import make_config
+from dmil_deploy.data import Normalizer
+from dmil_deploy.dmil import LevelParams
+from dmil_deploy.embodiments import SAWYER_METAWORLD
+from dmil_deploy.networks import Hierarchy
+
+pytest.importorskip("metaworld")
+
+
+@pytest.fixture(scope="module")
+def sawyer_bundle(tmp_path_factory):
+    """A Sawyer-sized bundle (initialised weights: these tests check the loop, not the policy's skill)."""
+    cfg = make_config("cpu", hidden=32, depth=2)
+    torch.manual_seed(0)
+    model = Hierarchy(39, 4, 3, cfg.hidden_sizes, cfg.hidden_sizes)
+    norm = Normalizer(
+        np.zeros(39, np.float32), np.ones(39, np.float32), np.zeros(4, np.float32), np.full(4, 0.5, np.float32)
+    )
+    spec = build_spec(
+        "sawyer", cfg, SAWYER_METAWORLD, norm, ([-5.0] * 39, [5.0] * 39), ([-1.0] * 4, [1.0] * 4), 80.0, {"test": True}
+    )
+    path = tmp_path_factory.mktemp("sawyer") / "sawyer"
+    return str(write_bundle(path, spec, model, LevelParams(*model.split_params())))
+
+
+def test_dmil_sim_metaworld_end_to_end(sawyer_bundle, tmp_path) -> None:
+    srv = ServerProcess([sawyer_bundle], tmp_path / "state").wait_ready()
+    try:
+        out = tmp_path / "sim"
+        res = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "sim_clients.cli",
+                "metaworld",
+                "--task",
+                "reach-v3",
+                "--robot-id",
+                "sawyer-1",
+                "--episodes",
+                "2",
+                "--max-steps",
+                "40",
+                "--server",
+                srv.url,
+                "--zenoh",
+                srv.zenoh_endpoint,
+                "--out",
+                str(out),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            env={**__import__("os").environ, "DMIL_TOKEN": TOKEN},
+        )
+        assert res.returncode == 0, res.stderr[-2000:]
+        report = json.loads((out / "reach-v3-sawyer-1-report.json").read_text())
+        assert report["episodes"] == 2 and report["version"] == 1 and report["model"] == "sawyer"
+        assert all(1 <= s <= 40 for s in report["steps"]) and 0 <= report["successes"] <= 2
+        assert 0 < report["act_p50_us"] <= report["act_p99_us"] < 100_000
+        assert report["hold_actions"] == {}  # every action came from the server
+        for png in report["skill_files"]:
+            skills = json.loads(open(png.replace(".png", ".json")).read())
+            assert len(skills) in report["steps"] and all(0 <= s < 3 for s in skills)
+        assert "successes" in res.stdout and "act latency p50" in res.stdout
+        assert srv.client.robot("sawyer-1")["version"] == 1
+    finally:
+        srv.stop()
+
+
+def test_watchdog_holds_when_the_server_goes_and_resumes_when_it_returns(sawyer_bundle, tmp_path) -> None:
+    state = tmp_path / "state"
+    srv = ServerProcess([sawyer_bundle], state).wait_ready()
+    port = srv.zenoh_port
+    session = open_session([srv.zenoh_endpoint])
+    try:
+        srv.client.register("arm-w")
+        client = ActClient(session, "arm-w", timeout=0.05)
+        obs = np.zeros(39, np.float32)
+        first = client.act(obs)
+        assert first.fresh
+        srv.stop()  # the server goes away mid-episode
+        held = []
+        for _ in range(10):
+            start = time.perf_counter()
+            r = client.act(obs)
+            assert time.perf_counter() - start < 0.5  # never hangs
+            held.append(r)
+        assert not any(r.fresh for r in held)
+        assert sum(client.stats.misses.values()) == 10
+        expected = np.array([0.0, 0.0, 0.0, first.action[3]], np.float32)  # zero motion, gripper kept
+        assert all(np.array_equal(r.action, expected) for r in held)
+        srv = ServerProcess([sawyer_bundle], state, zenoh_port=port).wait_ready()  # it comes back
+        deadline = time.monotonic() + 20
+        while not client.act(obs).fresh:
+            assert time.monotonic() < deadline, "the client did not resume"
+            time.sleep(0.1)
+        assert client.act(obs).fresh
+    finally:
+        session.close()
+        srv.stop()
