@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -76,7 +77,7 @@ def test_dmil_sim_metaworld_end_to_end(sawyer_bundle, tmp_path) -> None:
         assert 0 < report["act_p50_us"] <= report["act_p99_us"] < 100_000
         assert report["hold_actions"] == {}  # every action came from the server
         for png in report["skill_files"]:
-            skills = json.loads(open(png.replace(".png", ".json")).read())
+            skills = json.loads(Path(png.replace(".png", ".json")).read_text())
             assert len(skills) in report["steps"] and all(0 <= s < 3 for s in skills)
         assert "successes" in res.stdout and "act latency p50" in res.stdout
         assert srv.client.robot("sawyer-1")["version"] == 1
