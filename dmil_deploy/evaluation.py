@@ -136,7 +136,7 @@ def evaluate(checkpoint: str | Path, data: str | Path, cfg: EvalConfig, progress
         "variant": ckpt.config.variant,
         "train_config": ckpt.config.to_dict(),
         "train_step": ckpt.step,
-        "train_seconds": ckpt.extra.get("train_seconds"),
+        "train_seconds": ckpt.extra.get("train_seconds") or _logged_seconds(checkpoint),
         "data": str(data),
         "suite": manifest.get("suite"),
         "eval_config": asdict(cfg),
@@ -145,6 +145,15 @@ def evaluate(checkpoint: str | Path, data: str | Path, cfg: EvalConfig, progress
         "per_task": sorted(results, key=lambda r: (r["task"], r["k"])),
         "eval_seconds": time.perf_counter() - start,
     }
+
+
+def _logged_seconds(checkpoint: str | Path) -> float | None:
+    """Wall time from the run's train_log.csv (runs that predate `train_seconds` in the checkpoint)."""
+    import csv
+
+    log = Path(checkpoint) / "train_log.csv"
+    rows = list(csv.DictReader(log.open())) if log.is_file() else []
+    return float(rows[-1]["seconds"]) if rows else None
 
 
 def write_results(result: dict, out: str | Path) -> Path:

@@ -166,19 +166,20 @@ def create_app(settings: ServerSettings) -> FastAPI:
         await asyncio.get_running_loop().run_in_executor(None, registry(request).rollback, robot, body["version"])
         return robot.describe()
 
-    @app.post("/robots/{robot_id}/stop")
-    async def stop(robot_id: str, request: Request):
+    def set_stopped(robot_id: str, request: Request, stopped: bool) -> dict[str, Any]:
         authorize(request)
         robot = registry(request).robot(robot_id)
-        registry(request).set_stopped(robot, True)
+        registry(request).set_stopped(robot, stopped)
         return robot.describe()
+
+    @app.post("/robots/{robot_id}/stop")
+    async def stop(robot_id: str, request: Request):
+        """The robot gets its hold action (with "stopped": true) until resumed."""
+        return set_stopped(robot_id, request, True)
 
     @app.post("/robots/{robot_id}/resume")
     async def resume(robot_id: str, request: Request):
-        authorize(request)
-        robot = registry(request).robot(robot_id)
-        registry(request).set_stopped(robot, False)
-        return robot.describe()
+        return set_stopped(robot_id, request, False)
 
     @app.get("/robots/{robot_id}/spec")
     async def get_spec(robot_id: str, request: Request):
