@@ -17,7 +17,7 @@ from .data import Demo, Normalizer, TaskSampler
 from .dmil import meta_step, skill_assignment, switch_rate
 from .networks import Hierarchy
 
-LOG_FIELDS = ["step", "ho_loss", "lo_loss", "switch_rate", "skill_usage", "seconds"]
+LOG_FIELDS = ["step", "ho_loss", "lo_loss", "switch_rate", "skill_usage", "seconds"]  # seconds: total, across resumes
 
 
 def seed_everything(seed: int) -> None:
@@ -91,7 +91,7 @@ class Trainer:
     def train(self, steps: int | None = None) -> Hierarchy:
         """Run until `steps` (default: cfg.steps) meta-steps in total have been taken."""
         cfg, total = self.cfg, steps if steps is not None else self.cfg.steps
-        log = self._open_log()
+        self._prepare_log()
         self._seconds_before = float(self.extra.get("train_seconds", 0.0))
         bar = tqdm(total=total, initial=self.step, desc=f"meta-train {cfg.variant}", disable=not self.progress)
         start = time.perf_counter()
@@ -102,10 +102,9 @@ class Trainer:
             self.step += 1
             bar.update(1)
             if self.step % cfg.log_every == 0 or self.step == total:
-                row = self._log_row(stats, tasks, time.perf_counter() - start)
+                row = self._log_row(stats, tasks, self._seconds_before + time.perf_counter() - start)
                 bar.set_postfix(ho=f"{row['ho_loss']:.3f}", lo=f"{row['lo_loss']:.3f}", sw=f"{row['switch_rate']:.3f}")
-                if log is not None:
-                    log.writerow(row)
+                self._append_log(row)
             if self.step % cfg.checkpoint_every == 0:
                 self.save()
             self.extra["train_seconds"] = self._seconds_before + time.perf_counter() - start
@@ -127,24 +126,22 @@ class Trainer:
             "seconds": round(seconds, 2),
         }
 
-    def _open_log(self):
+    def _prepare_log(self) -> None:
+        """Start train_log.csv, or keep only the rows up to the resumed step (later ones are re-run)."""
         if self.out_dir is None:
-            return None
+            return
         self.out_dir.mkdir(parents=True, exist_ok=True)
         path = self.out_dir / "train_log.csv"
-        new = not path.exists()
-        f = open(path, "a", newline="")  # noqa: SIM115 - kept open for the run, line-buffered by flush below
-        writer = csv.DictWriter(f, fieldnames=LOG_FIELDS)
-        if new:
+        rows = [r for r in csv.DictReader(path.open()) if int(r["step"]) <= self.step] if path.exists() else []
+        with path.open("w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=LOG_FIELDS)
             writer.writeheader()
-        orig = writer.writerow
+            writer.writerows(rows)
 
-        def writerow(row: dict) -> None:
-            orig(row)
-            f.flush()
-
-        writer.writerow = writerow  # type: ignore[method-assign]
-        return writer
+    def _append_log(self, row: dict) -> None:
+        if self.out_dir is not None:
+            with (self.out_dir / "train_log.csv").open("a", newline="") as f:
+                csv.DictWriter(f, fieldnames=LOG_FIELDS).writerow(row)
 
 
 def _to_device(tb, device: torch.device):

@@ -43,8 +43,21 @@ def main() -> int:
     url, zenoh = f"http://127.0.0.1:{http_port}", f"tcp/127.0.0.1:{zenoh_port}"
     env = {**os.environ, "DMIL_TOKEN": token, "OMP_NUM_THREADS": "1"}
     with tempfile.TemporaryDirectory(prefix="dmil-demo-") as state:
-        cmd = [sys.executable, "-m", "server.cli", "--host", "127.0.0.1", "--port", str(http_port),
-               "--zenoh-listen", zenoh, "--state-dir", state, "--log-level", "warning"]
+        cmd = [
+            sys.executable,
+            "-m",
+            "server.cli",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(http_port),
+            "--zenoh-listen",
+            zenoh,
+            "--state-dir",
+            state,
+            "--log-level",
+            "warning",
+        ]
         for bundle, _, _ in arms:
             cmd += ["--bundle", str(bundle)]
         print(f"starting dmil-server on {url} (Zenoh {zenoh}) with {[b.name for b, _, _ in arms]}")
@@ -62,9 +75,29 @@ def main() -> int:
                 task = task or "Lift"
                 print(f"\n== {sim}: {task} (1 demonstration, {args.episodes} paced episodes) ==", flush=True)
                 out = ROOT / "demo-out"
-                rc = subprocess.run([sys.executable, "-m", "sim_clients.cli", sim, "--task", task, "--robot-id",
-                                     f"{sim}-arm", "--model", spec_name, "--episodes", str(args.episodes),
-                                     "--server", url, "--zenoh", zenoh, "--out", str(out)], env=env).returncode
+                rc = subprocess.run(
+                    [
+                        sys.executable,
+                        "-m",
+                        "sim_clients.cli",
+                        sim,
+                        "--task",
+                        task,
+                        "--robot-id",
+                        f"{sim}-arm",
+                        "--model",
+                        spec_name,
+                        "--episodes",
+                        str(args.episodes),
+                        "--server",
+                        url,
+                        "--zenoh",
+                        zenoh,
+                        "--out",
+                        str(out),
+                    ],
+                    env=env,
+                ).returncode
                 results.append((sim, task, rc))
             print("\nsummary (also in demo-out/*-report.json):")
             for sim, task, rc in results:

@@ -79,6 +79,8 @@ def test_resume_continues_exactly(tmp_path, tasks) -> None:
     a, b = load_checkpoint(tmp_path / "a").state_dict, load_checkpoint(tmp_path / "b").state_dict
     for name in a:
         torch.testing.assert_close(a[name], b[name], rtol=0, atol=0, msg=name)
+    steps = lambda run: [row.split(",")[0] for row in (tmp_path / run / "train_log.csv").read_text().split()[1:]]  # noqa: E731
+    assert steps("a") == steps("b") == ["2", "4", "6"]
 
 
 def test_checkpoint_refusals(tmp_path, tasks) -> None:
