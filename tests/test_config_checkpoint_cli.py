@@ -1,5 +1,6 @@
 """Config round trip, the checkpoint format, resuming, and the `dmil` command."""
 
+import csv
 import json
 import subprocess
 import sys
@@ -79,8 +80,11 @@ def test_resume_continues_exactly(tmp_path, tasks) -> None:
     a, b = load_checkpoint(tmp_path / "a").state_dict, load_checkpoint(tmp_path / "b").state_dict
     for name in a:
         torch.testing.assert_close(a[name], b[name], rtol=0, atol=0, msg=name)
-    steps = lambda run: [row.split(",")[0] for row in (tmp_path / run / "train_log.csv").read_text().split()[1:]]  # noqa: E731
-    assert steps("a") == steps("b") == ["2", "4", "6"]
+
+    def steps(run: str) -> list[int]:
+        return [int(r["step"]) for r in csv.DictReader((tmp_path / run / "train_log.csv").open())]
+
+    assert steps("a") == [2, 4, 6] and steps("b") == [2, 3, 4, 6]  # no row twice after resuming
 
 
 def test_checkpoint_refusals(tmp_path, tasks) -> None:

@@ -337,7 +337,14 @@ class RobosuiteAdapter:
         a_pos, a_quat = self._pose(self._a_id)
         b_pos, _ = self._pose(self._b_id)
         if "r" not in self._mem:
-            self._mem["r"] = _top_down(self._grasp_yaw(_quat_xyzw_to_mat(a_quat), 0, np.pi / 2))
+            yaw = self._grasp_yaw(_quat_xyzw_to_mat(a_quat), 0, np.pi / 2)
+            to_b = b_pos[:2] - a_pos[:2]
+            if np.linalg.norm(to_b) < 0.12:  # B is close: open the fingers across A->B, not onto B
+                heading = float(np.arctan2(to_b[1], to_b[0]))
+                yaw = max((yaw, yaw + np.pi / 2), key=lambda y: abs(np.sin(y - heading)))
+                cur = _yaw_of(self._eef_rot())
+                yaw = cur + _wrap(yaw - cur, np.pi)  # the fingers are symmetric: the nearer of yaw, yaw + pi
+            self._mem["r"] = _top_down(yaw)
         r = self._mem["r"]
         a = self._pick(a_pos, r, a_pos[2])
         if a is not None:
