@@ -74,6 +74,8 @@ def test_resume_continues_exactly(tmp_path, tasks) -> None:
     """Stopping after 3 steps and resuming to 6 gives the same weights as 6 steps in one go."""
     Trainer(quick_cfg(steps=6), tasks, out_dir=tmp_path / "a", progress=False).train()
     Trainer(quick_cfg(steps=6), tasks, out_dir=tmp_path / "b", progress=False).train(steps=3)
+    with (tmp_path / "b" / "train_log.csv").open("a") as f:  # a row logged after the checkpoint, then a crash
+        f.write("5,9,9,9,1 0 0,9\n")
     resumed = Trainer(quick_cfg(steps=6), tasks, out_dir=tmp_path / "b", progress=False)
     assert resumed.step == 3
     resumed.train()
