@@ -30,9 +30,20 @@ in the first observation after a reset in PickPlace and NutAssembly, so they are
     NutAssemblySquare  A = the square nut            B = the square peg (fixed)              articulation = zeros
 
 Success is robosuite's own `_check_success()`. The scripted experts read the simulator directly and keep a
-phase state machine (reset on `reset`). They P-control the grip site position, `clip(10 * (target - eef))`, and
-its orientation by the axis-angle error `log(R_target R_site^T)`; the fingers close along the x-axis of the grip
-site (`robot0_eef_quat_site`) and its z-axis is the approach direction.
+phase state machine (reset on `reset`). They P-control the grip site position, `clip(10 * (target - eef))` (plus a
+small I term near fine targets: joint friction otherwise leaves a few-mm offset once the commanded delta gets
+small), and its orientation by the axis-angle error `log(R_target R_site^T)`; the fingers close along the x-axis
+of the grip site (`robot0_eef_quat_site`) and its z-axis is the approach direction. Recipes:
+
+    Lift               top-down over the cube (closing yaw along a cube face), descend, close 12 steps, lift 20 cm
+    Stack              pick A as in Lift (fingers opened across A->B when B is close), lift, carry with the A->B
+                       offset, lower A to 4 mm above B, open, back off
+    PickPlaceCan       pick the can top-down, lift to z = 1.0, carry to 6 cm inside the quadrant's robot-side corner
+                       (its centre is out of reach at that height), open, back off
+    Door               hand horizontal pointing into the door, fingers closing across the lever; press the lever past
+                       1.15 rad rolling the hand with it, then pull along the panel's outward normal (every step)
+    NutAssemblySquare  pick the handle top-down (fingers along the nut's y), lift, turn the nut so the handle does not
+                       point away from the robot (wrist-limit aware), carry the nut's centre over the peg, lower, open
 """
 
 from __future__ import annotations
@@ -53,8 +64,10 @@ _ROT_GAIN = 2.0
 _POS_I_GAIN = 1.0
 _OPEN, _CLOSE = -1.0, 1.0
 _DOWN = np.array([0.0, 0.0, -1.0])
-_NUT_MIN_YAW = np.radians(120.0)
-_Q7_SAFE = 2.6  # rad; the Panda's wrist joint stops at +-2.9
+_NUT_MIN_YAW = np.radians(105.0)
+_Q7_SAFE = 2.5  # rad; the Panda's wrist joint stops at +-2.9
+_Q7_STOP = 2.75  # rad; the nut's carrying turn stops here
+_Q7_PER_YAW = 1.2  # measured: q7 moves ~1.15 rad the other way per rad of top-down hand yaw
 
 
 class _DropBelowError(logging.Filter):
@@ -449,6 +462,25 @@ class RobosuiteAdapter:
         target, r = pose(min(lever + 0.1, 1.35), np.zeros(3))
         return self._act(target - d_rot[:, 1] * 0.1, r, _CLOSE)
 
+    def _plan_nut_turn(self, n_rot: np.ndarray) -> float:
+        """The hand's yaw turn while carrying the nut, once grasped.
+
+        Placing with the handle pointing away (+x) puts the hand out of reach, so the nut is turned until the handle
+        points at least `_NUT_MIN_YAW` off +x, either way round. A +yaw turn of the hand moves the wrist joint q7 by
+        about -_Q7_PER_YAW times as much: take the nearer way unless that would drive q7 past +-_Q7_SAFE; no turn
+        at all if neither way fits (a turn near pi or more would be taken the short way round by the controller).
+        """
+        psi = _yaw_of(n_rot)
+        if abs(psi) >= _NUT_MIN_YAW:
+            return 0.0
+        near = float(np.copysign(_NUT_MIN_YAW, psi)) - psi
+        far = near - float(np.copysign(2 * _NUT_MIN_YAW, near))
+        q7 = float(self.sim.data.qpos[self._q7_addr])
+        for turn in (near, far):
+            if abs(q7 - _Q7_PER_YAW * turn) < _Q7_SAFE and abs(turn) < np.pi - 0.2:
+                return turn
+        return 0.0
+
     def _expert_nutassemblysquare(self) -> np.ndarray:
         # Grasp the handle (centre 0.054 m along the nut's x; grasped at 0.062 so the fingers clear the ring) top-down,
         # the fingers closing along the nut's y; carry the nut's centre over the peg (turning the handle away from
@@ -463,18 +495,11 @@ class RobosuiteAdapter:
         if a is not None:
             return a
         eef = self._eef()
-        if "turn" not in self._mem:  # the hand's yaw that points the handle where we want it when placing
-            psi = _yaw_of(n_rot)
-            # placing with the handle pointing away (+x) puts the hand out of reach: turn it to point at least
-            # sideways-back, |yaw| >= _NUT_MIN_YAW, the nearer way
-            turn = 0.0
-            if abs(psi) < _NUT_MIN_YAW:
-                near = float(np.copysign(_NUT_MIN_YAW, psi)) - psi
-                far = near - float(np.copysign(2 * _NUT_MIN_YAW, near))
-                # a +yaw turn of the hand turns the wrist joint (q7) about as much the other way: keep it in range
-                q7 = float(self.sim.data.qpos[self._q7_addr])
-                turn = near if abs(q7 - near) < _Q7_SAFE else far
-            self._mem["turn"] = _top_down(_yaw_of(self._eef_rot()) + turn)
+        if "turn" not in self._mem:
+            self._mem["turn"] = _top_down(_yaw_of(self._eef_rot()) + self._plan_nut_turn(n_rot))
+        q7 = float(self.sim.data.qpos[self._q7_addr])
+        if abs(q7) > _Q7_STOP and "frozen" not in self._mem:  # the wrist is nearly at its stop: turn no further
+            self._mem["frozen"] = self._mem["turn"] = _top_down(_yaw_of(self._eef_rot()))
         r = self._mem["turn"]
         table_z = self.env.table_offset[2]
         if self._phase == 3:  # lift clear of the peg, carry the nut's centre over it
@@ -483,7 +508,8 @@ class RobosuiteAdapter:
                 self._mem["lifted"] = True  # once clear, carry on even if the nut sags a little
             if not self._mem.get("lifted"):  # straight up (turning slowly)
                 hold = self._mem["hold"]
-                return self._act(np.array([hold[0], hold[1], eef[2] + goal[2] - n_pos[2]]), r, _CLOSE, rot_max=0.3)
+                up = np.array([hold[0], hold[1], eef[2] + table_z + 0.18 - n_pos[2]])
+                return self._act(up, r, _CLOSE, integ=True, rot_max=0.3)
             if np.linalg.norm((goal - n_pos)[:2]) > 0.005 or self._rot_err(r) > 0.1:
                 return self._act(eef + goal - n_pos, r, _CLOSE, integ=True, rot_max=0.3)
             self._goto(4)
