@@ -111,8 +111,20 @@ class TrainConfig:
 PRESETS: dict[str, dict[str, Any]] = {
     # The paper's sizes (appendix hyper-parameter table): a GPU job.
     "paper": {"hidden": 512, "depth": 3, "trajs_per_batch": 16, "inner_steps": 3, "inner_lr": 5e-4, "outer_lr": 1e-4},
-    # Sized for a 2-core CPU (DESIGN 4.8: ~0.4 s per meta-step at this size).
-    "cpu": {"hidden": 256, "depth": 3, "trajs_per_batch": 4, "inner_steps": 1},
+    # Sized for a 2-core CPU: ~0.38 s per meta-step with 2 threads (benchmarks/meta_step.py), so 3000 steps on
+    # ML10 are ~19 min. The inner/outer/adaptation learning rates are the ones docs/results.md reports.
+    "cpu": {
+        "hidden": 256,
+        "depth": 3,
+        "trajs_per_batch": 4,
+        "inner_steps": 1,
+        "inner_lr": 0.05,
+        "outer_lr": 1e-3,
+        "steps": 3000,
+        "checkpoint_every": 100,
+        "log_every": 25,
+        "adapt": {"steps": 50, "lr": 0.05},
+    },
     # The synthetic point-mass family (dmil_deploy/envs/synthetic.py): small networks, a strong inner loop.
     "synthetic": {
         "hidden": 64,
