@@ -12,7 +12,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/dmil demo
+	$(PY) -m sim_clients.demo
 
 test: $(STAMP)
 	$(PY) -m ruff check .

@@ -153,6 +153,8 @@ def write_bundle(out: str | Path, spec: dict[str, Any], model: Hierarchy, params
         for f in FILES:
             with open(tmp / f, "rb") as fh:
                 os.fsync(fh.fileno())
+            os.chmod(tmp / f, 0o644)
+        os.chmod(tmp, 0o755)  # mkdtemp makes it private; a bundle is meant to be shared
         if out.exists():
             out.rmdir()
         os.replace(tmp, out)

@@ -98,7 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Record success-filtered scripted-expert demonstrations in the documented on-disk format "
         "(docs/data-format.md). An interrupted run continues where it stopped.",
     )
-    collect.add_argument("env", choices=["metaworld"], help="simulator")
+    collect.add_argument("env", choices=["metaworld", "robosuite"], help="simulator")
     add_config_args(collect, CollectConfig, skip=("env",))
 
     export = sub.add_parser(

@@ -40,8 +40,10 @@ CHUNK_SEEDS = 1_000  # seeds reserved per chunk (a chunk that exhausts them fail
 class CollectConfig:
     """Demonstration collection with scripted experts."""
 
-    env: str = field(default="metaworld", metadata={"help": "simulator: metaworld"})
-    suite: str = field(default="ML10", metadata={"help": "ML10, ML45, or a comma list of tasks"})
+    env: str = field(default="metaworld", metadata={"help": "simulator: metaworld or robosuite"})
+    suite: str = field(
+        default="ML10", metadata={"help": "metaworld: ML10, ML45; robosuite: Panda5; or a comma list of tasks"}
+    )
     out: str = field(default="data/ML10", metadata={"help": "output directory"})
     demos_per_task: int = field(default=100, metadata={"help": "successful training demos per task"})
     fewshot_per_task: int = field(default=10, metadata={"help": "successful few-shot demos per task"})
@@ -67,12 +69,19 @@ class Chunk:
         return root / ".chunks" / self.split / self.task / f"{self.index:04d}.npz"
 
 
+SIMULATORS = ("metaworld", "robosuite")
+
+
 def make_adapter(env: str, task: str):
     if env == "metaworld":
         from .envs.metaworld_env import MetaworldAdapter
 
         return MetaworldAdapter(task)
-    raise ValueError(f"unknown simulator {env!r}")
+    if env == "robosuite":
+        from .envs.robosuite_env import RobosuiteAdapter
+
+        return RobosuiteAdapter(task)
+    raise ValueError(f"unknown simulator {env!r}; choose one of {SIMULATORS}")
 
 
 def suite_split(env: str, suite: str) -> dict[str, list[str]]:
@@ -80,7 +89,11 @@ def suite_split(env: str, suite: str) -> dict[str, list[str]]:
         from .envs.metaworld_env import suite_tasks
 
         return suite_tasks(suite)
-    raise ValueError(f"unknown simulator {env!r}")
+    if env == "robosuite":
+        from .envs.robosuite_env import suite_tasks
+
+        return suite_tasks(suite)
+    raise ValueError(f"unknown simulator {env!r}; choose one of {SIMULATORS}")
 
 
 def record_episode(adapter, seed: int, noise: float, trim: int) -> tuple[Demo | None, int]:

@@ -17,7 +17,7 @@ def build_parser() -> argparse.ArgumentParser:
         "episodes in which every action comes from an act query to dmil-server.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("env", choices=["metaworld"], help="simulated arm")
+    p.add_argument("env", choices=["metaworld", "robosuite"], help="simulated arm: Sawyer (Meta-world) or Panda")
     p.add_argument("--task", required=True, help="e.g. drawer-open-v3")
     p.add_argument("--robot-id", required=True)
     p.add_argument("--episodes", type=int, default=3)

@@ -18,10 +18,11 @@ from pathlib import Path
 from dmil_deploy.client import ServerClient
 
 ROOT = Path(__file__).resolve().parent.parent
-# (bundle directory, simulator, held-out task the bundle was not trained on)
+# One arm per simulator: the first shipped bundle of each, with a task it was not trained on.
 ARMS = [
-    ("bundles/metaworld-ml45", "metaworld", "door-unlock-v3"),
-    ("bundles/panda", "robosuite", None),
+    ("bundles/metaworld-ml45", "metaworld", "door-unlock-v3"),  # an ML45 meta-test task
+    ("bundles/metaworld-ml10", "metaworld", "drawer-open-v3"),  # an ML10 meta-test task
+    ("bundles/panda", "robosuite", "Lift"),  # held out of the Panda family's training tasks
 ]
 
 
@@ -35,7 +36,11 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--episodes", type=int, default=3)
     args = p.parse_args()
-    arms = [(ROOT / b, env, task) for b, env, task in ARMS if (ROOT / b / "spec.json").is_file()]
+    arms, seen = [], set()
+    for b, sim, task in ARMS:
+        if sim not in seen and (ROOT / b / "spec.json").is_file():
+            arms.append((ROOT / b, sim, task))
+            seen.add(sim)
     if not arms:
         print("no shipped bundle found under bundles/ (see README: dmil export)", file=sys.stderr)
         return 1
@@ -72,7 +77,6 @@ def main() -> int:
             results = []
             for bundle, sim, task in arms:
                 spec_name = bundle.name
-                task = task or "Lift"
                 print(f"\n== {sim}: {task} (1 demonstration, {args.episodes} paced episodes) ==", flush=True)
                 out = ROOT / "demo-out"
                 rc = subprocess.run(

@@ -82,13 +82,12 @@ def test_expert_succeeds(adapter):
 
 
 def test_step_past_the_limit_raises(adapter):
-    obs = adapter.reset(0)
-    adapter.steps = adapter.max_steps
+    adapter.reset(0)
+    adapter.steps = adapter.max_steps  # as if the episode had run its course
     with pytest.raises(RuntimeError):
         adapter.step(np.zeros(7, dtype=np.float32))
     adapter.reset(0)
     assert adapter.steps == 0
-    del obs
 
 
 def test_unknown_task():
