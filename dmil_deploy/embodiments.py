@@ -63,6 +63,33 @@ SAWYER_METAWORLD = Embodiment(
     hold_action=(0.0, 0.0, 0.0, -1.0),
 )
 
+PANDA_ROBOSUITE = Embodiment(
+    name="panda-robosuite",
+    # robosuite 1.5 Panda, OSC_POSE: the 50-d proprioception, then canonical object slots (dmil_deploy/envs/
+    # robosuite_env.py says which object is A and B in each task), then articulation scalars.
+    obs_keys=(
+        ("robot0_joint_pos", 7),
+        ("robot0_joint_pos_cos", 7),
+        ("robot0_joint_pos_sin", 7),
+        ("robot0_joint_vel", 7),
+        ("robot0_joint_acc", 7),
+        ("robot0_eef_pos", 3),
+        ("robot0_eef_quat", 4),
+        ("robot0_eef_quat_site", 4),
+        ("robot0_gripper_qpos", 2),
+        ("robot0_gripper_qvel", 2),
+        ("object_a_pos", 3),
+        ("object_a_quat", 4),
+        ("object_b_pos", 3),
+        ("object_b_quat", 4),
+        ("articulation", 2),
+    ),
+    act_names=("dx", "dy", "dz", "drx", "dry", "drz", "grip"),  # grip: +1 closes, -1 opens
+    motion_channels=(0, 1, 2, 3, 4, 5),
+    gripper_channels=(6,),
+    hold_action=(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0),
+)
+
 POINT_MASS = Embodiment(
     name="point-mass-synthetic",
     obs_keys=(("pos", 2),),
@@ -72,8 +99,8 @@ POINT_MASS = Embodiment(
     hold_action=(0.0, 0.0),
 )
 
-EMBODIMENTS = {e.name: e for e in (SAWYER_METAWORLD, POINT_MASS)}
-BY_ENV = {"metaworld": SAWYER_METAWORLD, "synthetic": POINT_MASS}
+EMBODIMENTS = {e.name: e for e in (SAWYER_METAWORLD, PANDA_ROBOSUITE, POINT_MASS)}
+BY_ENV = {"metaworld": SAWYER_METAWORLD, "robosuite": PANDA_ROBOSUITE, "synthetic": POINT_MASS}
 
 
 def generic(obs_dim: int, act_dim: int, gripper_channels: tuple[int, ...] = ()) -> Embodiment:

@@ -57,6 +57,21 @@ TASKS = ("Lift", "Stack", "PickPlaceCan", "Door", "NutAssemblySquare")
 
 PROPRIO_DIM = 50
 OBS_DIM = PROPRIO_DIM + 7 + 7 + 2
+# The Panda family for meta-training: Lift held out (it shares reach / grasp / lift with the training tasks).
+SUITES = {"Panda5": {"train": ["Stack", "PickPlaceCan", "Door", "NutAssemblySquare"], "test": ["Lift"]}}
+
+
+def suite_tasks(suite: str) -> dict[str, list[str]]:
+    """{"train": [...], "test": [...]} for a named family, or a comma list of tasks (all for training)."""
+    if suite in SUITES:
+        return {k: list(v) for k, v in SUITES[suite].items()}
+    names = [n.strip() for n in suite.split(",") if n.strip()]
+    unknown = [n for n in names if n not in TASKS]
+    if unknown or not names:
+        raise ValueError(f"unknown robosuite task(s) {unknown or suite!r}; suites: {sorted(SUITES)}, tasks: {TASKS}")
+    return {"train": names, "test": []}
+
+
 _MAX_STEPS = {"Lift": 300, "Stack": 300, "PickPlaceCan": 400, "Door": 300, "NutAssemblySquare": 400}
 
 _POS_GAIN = 10.0
