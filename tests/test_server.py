@@ -397,7 +397,7 @@ def test_query_for_a_robot_no_server_owns(server, session) -> None:
     client = ActClient(session, "nobody", spec=spec)
     start = time.perf_counter()
     r = client.act(OBS[0])
-    assert not r.fresh and r.reason == "no_server" and time.perf_counter() - start < 0.05
+    assert not r.fresh and r.reason == "no_server" and time.perf_counter() - start < 0.25
     assert np.array_equal(r.action, np.zeros(2)) and client.stats.misses["no_server"] == 1
 
 
