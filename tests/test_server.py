@@ -393,7 +393,8 @@ def test_query_for_a_robot_no_server_owns(server, session) -> None:
     start = time.perf_counter()
     with pytest.raises(NoServer, match="no server serves robot 'nobody'"):
         ActClient(session, "nobody", spec_timeout=0.3)
-    spec = {"obs_dim": 2, "act_dim": 2, "control_rate_hz": 10.0, "channels": {"gripper": []}, "hold_action": [0.0, 0.0]}
+    # a 1 s timeout: "at once" must mean far sooner than that
+    spec = {"obs_dim": 2, "act_dim": 2, "control_rate_hz": 1.0, "channels": {"gripper": []}, "hold_action": [0.0, 0.0]}
     client = ActClient(session, "nobody", spec=spec)
     start = time.perf_counter()
     r = client.act(OBS[0])
