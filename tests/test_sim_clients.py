@@ -18,30 +18,55 @@ from dmil_deploy.client import ActClient, open_session
 from dmil_deploy.config import make_config
 from dmil_deploy.data import Normalizer
 from dmil_deploy.dmil import LevelParams
-from dmil_deploy.embodiments import SAWYER_METAWORLD
+from dmil_deploy.embodiments import PANDA_ROBOSUITE, SAWYER_METAWORLD
 from dmil_deploy.networks import Hierarchy
 
 pytest.importorskip("metaworld")
 
 
-@pytest.fixture(scope="module")
-def sawyer_bundle(tmp_path_factory):
-    """A Sawyer-sized bundle (initialised weights: these tests check the loop, not the policy's skill)."""
+def small_bundle(root, name: str, emb, rate: float) -> str:
+    """An arm-sized bundle with initialised weights: these tests check the loop, not the policy's skill."""
     cfg = make_config("cpu", hidden=32, depth=2)
     torch.manual_seed(0)
-    model = Hierarchy(39, 4, 3, cfg.hidden_sizes, cfg.hidden_sizes)
+    obs_dim, act_dim = emb.obs_dim, len(emb.act_names)
+    model = Hierarchy(obs_dim, act_dim, 3, cfg.hidden_sizes, cfg.hidden_sizes)
     norm = Normalizer(
-        np.zeros(39, np.float32), np.ones(39, np.float32), np.zeros(4, np.float32), np.full(4, 0.5, np.float32)
+        np.zeros(obs_dim, np.float32),
+        np.ones(obs_dim, np.float32),
+        np.zeros(act_dim, np.float32),
+        np.full(act_dim, 0.5, np.float32),
     )
     spec = build_spec(
-        "sawyer", cfg, SAWYER_METAWORLD, norm, ([-5.0] * 39, [5.0] * 39), ([-1.0] * 4, [1.0] * 4), 80.0, {"test": True}
+        name,
+        cfg,
+        emb,
+        norm,
+        ([-5.0] * obs_dim, [5.0] * obs_dim),
+        ([-1.0] * act_dim, [1.0] * act_dim),
+        rate,
+        {"test": True},
     )
-    path = tmp_path_factory.mktemp("sawyer") / "sawyer"
-    return str(write_bundle(path, spec, model, LevelParams(*model.split_params())))
+    return str(write_bundle(root / name, spec, model, LevelParams(*model.split_params())))
 
 
-def test_dmil_sim_metaworld_end_to_end(sawyer_bundle, tmp_path) -> None:
-    srv = ServerProcess([sawyer_bundle], tmp_path / "state").wait_ready()
+@pytest.fixture(scope="module")
+def sawyer_bundle(tmp_path_factory):
+    return small_bundle(tmp_path_factory.mktemp("sawyer"), "sawyer", SAWYER_METAWORLD, 80.0)
+
+
+@pytest.fixture(scope="module")
+def panda_bundle(tmp_path_factory):
+    return small_bundle(tmp_path_factory.mktemp("panda"), "panda", PANDA_ROBOSUITE, 20.0)
+
+
+@pytest.mark.parametrize(
+    ("sim", "task", "model"), [("metaworld", "reach-v3", "sawyer"), ("robosuite", "Lift", "panda")]
+)
+def test_dmil_sim_end_to_end(sawyer_bundle, panda_bundle, tmp_path, sim, task, model) -> None:
+    """Both arms against ONE server holding both bundles; each client names its model."""
+    pytest.importorskip(sim)
+    srv = ServerProcess([sawyer_bundle, panda_bundle], tmp_path / "state").wait_ready()
+    robot = f"{model}-1"
     try:
         out = tmp_path / "sim"
         res = subprocess.run(
@@ -49,11 +74,13 @@ def test_dmil_sim_metaworld_end_to_end(sawyer_bundle, tmp_path) -> None:
                 sys.executable,
                 "-m",
                 "sim_clients.cli",
-                "metaworld",
+                sim,
                 "--task",
-                "reach-v3",
+                task,
+                "--model",
+                model,
                 "--robot-id",
-                "sawyer-1",
+                robot,
                 "--episodes",
                 "2",
                 "--max-steps",
@@ -71,8 +98,8 @@ def test_dmil_sim_metaworld_end_to_end(sawyer_bundle, tmp_path) -> None:
             env={**__import__("os").environ, "DMIL_TOKEN": TOKEN},
         )
         assert res.returncode == 0, res.stderr[-2000:]
-        report = json.loads((out / "reach-v3-sawyer-1-report.json").read_text())
-        assert report["episodes"] == 2 and report["version"] == 1 and report["model"] == "sawyer"
+        report = json.loads((out / f"{task}-{robot}-report.json").read_text())
+        assert report["episodes"] == 2 and report["version"] == 1 and report["model"] == model
         assert all(1 <= s <= 40 for s in report["steps"]) and 0 <= report["successes"] <= 2
         assert 0 < report["act_p50_us"] <= report["act_p99_us"] < 100_000
         assert report["hold_actions"] == {}  # every action came from the server
@@ -80,7 +107,7 @@ def test_dmil_sim_metaworld_end_to_end(sawyer_bundle, tmp_path) -> None:
             skills = json.loads(Path(png.replace(".png", ".json")).read_text())
             assert len(skills) in report["steps"] and all(0 <= s < 3 for s in skills)
         assert "successes" in res.stdout and "act latency p50" in res.stdout
-        assert srv.client.robot("sawyer-1")["version"] == 1
+        assert srv.client.robot(robot)["version"] == 1 and srv.client.robot(robot)["model"] == model
     finally:
         srv.stop()
 
