@@ -220,9 +220,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from .report import load_results, table
+    from .report import load_results, tables
 
-    print(table(load_results(args.results), "success_300" if args.within_300 else "success"))
+    print(tables(load_results(args.results), "success_300" if args.within_300 else "success"))
     return 0
 
 

@@ -59,7 +59,16 @@ def cell(result: dict, split: str, k: int, key: str) -> str | None:
     return f"{mean:.3f}±{np.std(per_episode) / np.sqrt(len(per_episode)):.3f}"
 
 
-def table(results: list[dict], key: str = "success") -> str:
+def tables(results: list[dict], key: str = "success") -> str:
+    """The Meta-world table (beside the paper's rows), then one table for each other suite (e.g. Panda5)."""
+    metaworld = [r for r in results if r["suite"] in ("ML10", "ML45")]
+    out = [table(metaworld, key)] if metaworld or not results else []
+    for suite in sorted({r["suite"] for r in results} - {"ML10", "ML45"}):
+        out.append(table([r for r in results if r["suite"] == suite], key, [f"{suite}/train", f"{suite}/test"], {}))
+    return "\n\n".join(out)
+
+
+def table(results: list[dict], key: str = "success", columns: list[str] = COLUMNS, paper: dict = PAPER) -> str:
     """Cells: mean success over the tasks ± its standard error over the evaluation episodes."""
     rows: dict[str, dict[str, tuple]] = {}
     for r in results:
@@ -68,11 +77,11 @@ def table(results: list[dict], key: str = "success") -> str:
             one, three = cell(r, split, 1, key), cell(r, split, 3, key)
             if one or three:
                 rows.setdefault(name, {})[f"{r['suite']}/{split}"] = (one, three)
-    header = "| method | " + " | ".join(f"{c.replace('/', ' meta-')} 1-shot / 3-shot" for c in COLUMNS) + " |"
-    lines = [header, "|---" * (len(COLUMNS) + 1) + "|"]
+    header = "| method | " + " | ".join(f"{c.replace('/', ' meta-')} 1-shot / 3-shot" for c in columns) + " |"
+    lines = [header, "|---" * (len(columns) + 1) + "|"]
     fmt = lambda v: "—" if v is None else (v if isinstance(v, str) else f"{v:.3f}")  # noqa: E731
-    for name, cells in [*rows.items(), *PAPER.items()]:
-        vals = [f"{fmt(cells[c][0])} / {fmt(cells[c][1])}" if c in cells else "not run" for c in COLUMNS]
+    for name, cells in [*rows.items(), *paper.items()]:
+        vals = [f"{fmt(cells[c][0])} / {fmt(cells[c][1])}" if c in cells else "not run" for c in columns]
         lines.append(f"| {name} | " + " | ".join(vals) + " |")
     return "\n".join(lines)
 
