@@ -10,6 +10,7 @@ from __future__ import annotations
 import copy
 import datetime as dt
 import hashlib
+import math
 import time
 import warnings
 from dataclasses import asdict, dataclass, replace
@@ -220,13 +221,18 @@ class AdaptedPolicy:
         self._ort = None
         self.backend_timings_us: dict[str, float] = {}
         self.backend = self._choose_backend(backend)
+        self._forward = self.raw_forward(self.backend)  # bound once: act() is on the control loop's hot path
+        self._shape = (self.obs_dim,)
 
     # -- validation
     def _check(self, obs: np.ndarray) -> np.ndarray:
-        obs = np.asarray(obs, dtype=np.float32)
-        if obs.shape != (self.obs_dim,):
+        if type(obs) is not np.ndarray or obs.dtype != np.float32:
+            obs = np.asarray(obs, dtype=np.float32)
+        if obs.shape != self._shape:
             raise InputError("bad_size", f"observation has shape {obs.shape}; expected ({self.obs_dim},)")
-        if not np.isfinite(obs).all():
+        # One reduction instead of an elementwise mask: NaN or inf anywhere makes the sum non-finite (so does a
+        # sum that overflows float32, i.e. values beyond ~1e37, which no robot sends).
+        if not math.isfinite(obs.sum()):
             raise InputError("non_finite", "observation contains NaN or inf")
         return obs
 
@@ -299,7 +305,7 @@ class AdaptedPolicy:
     # -- the policy interface
     def act(self, obs) -> tuple[np.ndarray, int]:
         """One observation -> (action clipped to the bounds, chosen skill)."""
-        return self.raw_forward(self.backend)(self._check(obs))
+        return self._forward(self._check(obs))
 
     def act_batch(self, obs) -> tuple[np.ndarray, np.ndarray]:
         """Many observations [N, obs_dim] -> (actions [N, act_dim], skills [N])."""
