@@ -159,4 +159,16 @@ def test_train_and_evaluate_commands(suite, tmp_path) -> None:
         assert len(row["demo_seeds"]) == row["k"] and row["adaptation"]["steps"] == 3
     assert "code_version" in result and result["train_seconds"] > 0
     report = subprocess.run([*dmil, "report", str(out)], capture_output=True, text=True)
-    assert report.returncode == 0 and "| DMIL |" in report.stdout and "DMIL (paper)" in report.stdout
+    assert report.returncode == 0 and "| DMIL |" in report.stdout
+    assert "DMIL (paper)" not in report.stdout  # the paper's rows stand beside ML10/ML45 results only
+
+
+def test_report_of_the_committed_results() -> None:
+    """docs/results/*.json -> the paper's layout for Meta-world (with its rows) and a table per other suite."""
+    from pathlib import Path
+
+    from dmil_deploy.report import load_results, tables
+
+    out = tables(load_results([str(Path(__file__).parent.parent / "docs" / "results")]))
+    assert "| DMIL (paper) | 0.775 / 0.949 |" in out and "ML10 meta-test 1-shot / 3-shot" in out
+    assert "Panda5 meta-train 1-shot / 3-shot" in out and "±" in out
