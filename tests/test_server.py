@@ -352,6 +352,9 @@ def test_acts_keep_flowing_during_adaptation_and_robots_are_independent(server, 
         during = len(seen)
         worker.join(120)
         assert result["version"] == 2
+        deadline = time.monotonic() + 5  # let the querying thread see the installed version
+        while (not seen or seen[-1] != 2) and time.monotonic() < deadline:
+            time.sleep(0.01)
     finally:
         stop.set()
         t.join()
