@@ -27,13 +27,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dmil_deploy.bundle import build_spec, load_bundle, write_bundle
+from dmil_deploy.bundle import initialised_bundle, load_bundle
 from dmil_deploy.config import make_config
 from dmil_deploy.data import Demo, Normalizer
 from dmil_deploy.dataset import load_split
-from dmil_deploy.dmil import LevelParams
 from dmil_deploy.embodiments import SAWYER_METAWORLD
-from dmil_deploy.networks import Hierarchy
 from dmil_deploy.runtime import adapt, base_policy
 
 DATA = Path("data/ML10")
@@ -60,20 +58,7 @@ def demo_of_length(demos: list[Demo] | None, length: int, rng: np.random.Generat
 
 
 def make_bundle(preset: str, norm: Normalizer, root: Path):
-    cfg = make_config(preset)
-    torch.manual_seed(0)
-    model = Hierarchy(39, 4, cfg.num_skills, cfg.hidden_sizes, cfg.hidden_sizes)
-    spec = build_spec(
-        f"bench-{preset}",
-        cfg,
-        SAWYER_METAWORLD,
-        norm,
-        ([-10.0] * 39, [10.0] * 39),
-        ([-1.0] * 4, [1.0] * 4),
-        80.0,
-        {"benchmark": True},
-    )
-    return load_bundle(write_bundle(root / preset, spec, model, LevelParams(*model.split_params())))
+    return load_bundle(initialised_bundle(root / preset, make_config(preset), SAWYER_METAWORLD, norm))
 
 
 def percentiles(fn, states: np.ndarray, calls: int) -> tuple[float, float]:

@@ -106,38 +106,14 @@ def drive(session, keys: list[str], seconds: float, states: np.ndarray) -> dict:
 
 
 def make_bundles(root: Path) -> list[str]:
-    import torch
-
-    from dmil_deploy.bundle import build_spec, write_bundle
+    from dmil_deploy.bundle import initialised_bundle
     from dmil_deploy.config import make_config
-    from dmil_deploy.data import Normalizer
-    from dmil_deploy.dmil import LevelParams
     from dmil_deploy.embodiments import SAWYER_METAWORLD
-    from dmil_deploy.networks import Hierarchy
 
-    norm = Normalizer(
-        np.zeros(OBS_DIM, np.float32),
-        np.ones(OBS_DIM, np.float32),
-        np.zeros(ACT_DIM, np.float32),
-        np.ones(ACT_DIM, np.float32),
-    )
-    out = []
-    for preset in ("cpu", "paper"):
-        cfg = make_config(preset)
-        torch.manual_seed(0)
-        model = Hierarchy(OBS_DIM, ACT_DIM, cfg.num_skills, cfg.hidden_sizes, cfg.hidden_sizes)
-        spec = build_spec(
-            preset,
-            cfg,
-            SAWYER_METAWORLD,
-            norm,
-            ([-10.0] * OBS_DIM, [10.0] * OBS_DIM),
-            ([-1.0] * ACT_DIM, [1.0] * ACT_DIM),
-            80.0,
-            {"benchmark": True},
-        )
-        out.append(f"{preset}={write_bundle(root / preset, spec, model, LevelParams(*model.split_params()))}")
-    return out
+    return [
+        f"{preset}={initialised_bundle(root / preset, make_config(preset), SAWYER_METAWORLD)}"
+        for preset in ("cpu", "paper")
+    ]
 
 
 def main() -> None:

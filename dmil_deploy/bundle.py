@@ -202,6 +202,34 @@ def spec_from_checkpoint(
     return spec, ckpt.build_model()
 
 
+def initialised_bundle(
+    out: str | Path,
+    cfg: TrainConfig,
+    emb: Embodiment,
+    norm: Normalizer | None = None,
+    obs_bound: float = 10.0,
+    control_rate_hz: float = 80.0,
+    seed: int = 0,
+    provenance: dict[str, Any] | None = None,
+) -> Path:
+    """A bundle of freshly initialised (untrained) weights for `emb`: what loop tests and benchmarks serve, since
+    they measure the plumbing, not a policy's skill. The provenance says so."""
+    obs_dim, act_dim = emb.obs_dim, len(emb.act_names)
+    torch.manual_seed(seed)
+    model = Hierarchy(obs_dim, act_dim, cfg.num_skills, cfg.hidden_sizes, cfg.hidden_sizes)
+    norm = norm or Normalizer(
+        np.zeros(obs_dim, np.float32), np.ones(obs_dim, np.float32),
+        np.zeros(act_dim, np.float32), np.ones(act_dim, np.float32),
+    )  # fmt: skip
+    obs_bounds = ([-obs_bound] * obs_dim, [obs_bound] * obs_dim)
+    act_bounds = ([-1.0] * act_dim, [1.0] * act_dim)
+    spec = build_spec(
+        Path(out).name, cfg, emb, norm, obs_bounds, act_bounds, control_rate_hz,
+        {"initialised_weights": True, "seed": seed, **(provenance or {})},
+    )  # fmt: skip
+    return write_bundle(out, spec, model, LevelParams(*model.split_params()))
+
+
 def bundle_from_checkpoint(checkpoint: str | Path, name: str | None = None) -> Bundle:
     """A checkpoint as an in-memory bundle (what `dmil evaluate` adapts and acts with)."""
     spec, model = spec_from_checkpoint(checkpoint, name or Path(checkpoint).name)

@@ -22,6 +22,8 @@ def add_config_args(
     group = parser.add_argument_group(f"{cls.__name__}: {cls.__doc__.strip().splitlines()[0].rstrip('.')}")
     for f in dataclasses.fields(cls):
         kind = hints[f.name]
+        if type(None) in typing.get_args(kind):  # `int | None`: the flag takes an int, left out means None
+            kind = next(a for a in typing.get_args(kind) if a is not type(None))
         if f.name in skip:
             continue
         if dataclasses.is_dataclass(kind):

@@ -61,6 +61,14 @@ class NoServer(RuntimeError):
     pass
 
 
+def error_reply_reason(payload: bytes) -> str:
+    """The server's error replies are JSON with a code; Zenoh's own (a query that timed out) are plain text."""
+    try:
+        return f"error:{json.loads(payload).get('error')}"
+    except (ValueError, AttributeError):
+        return "timeout" if b"timeout" in payload.lower() else "error:transport"
+
+
 class ActClient:
     """One robot's action client: a reusable Zenoh querier with a timeout near the control period."""
 
@@ -107,8 +115,7 @@ class ActClient:
             replies = self.querier.get(payload=obs.tobytes(), attachment=json.dumps({"seq": seq}).encode())
             for reply in replies:
                 if reply.ok is None:
-                    err = json.loads(reply.err.payload.to_bytes())
-                    reason = f"error:{err.get('error')}"
+                    reason = error_reply_reason(reply.err.payload.to_bytes())
                     continue
                 meta = json.loads(reply.ok.attachment.to_bytes()) if reply.ok.attachment is not None else {}
                 if meta.get("seq") != seq:  # a late reply to an earlier query

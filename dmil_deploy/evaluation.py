@@ -34,6 +34,10 @@ class EvalConfig:
     draw: int = field(default=0, metadata={"help": "which draw of few-shot demonstrations (seeds the choice)"})
     workers: int = field(default=os.cpu_count() or 1, metadata={"help": "parallel worker processes"})
     splits: str = field(default="train,test", metadata={"help": "which of the suite's task splits to evaluate"})
+    adapt_steps: int | None = field(
+        default=None, metadata={"help": "test-time adaptation steps (None: the run's own setting)"}
+    )
+    adapt_lr: float | None = field(default=None, metadata={"help": "test-time adaptation SGD lr (None: the run's)"})
 
 
 @dataclass
@@ -77,7 +81,8 @@ def eval_job(args: tuple) -> dict:
 
     bundle = bundle_from_checkpoint(checkpoint)
     demos = choose_demos(read_task_file(Path(data) / "fewshot" / f"{task}.npz"), k, cfg.draw, task)
-    policy = adapt(bundle, demos, AdaptSettings(seed=cfg.draw, backend="numpy"))
+    settings = AdaptSettings(steps=cfg.adapt_steps, lr=cfg.adapt_lr, seed=cfg.draw, backend="numpy")
+    policy = adapt(bundle, demos, settings)
     adapter = make_adapter(env, task)
     start = time.perf_counter()
     episodes = [run_episode(adapter, policy.act, SEED_BASE["eval"] + i, cfg.max_steps) for i in range(cfg.episodes)]

@@ -10,9 +10,11 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from dmil_deploy.bundle import BundleError, export_checkpoint, load_bundle
+from dmil_deploy.bundle import BundleError, export_checkpoint, initialised_bundle, load_bundle
+from dmil_deploy.config import make_config
 from dmil_deploy.data import Demo, demos_to_batch
 from dmil_deploy.dmil import hierarchy_actions
+from dmil_deploy.embodiments import PANDA_ROBOSUITE
 from dmil_deploy.envs import synthetic
 from dmil_deploy.runtime import AdaptSettings, InputError, adapt, base_policy
 from dmil_deploy.training import Trainer
@@ -126,6 +128,16 @@ def _edit_weights(d, nan: bool = False, drop: bool = False) -> None:
     if drop:
         tensors.pop("skills.biases.0")
     save_file(tensors, str(d / "weights.safetensors"))
+
+
+def test_initialised_bundle_loads_and_says_it_is_untrained(tmp_path) -> None:
+    """The helper that loop tests and benchmarks serve: a valid bundle of the embodiment's size, marked untrained."""
+    path = initialised_bundle(tmp_path / "panda-init", make_config("cpu", hidden=16, depth=1), PANDA_ROBOSUITE)
+    loaded = load_bundle(path)
+    assert loaded.spec["name"] == "panda-init" and loaded.spec["provenance"]["initialised_weights"] is True
+    assert (loaded.spec["obs_dim"], loaded.spec["act_dim"]) == (PANDA_ROBOSUITE.obs_dim, len(PANDA_ROBOSUITE.act_names))
+    action, _ = base_policy(loaded).act(np.zeros(PANDA_ROBOSUITE.obs_dim, np.float32))
+    assert action.shape == (len(PANDA_ROBOSUITE.act_names),) and np.all(np.abs(action) <= 1.0)
 
 
 def test_export_refuses_a_non_empty_directory(bundle_dir, tmp_path) -> None:

@@ -158,6 +158,17 @@ def test_train_and_evaluate_commands(suite, tmp_path) -> None:
         assert all(SEED_BASE["eval"] <= e["seed"] < SEED_BASE["eval"] + SEED_RANGE for e in row["episodes"])
         assert len(row["demo_seeds"]) == row["k"] and row["adaptation"]["steps"] == 3
     assert "code_version" in result and result["train_seconds"] > 0
+    # The test-time schedule can be overridden per evaluation (the schedule study in docs/results.md) and is recorded.
+    ev = subprocess.run(
+        [*dmil, "evaluate", str(ckpt), "--data", str(root), "--out", str(tmp_path / "override.json"), "--episodes",
+         "1", "--shots", "1", "--max-steps", "20", "--workers", "1", "--adapt-steps", "1", "--adapt-lr", "0.02"],
+        capture_output=True,
+        text=True,
+    )  # fmt: skip
+    assert ev.returncode == 0, ev.stderr
+    override = json.loads((tmp_path / "override.json").read_text())
+    assert override["eval_config"]["adapt_steps"] == 1 and override["eval_config"]["adapt_lr"] == 0.02
+    assert {(r["adaptation"]["steps"], r["adaptation"]["lr"]) for r in override["per_task"]} == {(1, 0.02)}
     report = subprocess.run([*dmil, "report", str(out)], capture_output=True, text=True)
     assert report.returncode == 0 and "| DMIL |" in report.stdout
     assert "DMIL (paper)" not in report.stdout  # the paper's rows stand beside ML10/ML45 results only

@@ -17,7 +17,7 @@ import zenoh
 from server_harness import TOKEN, ServerProcess, free_port
 
 from dmil_deploy.bundle import export_checkpoint, load_bundle
-from dmil_deploy.client import ActClient, HTTPError, NoServer, ServerClient, open_session
+from dmil_deploy.client import PREFIX, ActClient, HTTPError, NoServer, ServerClient, error_reply_reason, open_session
 from dmil_deploy.envs import synthetic
 from dmil_deploy.runtime import AdaptSettings, adapt
 from dmil_deploy.training import Trainer
@@ -403,6 +403,21 @@ def test_query_for_a_robot_no_server_owns(server, session) -> None:
     r = client.act(OBS[0])
     assert not r.fresh and r.reason == "no_server" and time.perf_counter() - start < 0.25
     assert np.array_equal(r.action, np.zeros(2)) and client.stats.misses["no_server"] == 1
+
+
+def test_a_reply_later_than_the_timeout_counts_as_a_timeout(server, session) -> None:
+    """Zenoh answers a query that ran out of time with a plain-text error ('Timeout'), not the server's JSON."""
+    slow = session.declare_queryable(f"{PREFIX}/robots/slowpoke/act", lambda query: time.sleep(0.3))
+    try:
+        spec = {"obs_dim": 2, "act_dim": 2, "control_rate_hz": 20.0, "channels": {"gripper": []},
+                "hold_action": [0.0, 0.0]}  # fmt: skip
+        client = ActClient(session, "slowpoke", spec=spec)
+        r = client.act(OBS[0])
+        assert not r.fresh and r.reason == "timeout" and dict(client.stats.misses) == {"timeout": 1}
+    finally:
+        slow.undeclare()
+    assert error_reply_reason(b'{"error": "bad_obs"}') == "error:bad_obs"
+    assert error_reply_reason(b"something else") == "error:transport"
 
 
 # ---------------------------------------------------------------------------------------------------- restarts

@@ -10,43 +10,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 from server_harness import TOKEN, ServerProcess
 
-from dmil_deploy.bundle import build_spec, write_bundle
+from dmil_deploy.bundle import initialised_bundle
 from dmil_deploy.client import ActClient, open_session
 from dmil_deploy.config import make_config
-from dmil_deploy.data import Normalizer
-from dmil_deploy.dmil import LevelParams
 from dmil_deploy.embodiments import PANDA_ROBOSUITE, SAWYER_METAWORLD
-from dmil_deploy.networks import Hierarchy
 
 pytest.importorskip("metaworld")
 
 
 def small_bundle(root, name: str, emb, rate: float) -> str:
     """An arm-sized bundle with initialised weights: these tests check the loop, not the policy's skill."""
-    cfg = make_config("cpu", hidden=32, depth=2)
-    torch.manual_seed(0)
-    obs_dim, act_dim = emb.obs_dim, len(emb.act_names)
-    model = Hierarchy(obs_dim, act_dim, 3, cfg.hidden_sizes, cfg.hidden_sizes)
-    norm = Normalizer(
-        np.zeros(obs_dim, np.float32),
-        np.ones(obs_dim, np.float32),
-        np.zeros(act_dim, np.float32),
-        np.full(act_dim, 0.5, np.float32),
-    )
-    spec = build_spec(
-        name,
-        cfg,
-        emb,
-        norm,
-        ([-5.0] * obs_dim, [5.0] * obs_dim),
-        ([-1.0] * act_dim, [1.0] * act_dim),
-        rate,
-        {"test": True},
-    )
-    return str(write_bundle(root / name, spec, model, LevelParams(*model.split_params())))
+    return str(initialised_bundle(root / name, make_config("cpu", hidden=32, depth=2), emb, control_rate_hz=rate))
 
 
 @pytest.fixture(scope="module")
