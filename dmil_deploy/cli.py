@@ -131,6 +131,12 @@ def build_parser() -> argparse.ArgumentParser:
     report = sub.add_parser("report", help="result JSON files -> the paper's Table 1 layout (Markdown)")
     report.add_argument("results", nargs="+", help="result JSON files or directories of them")
     report.add_argument("--within-300", action="store_true", help="success within 300 steps instead of 500")
+    report.add_argument(
+        "--schedule", action="store_true", help="label every row with its test-time schedule (no paper rows)"
+    )
+    report.add_argument(
+        "--episodes", type=int, default=None, help="use the first N evaluation episodes of each task (default: all)"
+    )
 
     plot = sub.add_parser("plot", help="PNG pictures: training curves, skill probabilities before/after adaptation")
     plot.add_argument("--curves", nargs="*", default=[], help="run directories (their train_log.csv)")
@@ -224,7 +230,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     from .report import load_results, tables
 
-    print(tables(load_results(args.results), "success_300" if args.within_300 else "success"))
+    key = "success_300" if args.within_300 else "success"
+    print(tables(load_results(args.results), key, schedule=args.schedule, episodes=args.episodes))
     return 0
 
 

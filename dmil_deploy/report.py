@@ -30,7 +30,9 @@ PAPER = {  # Table 1 of the paper (K=3): 1-shot / 3-shot success
 COLUMNS = ["ML10/train", "ML10/test", "ML45/train", "ML45/test"]
 
 
-def method_name(result: dict) -> str:
+def method_name(result: dict, schedule: bool = False) -> str:
+    """The row label: the variant, its non-default settings, and (always with `schedule`, otherwise only when the
+    evaluation overrode it) the test-time adaptation schedule."""
     cfg = result["train_config"]
     name = {
         "dmil": "DMIL",
@@ -45,7 +47,27 @@ def method_name(result: dict) -> str:
         extras.append(f"K={cfg['num_skills']}")
     if cfg["continuity"] == 0 and cfg["variant"] not in ("bc", "maml-bc"):
         extras.append("no continuity")
+    ev = result.get("eval_config", {})
+    if schedule or ev.get("adapt_steps") is not None or ev.get("adapt_lr") is not None:
+        done = result["per_task"][0]["adaptation"]
+        extras.append(f"test-time {done['steps']} steps, lr {done['lr']:g}")
     return name + (f" ({', '.join(extras)})" if extras else "")
+
+
+def first_episodes(result: dict, n: int | None) -> dict:
+    """The result as if evaluated with `n` episodes per task: evaluation seeds are fixed and adaptation is
+    deterministic, so the first n episodes of a longer evaluation are exactly what a shorter one runs."""
+    if n is None:
+        return result
+    rows = []
+    for r in result["per_task"]:
+        if len(r["episodes"]) < n:
+            raise ValueError(f"{result['checkpoint']}: {r['task']} has {len(r['episodes'])} episodes, fewer than {n}")
+        eps = r["episodes"][:n]
+        rows.append(
+            r | {"episodes": eps, **{k: float(np.mean([e[k] for e in eps])) for k in ("success", "success_300")}}
+        )
+    return result | {"per_task": rows}
 
 
 def cell(result: dict, split: str, k: int, key: str) -> str | None:
@@ -59,20 +81,32 @@ def cell(result: dict, split: str, k: int, key: str) -> str | None:
     return f"{mean:.3f}±{np.std(per_episode) / np.sqrt(len(per_episode)):.3f}"
 
 
-def tables(results: list[dict], key: str = "success") -> str:
-    """The Meta-world table (beside the paper's rows), then one table for each other suite (e.g. Panda5)."""
+def tables(results: list[dict], key: str = "success", schedule: bool = False, episodes: int | None = None) -> str:
+    """The Meta-world table (beside the paper's rows, unless rows are labelled by schedule), then one table for
+    each other suite (e.g. Panda5)."""
+    results = [first_episodes(r, episodes) for r in results]
     metaworld = [r for r in results if r["suite"] in ("ML10", "ML45")]
-    out = [table(metaworld, key)] if metaworld or not results else []
+    out = (
+        [table(metaworld, key, paper={} if schedule else PAPER, schedule=schedule)] if metaworld or not results else []
+    )
     for suite in sorted({r["suite"] for r in results} - {"ML10", "ML45"}):
-        out.append(table([r for r in results if r["suite"] == suite], key, [f"{suite}/train", f"{suite}/test"], {}))
+        out.append(
+            table([r for r in results if r["suite"] == suite], key, [f"{suite}/train", f"{suite}/test"], {}, schedule)
+        )
     return "\n\n".join(out)
 
 
-def table(results: list[dict], key: str = "success", columns: list[str] = COLUMNS, paper: dict = PAPER) -> str:
+def table(
+    results: list[dict],
+    key: str = "success",
+    columns: list[str] = COLUMNS,
+    paper: dict = PAPER,
+    schedule: bool = False,
+) -> str:
     """Cells: mean success over the tasks ± its standard error over the evaluation episodes."""
     rows: dict[str, dict[str, tuple]] = {}
     for r in results:
-        name = method_name(r)
+        name = method_name(r, schedule)
         for split in ("train", "test"):
             one, three = cell(r, split, 1, key), cell(r, split, 3, key)
             if one or three:

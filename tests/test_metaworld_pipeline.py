@@ -183,3 +183,20 @@ def test_report_of_the_committed_results() -> None:
     out = tables(load_results([str(Path(__file__).parent.parent / "docs" / "results")]))
     assert "| DMIL (paper) | 0.775 / 0.949 |" in out and "ML10 meta-test 1-shot / 3-shot" in out
     assert "Panda5 meta-train 1-shot / 3-shot" in out and "±" in out
+
+
+def test_report_by_schedule_on_the_first_episodes() -> None:
+    """`dmil report --schedule --episodes N`: rows labelled by test-time schedule, cells from the first N episodes."""
+    from pathlib import Path
+
+    from dmil_deploy.report import first_episodes, load_results, tables
+
+    results = load_results([str(Path(__file__).parent.parent / "docs" / "results" / "ml10-dmil.json")])
+    out = tables(results, schedule=True, episodes=3)
+    assert "| DMIL (test-time 50 steps, lr 0.05) |" in out and "(paper)" not in out
+    row = results[0]["per_task"][0]
+    cut = first_episodes(results[0], 3)["per_task"][0]
+    assert cut["episodes"] == row["episodes"][:3]
+    assert cut["success"] == sum(e["success"] for e in row["episodes"][:3]) / 3
+    with pytest.raises(ValueError, match="fewer than 21"):
+        first_episodes(results[0], 21)
