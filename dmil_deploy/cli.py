@@ -7,8 +7,10 @@ import dataclasses
 import json
 import sys
 import typing
+from pathlib import Path
 from typing import Any
 
+from .analysis import HeldoutConfig
 from .collect import CollectConfig
 from .config import PRESETS, VARIANTS, AdaptConfig, TrainConfig, make_config
 from .evaluation import EvalConfig
@@ -127,6 +129,17 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--data", required=True, help="the collected suite (its fewshot/ split and manifest)")
     evaluate.add_argument("--out", required=True, help="result JSON to write (e.g. docs/results/ml10-dmil.json)")
     add_config_args(evaluate, EvalConfig)
+
+    held = sub.add_parser(
+        "heldout",
+        help="held-out imitation error of adapted policies (a low-variance companion to success rates)",
+        description="For each task and k: adapt on k few-shot demos (several draws), then measure the action MSE "
+        "(normalised units) on the task's other few-shot demos. Writes JSON and prints a table.",
+    )
+    held.add_argument("checkpoint", help="checkpoint directory")
+    held.add_argument("--data", required=True, help="the collected suite (its fewshot/ split and manifest)")
+    held.add_argument("--out", required=True, help="result JSON to write (e.g. docs/results/heldout/ml10-dmil.json)")
+    add_config_args(held, HeldoutConfig)
 
     report = sub.add_parser("report", help="result JSON files -> the paper's Table 1 layout (Markdown)")
     report.add_argument("results", nargs="+", help="result JSON files or directories of them")
@@ -268,6 +281,19 @@ def cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_heldout(args: argparse.Namespace) -> int:
+    from .analysis import heldout
+
+    result = heldout(args.checkpoint, args.data, HeldoutConfig(**given_fields(HeldoutConfig, args)))
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=1) + "\n")
+    for key, mse in result["summary"].items():
+        print(f"{key:<16} held-out action MSE {mse:.4f}")
+    print(f"wrote {out}")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from .envs.synthetic import run_demo
 
@@ -283,6 +309,7 @@ def main(argv: list[str] | None = None) -> int:
             "collect": cmd_collect,
             "export": cmd_export,
             "evaluate": cmd_evaluate,
+            "heldout": cmd_heldout,
             "report": cmd_report,
             "plot": cmd_plot,
             "info": cmd_info,

@@ -169,6 +169,17 @@ def test_train_and_evaluate_commands(suite, tmp_path) -> None:
     override = json.loads((tmp_path / "override.json").read_text())
     assert override["eval_config"]["adapt_steps"] == 1 and override["eval_config"]["adapt_lr"] == 0.02
     assert {(r["adaptation"]["steps"], r["adaptation"]["lr"]) for r in override["per_task"]} == {(1, 0.02)}
+    held = subprocess.run(
+        [*dmil, "heldout", str(ckpt), "--data", str(root), "--out", str(tmp_path / "heldout.json"), "--shots", "0,1",
+         "--draws", "2"],
+        capture_output=True,
+        text=True,
+    )  # fmt: skip
+    assert held.returncode == 0, held.stderr
+    heldout = json.loads((tmp_path / "heldout.json").read_text())
+    assert set(heldout["summary"]) == {"train/0-shot", "train/1-shot"}
+    assert sorted(len(r["per_draw"]) for r in heldout["per_task"]) == [1, 1, 2, 2]  # 0-shot needs no draws
+    assert all(np.isfinite(r["mse"]) and r["mse"] >= 0 for r in heldout["per_task"])
     report = subprocess.run([*dmil, "report", str(out)], capture_output=True, text=True)
     assert report.returncode == 0 and "| DMIL |" in report.stdout
     assert "DMIL (paper)" not in report.stdout  # the paper's rows stand beside ML10/ML45 results only

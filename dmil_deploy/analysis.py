@@ -1,0 +1,76 @@
+"""`dmil heldout`: how well an adapted policy imitates demonstrations it was not adapted on.
+
+Success rates over 20 closed-loop episodes are noisy (one demo draw, compounding errors, a standard error near
+0.1 per task). The held-out imitation error is a low-variance companion: for each task and k, adapt on k few-shot
+demonstrations (several draws), then measure the action MSE, in normalised action units, on the task's other
+few-shot demonstrations. It answers "do 3 demonstrations fit a new task better than 1?" without a simulator.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+
+@dataclass
+class HeldoutConfig:
+    """Held-out imitation error of adapted policies."""
+
+    shots: str = field(default="0,1,3", metadata={"help": "comma list of k (0 = the unadapted initialisation)"})
+    draws: int = field(default=5, metadata={"help": "demo draws per task and k (draws 0..N-1, as in evaluate)"})
+    splits: str = field(default="train,test", metadata={"help": "which of the suite's task splits to measure"})
+    adapt_steps: int | None = field(default=None, metadata={"help": "adaptation steps (None: the run's own)"})
+    adapt_lr: float | None = field(default=None, metadata={"help": "adaptation SGD lr (None: the run's own)"})
+
+
+def action_mse(policy, demos: list, normalizer) -> float:
+    """Mean squared error of the policy's actions on the demos' states, in normalised action units."""
+    obs = np.concatenate([d.observations for d in demos])
+    acts = np.concatenate([d.actions for d in demos])
+    predicted, _ = policy.act_batch(obs)
+    return float(np.mean((normalizer.norm_act(predicted) - normalizer.norm_act(acts)) ** 2))
+
+
+def heldout(checkpoint: str | Path, data: str | Path, cfg: HeldoutConfig, progress: bool = True) -> dict:
+    from .bundle import bundle_from_checkpoint
+    from .dataset import read_manifest, read_task_file
+    from .evaluation import choose_demos
+    from .runtime import AdaptSettings, adapt, base_policy
+
+    manifest = read_manifest(data)
+    if not manifest:
+        raise FileNotFoundError(f"{data}/manifest.json is missing (collect with `dmil collect`)")
+    bundle = bundle_from_checkpoint(checkpoint)
+    splits = [s.strip() for s in cfg.splits.split(",") if s.strip()]
+    tasks = [(split, t) for split in splits for t in manifest["split"].get(split, [])]
+    shots = [int(k) for k in cfg.shots.split(",")]
+    rows = []
+    for split, task in tqdm(tasks, desc=f"held-out error {Path(checkpoint).name}", unit="task", disable=not progress):
+        demos = read_task_file(Path(data) / "fewshot" / f"{task}.npz")
+        for k in shots:
+            errors = []
+            for draw in range(cfg.draws if k else 1):
+                chosen = choose_demos(demos, k, draw, task) if k else []
+                rest = [d for d in demos if not any(d is c for c in chosen)]
+                settings = AdaptSettings(steps=cfg.adapt_steps, lr=cfg.adapt_lr, seed=draw, backend="torch")
+                policy = adapt(bundle, chosen, settings) if k else base_policy(bundle)
+                errors.append(action_mse(policy, rest, bundle.normalizer))
+            rows.append({"task": task, "split": split, "k": k, "mse": float(np.mean(errors)), "per_draw": errors})
+    summary = {
+        f"{split}/{k}-shot": float(np.mean([r["mse"] for r in rows if r["split"] == split and r["k"] == k]))
+        for split in splits
+        for k in shots
+        if any(r["split"] == split for r in rows)
+    }
+    return {
+        "checkpoint": str(checkpoint),
+        "variant": bundle.config.variant,
+        "train_config": bundle.config.to_dict(),
+        "suite": manifest.get("suite"),
+        "heldout_config": asdict(cfg),
+        "summary": summary,
+        "per_task": rows,
+    }
