@@ -147,6 +147,7 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument(
         "--schedule", action="store_true", help="label every row with its test-time schedule (no paper rows)"
     )
+    report.add_argument("--per-task", default=None, metavar="SUITE", help="a per-task table of one suite instead")
     report.add_argument(
         "--episodes", type=int, default=None, help="use the first N evaluation episodes of each task (default: all)"
     )
@@ -241,10 +242,14 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from .report import load_results, tables
+    from .report import first_episodes, load_results, per_task_table, tables
 
     key = "success_300" if args.within_300 else "success"
-    print(tables(load_results(args.results), key, schedule=args.schedule, episodes=args.episodes))
+    results = [first_episodes(r, args.episodes) for r in load_results(args.results)]
+    if args.per_task:
+        print(per_task_table(results, args.per_task, key))
+    else:
+        print(tables(results, key, schedule=args.schedule))
     return 0
 
 

@@ -120,6 +120,24 @@ def table(
     return "\n".join(lines)
 
 
+def per_task_table(results: list[dict], suite: str, key: str = "success") -> str:
+    """One row per task of `suite` (its split beside it), one column per method: success 1-shot / 3-shot."""
+    results = [r for r in results if r["suite"] == suite]
+    if not results:
+        raise ValueError(f"no results for suite {suite!r}")
+    names = [method_name(r) for r in results]
+    split_of = {t: s for r in results for s, ts in r.get("splits", {}).items() for t in ts}
+    tasks = sorted(split_of, key=lambda t: (split_of[t] != "train", t))
+    lines = ["| task | split | " + " | ".join(names) + " |", "|---" * (len(names) + 2) + "|"]
+    for task in tasks:
+        cells = []
+        for r in results:
+            by_k = {row["k"]: row[key] for row in r["per_task"] if row["task"] == task}
+            cells.append(" / ".join("—" if k not in by_k else f"{by_k[k]:.2f}" for k in (1, 3)))
+        lines.append(f"| {task.removesuffix('-v3')} | {split_of[task]} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def load_results(paths: list[str]) -> list[dict]:
     files = [p for path in paths for p in (sorted(Path(path).glob("*.json")) if Path(path).is_dir() else [Path(path)])]
     return [json.loads(p.read_text()) for p in files]

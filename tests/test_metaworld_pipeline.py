@@ -211,3 +211,15 @@ def test_report_by_schedule_on_the_first_episodes() -> None:
     assert cut["success"] == sum(e["success"] for e in row["episodes"][:3]) / 3
     with pytest.raises(ValueError, match="fewer than 21"):
         first_episodes(results[0], 21)
+
+
+def test_per_task_table_of_the_committed_results() -> None:
+    from pathlib import Path
+
+    from dmil_deploy.report import load_results, per_task_table
+
+    results = load_results([str(Path(__file__).parent.parent / "docs" / "results" / "ml10-dmil.json")])
+    out = per_task_table(results, "ML10")
+    assert out.count("| train |") == 10 and out.count("| test |") == 5 and "| lever-pull | test |" in out
+    with pytest.raises(ValueError, match="no results for suite 'ML45'"):
+        per_task_table(results, "ML45")
