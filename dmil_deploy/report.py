@@ -47,6 +47,8 @@ def method_name(result: dict, schedule: bool = False) -> str:
         extras.append(f"K={cfg['num_skills']}")
     if cfg["continuity"] == 0 and cfg["variant"] not in ("bc", "maml-bc"):
         extras.append("no continuity")
+    if cfg.get("seed", 0) != 0:
+        extras.append(f"training seed {cfg['seed']}")
     ev = result.get("eval_config", {})
     if schedule or ev.get("adapt_steps") is not None or ev.get("adapt_lr") is not None:
         done = result["per_task"][0]["adaptation"]
@@ -70,15 +72,44 @@ def first_episodes(result: dict, n: int | None) -> dict:
     return result | {"per_task": rows}
 
 
+def split_rows(result: dict, split: str, k: int) -> list[dict]:
+    names = set(result.get("splits", {}).get(split, []))
+    return [r for r in result["per_task"] if r["task"] in names and r["k"] == k]
+
+
 def cell(result: dict, split: str, k: int, key: str) -> str | None:
     """Mean success over the split's tasks, with its standard error over all evaluation episodes."""
-    names = set(result.get("splits", {}).get(split, []))
-    rows = [r for r in result["per_task"] if r["task"] in names and r["k"] == k]
+    rows = split_rows(result, split, k)
     if not rows:
         return None
     per_episode = [float(e[key]) for r in rows for e in r["episodes"]]
     mean = float(np.mean([r[key] for r in rows]))
     return f"{mean:.3f}±{np.std(per_episode) / np.sqrt(len(per_episode)):.3f}"
+
+
+def seed_rows(results: list[dict], key: str, schedule: bool) -> dict[str, dict[str, tuple]]:
+    """For a method trained with several seeds: the mean over seeds of each cell, with the per-seed values."""
+    groups: dict[str, list[dict]] = {}
+    for r in results:
+        base = method_name({**r, "train_config": {**r["train_config"], "seed": 0}}, schedule)
+        groups.setdefault(base, []).append(r)
+    out: dict[str, dict[str, tuple]] = {}
+    for base, runs in groups.items():
+        seeds = sorted({r["train_config"].get("seed", 0) for r in runs})
+        if len(seeds) < 2:
+            continue
+        for split in ("train", "test"):
+            for suite in sorted({r["suite"] for r in runs}):
+                cells = []
+                for k in (1, 3):
+                    means = [np.mean([x[key] for x in split_rows(r, split, k)]) for r in runs if r["suite"] == suite]
+                    means = [float(m) for m in means if np.isfinite(m)]
+                    per_seed = ", ".join(f"{m:.3f}" for m in means)
+                    cells.append(f"{np.mean(means):.3f} [{per_seed}]" if len(means) > 1 else None)
+                if any(cells):
+                    name = f"{base}, mean over training seeds {', '.join(map(str, seeds))}"
+                    out.setdefault(name, {})[f"{suite}/{split}"] = tuple(cells)
+    return out
 
 
 def tables(results: list[dict], key: str = "success", schedule: bool = False, episodes: int | None = None) -> str:
@@ -111,6 +142,7 @@ def table(
             one, three = cell(r, split, 1, key), cell(r, split, 3, key)
             if one or three:
                 rows.setdefault(name, {})[f"{r['suite']}/{split}"] = (one, three)
+    rows |= seed_rows(results, key, schedule)
     header = "| method | " + " | ".join(f"{c.replace('/', ' meta-')} 1-shot / 3-shot" for c in columns) + " |"
     lines = [header, "|---" * (len(columns) + 1) + "|"]
     fmt = lambda v: "—" if v is None else (v if isinstance(v, str) else f"{v:.3f}")  # noqa: E731

@@ -223,3 +223,22 @@ def test_per_task_table_of_the_committed_results() -> None:
     assert out.count("| train |") == 10 and out.count("| test |") == 5 and "| lever-pull | test |" in out
     with pytest.raises(ValueError, match="no results for suite 'ML45'"):
         per_task_table(results, "ML45")
+
+
+def test_report_averages_training_seeds() -> None:
+    """Two training seeds of one method: a row per seed and a row with the mean over seeds and each seed's value."""
+    import copy
+    from pathlib import Path
+
+    from dmil_deploy.report import load_results, tables
+
+    seed0 = load_results([str(Path(__file__).parent.parent / "docs" / "results" / "ml10-dmil.json")])[0]
+    seed1 = copy.deepcopy(seed0)
+    seed1["train_config"]["seed"] = 1
+    for row in seed1["per_task"]:
+        row["success"] = 1.0
+    out = tables([seed0, seed1])
+    mean_test_1 = (sum(r["success"] for r in seed0["per_task"] if r["k"] == 1 and r["task"] in
+                       seed0["splits"]["test"]) / 5 + 1.0) / 2  # fmt: skip
+    assert "| DMIL (training seed 1) | 1.000" in out
+    assert "| DMIL, mean over training seeds 0, 1 |" in out and f"{mean_test_1:.3f} [" in out
