@@ -245,7 +245,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     from .report import first_episodes, load_results, per_task_table, tables
 
     key = "success_300" if args.within_300 else "success"
-    results = [first_episodes(r, args.episodes) for r in load_results(args.results)]
+    results = [r if "heldout_config" in r else first_episodes(r, args.episodes) for r in load_results(args.results)]
     if args.per_task:
         print(per_task_table(results, args.per_task, key))
     else:

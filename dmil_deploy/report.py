@@ -51,9 +51,14 @@ def method_name(result: dict, schedule: bool = False) -> str:
         extras.append(f"training seed {cfg['seed']}")
     ev = result.get("eval_config", {})
     if schedule or ev.get("adapt_steps") is not None or ev.get("adapt_lr") is not None:
-        done = result["per_task"][0]["adaptation"]
-        extras.append(f"test-time {done['steps']} steps, lr {done['lr']:g}")
+        steps, lr = schedule_of(result)
+        extras.append(f"test-time {steps} steps, lr {lr:g}")
     return name + (f" ({', '.join(extras)})" if extras else "")
+
+
+def schedule_of(result: dict) -> tuple[int, float]:
+    done = result["per_task"][0]["adaptation"]
+    return int(done["steps"]), float(done["lr"])
 
 
 def first_episodes(result: dict, n: int | None) -> dict:
@@ -75,6 +80,15 @@ def first_episodes(result: dict, n: int | None) -> dict:
 def split_rows(result: dict, split: str, k: int) -> list[dict]:
     names = set(result.get("splits", {}).get(split, []))
     return [r for r in result["per_task"] if r["task"] in names and r["k"] == k]
+
+
+ORDER = ["dmil", "maml-bc", "bc", "em", "dmil-high", "dmil-low"]
+
+
+def row_order(result: dict) -> tuple:
+    """DMIL, then the baselines, then the ablations; within a variant by K, continuity (on first), seed."""
+    cfg = result["train_config"]
+    return (ORDER.index(cfg["variant"]), cfg["num_skills"], -cfg["continuity"], cfg.get("seed", 0))
 
 
 def cell(result: dict, split: str, k: int, key: str) -> str | None:
@@ -115,15 +129,19 @@ def seed_rows(results: list[dict], key: str, schedule: bool) -> dict[str, dict[s
 def tables(results: list[dict], key: str = "success", schedule: bool = False, episodes: int | None = None) -> str:
     """The Meta-world table (beside the paper's rows, unless rows are labelled by schedule), then one table for
     each other suite (e.g. Panda5)."""
-    results = [first_episodes(r, episodes) for r in results]
+    heldout = [r for r in results if "heldout_config" in r]
+    results = [first_episodes(r, episodes) for r in results if "heldout_config" not in r]
+    if schedule:  # one method's rows together, in order of their schedule
+        results.sort(key=lambda r: (method_name({**r, "eval_config": {}}), *schedule_of(r)))
     metaworld = [r for r in results if r["suite"] in ("ML10", "ML45")]
-    out = (
-        [table(metaworld, key, paper={} if schedule else PAPER, schedule=schedule)] if metaworld or not results else []
-    )
+    paper = {} if schedule else PAPER
+    out = [table(metaworld, key, paper=paper, schedule=schedule)] if metaworld or not (results or heldout) else []
     for suite in sorted({r["suite"] for r in results} - {"ML10", "ML45"}):
         out.append(
             table([r for r in results if r["suite"] == suite], key, [f"{suite}/train", f"{suite}/test"], {}, schedule)
         )
+    if heldout:
+        out.append(heldout_table(heldout))
     return "\n\n".join(out)
 
 
@@ -136,7 +154,7 @@ def table(
 ) -> str:
     """Cells: mean success over the tasks ± its standard error over the evaluation episodes."""
     rows: dict[str, dict[str, tuple]] = {}
-    for r in results:
+    for r in sorted(results, key=row_order):
         name = method_name(r, schedule)
         for split in ("train", "test"):
             one, three = cell(r, split, 1, key), cell(r, split, 3, key)
@@ -148,6 +166,25 @@ def table(
     fmt = lambda v: "—" if v is None else (v if isinstance(v, str) else f"{v:.3f}")  # noqa: E731
     for name, cells in [*rows.items(), *paper.items()]:
         vals = [f"{fmt(cells[c][0])} / {fmt(cells[c][1])}" if c in cells else "not run" for c in columns]
+        lines.append(f"| {name} | " + " | ".join(vals) + " |")
+    return "\n".join(lines)
+
+
+def heldout_table(results: list[dict]) -> str:
+    """`dmil heldout` results: held-out action MSE (normalised units) by method and test-time schedule."""
+
+    def label(r: dict) -> str:
+        base = method_name({**r, "eval_config": {}})
+        steps = r["heldout_config"].get("adapt_steps")
+        steps = steps if steps is not None else r["train_config"]["adapt"]["steps"]
+        return f"{base} (test-time {steps} steps)", base, steps
+
+    labelled = sorted(((label(r), r) for r in results), key=lambda x: (x[0][1], x[0][2]))
+    summaries = [{f"{r['suite']} {c}": v for c, v in r["summary"].items()} for _, r in labelled]
+    columns = sorted({c for sm in summaries for c in sm}, key=lambda c: (c.split()[0], " train/" not in c, c))
+    lines = ["| method | " + " | ".join(columns) + " |", "|---" * (len(columns) + 1) + "|"]
+    for ((name, _, _), _), sm in zip(labelled, summaries, strict=True):
+        vals = [f"{sm[c]:.3f}" if c in sm else "—" for c in columns]
         lines.append(f"| {name} | " + " | ".join(vals) + " |")
     return "\n".join(lines)
 

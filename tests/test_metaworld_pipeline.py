@@ -180,6 +180,9 @@ def test_train_and_evaluate_commands(suite, tmp_path) -> None:
     assert set(heldout["summary"]) == {"train/0-shot", "train/1-shot"}
     assert sorted(len(r["per_draw"]) for r in heldout["per_task"]) == [1, 1, 2, 2]  # 0-shot needs no draws
     assert all(np.isfinite(r["mse"]) and r["mse"] >= 0 for r in heldout["per_task"])
+    held_report = subprocess.run([*dmil, "report", str(tmp_path / "heldout.json")], capture_output=True, text=True)
+    assert held_report.returncode == 0 and "| DMIL (test-time 3 steps) |" in held_report.stdout
+    assert "train/0-shot" in held_report.stdout and "(paper)" not in held_report.stdout
     report = subprocess.run([*dmil, "report", str(out)], capture_output=True, text=True)
     assert report.returncode == 0 and "| DMIL |" in report.stdout
     assert "DMIL (paper)" not in report.stdout  # the paper's rows stand beside ML10/ML45 results only
