@@ -50,6 +50,8 @@ def method_name(result: dict, schedule: bool = False) -> str:
     if cfg.get("seed", 0) != 0:
         extras.append(f"training seed {cfg['seed']}")
     ev = result.get("eval_config", {})
+    if ev.get("draw", 0) != 0:
+        extras.append(f"demo draw {ev['draw']}")
     if schedule or ev.get("adapt_steps") is not None or ev.get("adapt_lr") is not None:
         steps, lr = schedule_of(result)
         extras.append(f"test-time {steps} steps, lr {lr:g}")
@@ -101,27 +103,40 @@ def cell(result: dict, split: str, k: int, key: str) -> str | None:
     return f"{mean:.3f}±{np.std(per_episode) / np.sqrt(len(per_episode)):.3f}"
 
 
-def seed_rows(results: list[dict], key: str, schedule: bool) -> dict[str, dict[str, tuple]]:
-    """For a method trained with several seeds: the mean over seeds of each cell, with the per-seed values."""
+def repeat_of(result: dict, what: str) -> int:
+    if what == "seed":
+        return int(result["train_config"].get("seed", 0))
+    return int(result.get("eval_config", {}).get("draw", 0))
+
+
+def without_repeat(result: dict, what: str) -> dict:
+    if what == "seed":
+        return {**result, "train_config": {**result["train_config"], "seed": 0}}
+    return {**result, "eval_config": {**result.get("eval_config", {}), "draw": 0}}
+
+
+def repeat_rows(results: list[dict], key: str, schedule: bool, what: str) -> dict[str, dict[str, tuple]]:
+    """For a method repeated over training seeds (what='seed') or few-shot demo draws (what='draw'): the mean of
+    each cell over the repeats, with each repeat's value."""
     groups: dict[str, list[dict]] = {}
     for r in results:
-        base = method_name({**r, "train_config": {**r["train_config"], "seed": 0}}, schedule)
-        groups.setdefault(base, []).append(r)
+        groups.setdefault(method_name(without_repeat(r, what), schedule), []).append(r)
     out: dict[str, dict[str, tuple]] = {}
     for base, runs in groups.items():
-        seeds = sorted({r["train_config"].get("seed", 0) for r in runs})
+        seeds = sorted({repeat_of(r, what) for r in runs})
         if len(seeds) < 2:
             continue
         for split in ("train", "test"):
             for suite in sorted({r["suite"] for r in runs}):
                 cells = []
                 for k in (1, 3):
-                    means = [np.mean([x[key] for x in split_rows(r, split, k)]) for r in runs if r["suite"] == suite]
-                    means = [float(m) for m in means if np.isfinite(m)]
+                    cut = [split_rows(r, split, k) for r in runs if r["suite"] == suite]
+                    means = [float(np.mean([x[key] for x in rows])) for rows in cut if rows]
                     per_seed = ", ".join(f"{m:.3f}" for m in means)
                     cells.append(f"{np.mean(means):.3f} [{per_seed}]" if len(means) > 1 else None)
                 if any(cells):
-                    name = f"{base}, mean over training seeds {', '.join(map(str, seeds))}"
+                    label = "training seeds" if what == "seed" else "demo draws"
+                    name = f"{base}, mean over {label} {', '.join(map(str, seeds))}"
                     out.setdefault(name, {})[f"{suite}/{split}"] = tuple(cells)
     return out
 
@@ -160,7 +175,7 @@ def table(
             one, three = cell(r, split, 1, key), cell(r, split, 3, key)
             if one or three:
                 rows.setdefault(name, {})[f"{r['suite']}/{split}"] = (one, three)
-    rows |= seed_rows(results, key, schedule)
+    rows |= repeat_rows(results, key, schedule, "seed") | repeat_rows(results, key, schedule, "draw")
     header = "| method | " + " | ".join(f"{c.replace('/', ' meta-')} 1-shot / 3-shot" for c in columns) + " |"
     lines = [header, "|---" * (len(columns) + 1) + "|"]
     fmt = lambda v: "—" if v is None else (v if isinstance(v, str) else f"{v:.3f}")  # noqa: E731

@@ -245,3 +245,7 @@ def test_report_averages_training_seeds() -> None:
                        seed0["splits"]["test"]) / 5 + 1.0) / 2  # fmt: skip
     assert "| DMIL (training seed 1) | 1.000" in out
     assert "| DMIL, mean over training seeds 0, 1 |" in out and f"{mean_test_1:.3f} [" in out
+    draw1 = copy.deepcopy(seed0)
+    draw1["eval_config"]["draw"] = 1
+    out = tables([seed0, draw1])
+    assert "| DMIL (demo draw 1) |" in out and "| DMIL, mean over demo draws 0, 1 |" in out
