@@ -260,8 +260,17 @@ def meta_step(model: Hierarchy, optimizer: torch.optim.Optimizer, tasks: list[Ta
 # Few-shot adaptation at test time: the same inner loop, first-order, on the k demonstrations.
 
 
-def adapt_params(model: Hierarchy, demos: Batch, cfg: TrainConfig, steps: int, lr: float) -> LevelParams:
-    """HI then LI on the demonstrations (tau1 = tau2 = the demos), `steps` times. Returns detached lambda."""
+def adapt_params(
+    model: Hierarchy,
+    demos: Batch,
+    cfg: TrainConfig,
+    steps: int,
+    lr: float,
+    adapt_high: bool | None = None,
+    adapt_low: bool | None = None,
+) -> LevelParams:
+    """HI then LI on the demonstrations (tau1 = tau2 = the demos), `steps` times. Returns detached lambda. Which
+    levels change follows the variant unless `adapt_high` / `adapt_low` say otherwise."""
     theta = LevelParams(
         {n: p.detach().clone().requires_grad_(True) for n, p in model.high.named_parameters()},
         {n: p.detach().clone().requires_grad_(True) for n, p in model.skills.named_parameters()},
@@ -274,8 +283,8 @@ def adapt_params(model: Hierarchy, demos: Batch, cfg: TrainConfig, steps: int, l
         cfg,
         steps=steps,
         lr=lr,
-        adapt_high=cfg.adapt_high,
-        adapt_low=cfg.adapt_low,
+        adapt_high=cfg.adapt_high if adapt_high is None else adapt_high,
+        adapt_low=cfg.adapt_low if adapt_low is None else adapt_low,
         create_graph=False,
         track=False,
     )

@@ -38,6 +38,9 @@ class EvalConfig:
         default=None, metadata={"help": "test-time adaptation steps (None: the run's own setting)"}
     )
     adapt_lr: float | None = field(default=None, metadata={"help": "test-time adaptation SGD lr (None: the run's)"})
+    adapt_levels: str | None = field(
+        default=None, metadata={"help": "levels test-time adaptation changes: both, high or low (None: the variant's)"}
+    )
 
 
 @dataclass
@@ -81,7 +84,7 @@ def eval_job(args: tuple) -> dict:
 
     bundle = bundle_from_checkpoint(checkpoint)
     demos = choose_demos(read_task_file(Path(data) / "fewshot" / f"{task}.npz"), k, cfg.draw, task)
-    settings = AdaptSettings(steps=cfg.adapt_steps, lr=cfg.adapt_lr, seed=cfg.draw, backend="numpy")
+    settings = AdaptSettings(cfg.adapt_steps, cfg.adapt_lr, cfg.draw, cfg.adapt_levels, backend="numpy")
     policy = adapt(bundle, demos, settings)
     adapter = make_adapter(env, task)
     start = time.perf_counter()

@@ -55,6 +55,9 @@ def method_name(result: dict, schedule: bool = False) -> str:
     if schedule or ev.get("adapt_steps") is not None or ev.get("adapt_lr") is not None:
         steps, lr = schedule_of(result)
         extras.append(f"test-time {steps} steps, lr {lr:g}")
+    if ev.get("adapt_levels") is not None:
+        extras.append({"both": "test-time HI+LI", "high": "test-time HI only", "low": "test-time LI only"}[
+            ev["adapt_levels"]])  # fmt: skip
     return name + (f" ({', '.join(extras)})" if extras else "")
 
 

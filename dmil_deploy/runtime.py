@@ -51,6 +51,7 @@ class AdaptSettings:
     steps: int | None = None
     lr: float | None = None
     seed: int | None = None
+    levels: str | None = None  # which levels adaptation changes: "both", "high" or "low" (None: the variant's)
     clip_actions: bool = False  # out-of-bounds demo actions: clip with a warning (True) or refuse (False)
     backend: str = "auto"  # act backend: auto (measured), numpy, onnxruntime, torch
 
@@ -71,6 +72,7 @@ class AdaptationReport:
     wall_time_s: float
     demo_digest: str
     clipped_actions: int = 0
+    levels: str = "variant"  # which levels were adapted: the variant's choice, or "both" / "high" / "low"
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -172,13 +174,17 @@ def adapt(bundle: Bundle, demonstrations: list, settings: AdaptSettings | None =
     seed = int(defaults["seed"] if settings.seed is None else settings.seed)
     if steps < 0 or not np.isfinite(lr) or lr <= 0:
         raise InputError("bad_settings", f"steps must be >= 0 and lr > 0 (got steps={steps}, lr={lr})")
+    levels = {None: (None, None), "both": (True, True), "high": (True, False), "low": (False, True)}
+    if settings.levels not in levels:
+        raise InputError("bad_settings", f"levels must be 'both', 'high' or 'low' (got {settings.levels!r})")
+    adapt_high, adapt_low = levels[settings.levels]
     demos, clipped = validate_demos(bundle, as_demos(demonstrations), settings.clip_actions)
     cfg = replace(bundle.config, continuity=defaults["continuity"], em=defaults["em"])
     start = time.perf_counter()
     torch.manual_seed(seed)
     batch = demos_to_batch(demos, bundle.normalizer)
     before = _losses(bundle, bundle.params, batch, cfg)
-    lam = adapt_params(bundle.model, batch, cfg, steps, lr)
+    lam = adapt_params(bundle.model, batch, cfg, steps, lr, adapt_high, adapt_low)
     after = _losses(bundle, lam, batch, cfg)
     usage = skill_assignment(bundle.model, lam.high, batch, cfg).mul(batch.flat_mask[:, None]).sum(0)
     report = AdaptationReport(
@@ -196,6 +202,7 @@ def adapt(bundle: Bundle, demonstrations: list, settings: AdaptSettings | None =
         wall_time_s=time.perf_counter() - start,
         demo_digest=demo_digest(demos),
         clipped_actions=clipped,
+        levels=settings.levels or "variant",
     )
     return AdaptedPolicy(bundle, lam, report, backend=settings.backend)
 

@@ -177,6 +177,21 @@ def test_adaptation_leaves_the_bundle_unchanged(bundle) -> None:
     assert all(torch.equal(before[n], t) for n, t in bundle.model.state_dict().items())
 
 
+@pytest.mark.parametrize("levels", ["high", "low", "both"])
+def test_adaptation_can_be_limited_to_one_level(bundle, levels) -> None:
+    """levels='low' adapts the sub-skills only (the high level stays the meta-trained one), 'high' the reverse."""
+    policy = adapt(bundle, held_out_demos(1), AdaptSettings(steps=5, levels=levels))
+    same = lambda a, b: all(torch.equal(a[n], b[n]) for n in a)  # noqa: E731
+    assert same(policy.params.high, bundle.params.high) == (levels == "low")
+    assert same(policy.params.skills, bundle.params.skills) == (levels == "high")
+    assert policy.report.levels == levels
+
+
+def test_unknown_adaptation_levels_are_refused(bundle) -> None:
+    with pytest.raises(InputError, match="levels must be 'both', 'high' or 'low'"):
+        adapt(bundle, held_out_demos(1), AdaptSettings(levels="middle"))
+
+
 def _demo(obs, act) -> Demo:
     return Demo(np.asarray(obs, np.float32), np.asarray(act, np.float32))
 
