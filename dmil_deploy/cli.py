@@ -147,6 +147,7 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument(
         "--schedule", action="store_true", help="label every row with its test-time schedule (no paper rows)"
     )
+    report.add_argument("--no-paper", action="store_true", help="leave out the paper's rows")
     report.add_argument("--per-task", default=None, metavar="SUITE", help="a per-task table of one suite instead")
     report.add_argument(
         "--episodes", type=int, default=None, help="use the first N evaluation episodes of each task (default: all)"
@@ -249,7 +250,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     if args.per_task:
         print(per_task_table(results, args.per_task, key))
     else:
-        print(tables(results, key, schedule=args.schedule))
+        print(tables(results, key, schedule=args.schedule, with_paper=not args.no_paper))
     return 0
 
 

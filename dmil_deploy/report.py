@@ -144,7 +144,13 @@ def repeat_rows(results: list[dict], key: str, schedule: bool, what: str) -> dic
     return out
 
 
-def tables(results: list[dict], key: str = "success", schedule: bool = False, episodes: int | None = None) -> str:
+def tables(
+    results: list[dict],
+    key: str = "success",
+    schedule: bool = False,
+    episodes: int | None = None,
+    with_paper: bool = True,
+) -> str:
     """The Meta-world table (beside the paper's rows, unless rows are labelled by schedule), then one table for
     each other suite (e.g. Panda5)."""
     heldout = [r for r in results if "heldout_config" in r]
@@ -152,7 +158,7 @@ def tables(results: list[dict], key: str = "success", schedule: bool = False, ep
     if schedule:  # one method's rows together, in order of their schedule
         results.sort(key=lambda r: (method_name({**r, "eval_config": {}}), *schedule_of(r)))
     metaworld = [r for r in results if r["suite"] in ("ML10", "ML45")]
-    paper = {} if schedule else PAPER
+    paper = PAPER if with_paper and not schedule else {}
     out = [table(metaworld, key, paper=paper, schedule=schedule)] if metaworld or not (results or heldout) else []
     for suite in sorted({r["suite"] for r in results} - {"ML10", "ML45"}):
         out.append(
@@ -179,6 +185,8 @@ def table(
             if one or three:
                 rows.setdefault(name, {})[f"{r['suite']}/{split}"] = (one, three)
     rows |= repeat_rows(results, key, schedule, "seed") | repeat_rows(results, key, schedule, "draw")
+    if not paper:  # without the paper's rows, only the columns something was measured for
+        columns = [c for c in columns if any(c in cells for cells in rows.values())] or columns
     header = "| method | " + " | ".join(f"{c.replace('/', ' meta-')} 1-shot / 3-shot" for c in columns) + " |"
     lines = [header, "|---" * (len(columns) + 1) + "|"]
     fmt = lambda v: "—" if v is None else (v if isinstance(v, str) else f"{v:.3f}")  # noqa: E731
