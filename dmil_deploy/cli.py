@@ -148,6 +148,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--schedule", action="store_true", help="label every row with its test-time schedule (no paper rows)"
     )
     report.add_argument("--no-paper", action="store_true", help="leave out the paper's rows")
+    report.add_argument("--runs", action="store_true", help="list each result's training steps, wall times, code")
     report.add_argument("--per-task", default=None, metavar="SUITE", help="a per-task table of one suite instead")
     report.add_argument(
         "--episodes", type=int, default=None, help="use the first N evaluation episodes of each task (default: all)"
@@ -243,11 +244,13 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from .report import first_episodes, load_results, per_task_table, tables
+    from .report import first_episodes, load_results, per_task_table, runs_table, tables
 
     key = "success_300" if args.within_300 else "success"
     results = [r if "heldout_config" in r else first_episodes(r, args.episodes) for r in load_results(args.results)]
-    if args.per_task:
+    if args.runs:
+        print(runs_table(results))
+    elif args.per_task:
         print(per_task_table(results, args.per_task, key))
     else:
         print(tables(results, key, schedule=args.schedule, with_paper=not args.no_paper))

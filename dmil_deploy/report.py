@@ -233,6 +233,20 @@ def per_task_table(results: list[dict], suite: str, key: str = "success") -> str
     return "\n".join(lines)
 
 
+def runs_table(results: list[dict]) -> str:
+    """One line per result file: what was trained, for how long, and with which code."""
+    lines = ["| result | method | suite | steps | train (s) | eval (s) | code |", "|---|---|---|---|---|---|---|"]
+    for r in results:
+        if "heldout_config" in r:
+            continue
+        train = f"{r['train_seconds']:.0f}" if r.get("train_seconds") else "—"
+        lines.append(
+            f"| {r.get('file', '?')} | {method_name(r)} | {r['suite']} | {r['train_step']} | {train} | "
+            f"{r['eval_seconds']:.0f} | {r.get('code_version', '?')} |"
+        )
+    return "\n".join(lines)
+
+
 def load_results(paths: list[str]) -> list[dict]:
     files = [p for path in paths for p in (sorted(Path(path).glob("*.json")) if Path(path).is_dir() else [Path(path)])]
-    return [json.loads(p.read_text()) for p in files]
+    return [json.loads(p.read_text()) | {"file": p.name} for p in files]

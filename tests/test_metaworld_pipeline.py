@@ -249,3 +249,12 @@ def test_report_averages_training_seeds() -> None:
     draw1["eval_config"]["draw"] = 1
     out = tables([seed0, draw1])
     assert "| DMIL (demo draw 1) |" in out and "| DMIL, mean over demo draws 0, 1 |" in out
+
+
+def test_runs_table_of_the_committed_results() -> None:
+    from pathlib import Path
+
+    from dmil_deploy.report import load_results, runs_table
+
+    out = runs_table(load_results([str(Path(__file__).parent.parent / "docs" / "results")]))
+    assert "| ml10-dmil.json | DMIL | ML10 | 3000 |" in out and "| ml45-dmil.json | DMIL | ML45 | 5000 |" in out
