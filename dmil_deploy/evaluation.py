@@ -84,7 +84,9 @@ def eval_job(args: tuple) -> dict:
 
     bundle = bundle_from_checkpoint(checkpoint)
     demos = choose_demos(read_task_file(Path(data) / "fewshot" / f"{task}.npz"), k, cfg.draw, task)
-    settings = AdaptSettings(cfg.adapt_steps, cfg.adapt_lr, cfg.draw, cfg.adapt_levels, backend="numpy")
+    settings = AdaptSettings(
+        steps=cfg.adapt_steps, lr=cfg.adapt_lr, seed=cfg.draw, levels=cfg.adapt_levels, backend="numpy"
+    )
     policy = adapt(bundle, demos, settings)
     adapter = make_adapter(env, task)
     start = time.perf_counter()
