@@ -44,7 +44,6 @@ ablations() {
 seeds() {
   run ml10-dmil-seed1 data/ML10 3000 --seed 1
   run ml10-bc-seed1 data/ML10 3000 --variant bc --seed 1
-  run ml10-em-seed1 data/ML10 3000 --variant em --seed 1
 }
 schedule() {  # test-time schedule study, 10 episodes per task and k
   for n in 1 5 20 150; do
