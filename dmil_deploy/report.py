@@ -91,9 +91,10 @@ ORDER = ["dmil", "maml-bc", "bc", "em", "dmil-high", "dmil-low"]
 
 
 def row_order(result: dict) -> tuple:
-    """DMIL, then the baselines, then the ablations; within a variant by K, continuity (on first), seed."""
+    """DMIL, then the baselines, then the ablations; within a variant K=3 first, then by K, continuity, seed."""
     cfg = result["train_config"]
-    return (ORDER.index(cfg["variant"]), cfg["num_skills"], -cfg["continuity"], cfg.get("seed", 0))
+    k = cfg["num_skills"]
+    return (ORDER.index(cfg["variant"]), k != 3, k, -cfg["continuity"], cfg.get("seed", 0))
 
 
 def cell(result: dict, split: str, k: int, key: str) -> str | None:
