@@ -41,6 +41,14 @@ def add_config_args(
             group.add_argument(flag, dest=dest, type=kind, default=None, choices=choices, help=help_text)
 
 
+def add_few_shot_args(parser: argparse.ArgumentParser, cls: type, out_example: str) -> None:
+    """A checkpoint, the collected suite whose few-shot demos it adapts on, the result file, then `cls`'s flags."""
+    parser.add_argument("checkpoint", help="checkpoint directory")
+    parser.add_argument("--data", required=True, help="the collected suite (its fewshot/ split and manifest)")
+    parser.add_argument("--out", required=True, help=f"result JSON to write (e.g. {out_example})")
+    add_config_args(parser, cls)
+
+
 def given_fields(cls: type, args: argparse.Namespace) -> dict[str, Any]:
     """The flat dataclass fields given on the command line (flags left out keep the dataclass defaults)."""
     return {f.name: getattr(args, f.name) for f in dataclasses.fields(cls) if getattr(args, f.name, None) is not None}
@@ -125,10 +133,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="The paper's protocol: for each task and k, adapt on k few-shot demonstrations and roll out "
         "fresh evaluation episodes; writes a JSON result and prints a summary.",
     )
-    evaluate.add_argument("checkpoint", help="checkpoint directory")
-    evaluate.add_argument("--data", required=True, help="the collected suite (its fewshot/ split and manifest)")
-    evaluate.add_argument("--out", required=True, help="result JSON to write (e.g. docs/results/ml10-dmil.json)")
-    add_config_args(evaluate, EvalConfig)
+    add_few_shot_args(evaluate, EvalConfig, "docs/results/ml10-dmil.json")
 
     held = sub.add_parser(
         "heldout",
@@ -136,10 +141,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="For each task and k: adapt on k few-shot demos (several draws), then measure the action MSE "
         "(normalised units) on the task's other few-shot demos. Writes JSON and prints a table.",
     )
-    held.add_argument("checkpoint", help="checkpoint directory")
-    held.add_argument("--data", required=True, help="the collected suite (its fewshot/ split and manifest)")
-    held.add_argument("--out", required=True, help="result JSON to write (e.g. docs/results/heldout/ml10-dmil.json)")
-    add_config_args(held, HeldoutConfig)
+    add_few_shot_args(held, HeldoutConfig, "docs/results/heldout/ml10-dmil.json")
 
     report = sub.add_parser("report", help="result JSON files -> the paper's Table 1 layout (Markdown)")
     report.add_argument("results", nargs="+", help="result JSON files or directories of them")
