@@ -36,17 +36,12 @@ def action_mse(policy, demos: list, normalizer) -> float:
 
 def heldout(checkpoint: str | Path, data: str | Path, cfg: HeldoutConfig, progress: bool = True) -> dict:
     from .bundle import bundle_from_checkpoint
-    from .dataset import read_manifest, read_task_file
-    from .evaluation import choose_demos
+    from .dataset import read_task_file
+    from .evaluation import choose_demos, few_shot_plan
     from .runtime import AdaptSettings, adapt, base_policy
 
-    manifest = read_manifest(data)
-    if not manifest:
-        raise FileNotFoundError(f"{data}/manifest.json is missing (collect with `dmil collect`)")
+    manifest, splits, tasks, shots = few_shot_plan(data, cfg.splits, cfg.shots)
     bundle = bundle_from_checkpoint(checkpoint)
-    splits = [s.strip() for s in cfg.splits.split(",") if s.strip()]
-    tasks = [(split, t) for split in splits for t in manifest["split"].get(split, [])]
-    shots = [int(k) for k in cfg.shots.split(",")]
     rows = []
     for split, task in tqdm(tasks, desc=f"held-out error {Path(checkpoint).name}", unit="task", disable=not progress):
         demos = read_task_file(Path(data) / "fewshot" / f"{task}.npz")
@@ -56,7 +51,7 @@ def heldout(checkpoint: str | Path, data: str | Path, cfg: HeldoutConfig, progre
                 chosen = choose_demos(demos, k, draw, task) if k else []
                 rest = [d for d in demos if not any(d is c for c in chosen)]
                 settings = AdaptSettings(steps=cfg.adapt_steps, lr=cfg.adapt_lr, seed=draw, backend="torch")
-                policy = adapt(bundle, chosen, settings) if k else base_policy(bundle)
+                policy = adapt(bundle, chosen, settings) if k else base_policy(bundle)  # k = 0: unadapted
                 errors.append(action_mse(policy, rest, bundle.normalizer))
             rows.append({"task": task, "split": split, "k": k, "mse": float(np.mean(errors)), "per_draw": errors})
     summary = {

@@ -249,7 +249,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     from .report import first_episodes, load_results, per_task_table, runs_table, tables
 
     key = "success_300" if args.within_300 else "success"
-    results = [r if "heldout_config" in r else first_episodes(r, args.episodes) for r in load_results(args.results)]
+    results = [first_episodes(r, args.episodes) for r in load_results(args.results)]
     if args.runs:
         print(runs_table(results))
     elif args.per_task:

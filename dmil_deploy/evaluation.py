@@ -104,18 +104,26 @@ def eval_job(args: tuple) -> dict:
     }
 
 
-def evaluate(checkpoint: str | Path, data: str | Path, cfg: EvalConfig, progress: bool = True) -> dict:
-    from .checkpoint import load_checkpoint
+def few_shot_plan(
+    data: str | Path, splits: str, shots: str
+) -> tuple[dict, list[str], list[tuple[str, str]], list[int]]:
+    """The collected suite's manifest, the chosen splits, their (split, task) pairs and the k values."""
     from .dataset import read_manifest
 
     manifest = read_manifest(data)
     if not manifest:
         raise FileNotFoundError(f"{data}/manifest.json is missing (collect with `dmil collect`)")
+    names = [s.strip() for s in splits.split(",") if s.strip()]
+    tasks = [(split, t) for split in names for t in manifest["split"].get(split, [])]
+    return manifest, names, tasks, [int(k) for k in shots.split(",")]
+
+
+def evaluate(checkpoint: str | Path, data: str | Path, cfg: EvalConfig, progress: bool = True) -> dict:
+    from .checkpoint import load_checkpoint
+
+    manifest, splits, tasks, shots = few_shot_plan(data, cfg.splits, cfg.shots)
     ckpt = load_checkpoint(checkpoint)
     env = manifest["env"]
-    splits = [s.strip() for s in cfg.splits.split(",") if s.strip()]
-    tasks = [(split, t) for split in splits for t in manifest["split"].get(split, [])]
-    shots = [int(k) for k in cfg.shots.split(",")]
     jobs = [(str(checkpoint), str(data), env, t, k, cfg) for _, t in tasks for k in shots]
     start = time.perf_counter()
     results = []

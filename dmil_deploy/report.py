@@ -69,7 +69,7 @@ def schedule_of(result: dict) -> tuple[int, float]:
 def first_episodes(result: dict, n: int | None) -> dict:
     """The result as if evaluated with `n` episodes per task: evaluation seeds are fixed and adaptation is
     deterministic, so the first n episodes of a longer evaluation are exactly what a shorter one runs."""
-    if n is None:
+    if n is None or "heldout_config" in result:  # held-out errors have no episodes to cut
         return result
     rows = []
     for r in result["per_task"]:
@@ -200,17 +200,16 @@ def table(
 def heldout_table(results: list[dict]) -> str:
     """`dmil heldout` results: held-out action MSE (normalised units) by method and test-time schedule."""
 
-    def label(r: dict) -> str:
-        base = method_name({**r, "eval_config": {}})
+    def steps_of(r: dict) -> int:
         steps = r["heldout_config"].get("adapt_steps")
-        steps = steps if steps is not None else r["train_config"]["adapt"]["steps"]
-        return f"{base} (test-time {steps} steps)", base, steps
+        return steps if steps is not None else r["train_config"]["adapt"]["steps"]
 
-    labelled = sorted(((label(r), r) for r in results), key=lambda x: (x[0][1], x[0][2]))
-    summaries = [{f"{r['suite']} {c}": v for c, v in r["summary"].items()} for _, r in labelled]
+    results = sorted(results, key=lambda r: (method_name(r), steps_of(r)))
+    summaries = [{f"{r['suite']} {c}": v for c, v in r["summary"].items()} for r in results]
     columns = sorted({c for sm in summaries for c in sm}, key=lambda c: (c.split()[0], " train/" not in c, c))
     lines = ["| method | " + " | ".join(columns) + " |", "|---" * (len(columns) + 1) + "|"]
-    for ((name, _, _), _), sm in zip(labelled, summaries, strict=True):
+    for r, sm in zip(results, summaries, strict=True):
+        name = f"{method_name(r)} (test-time {steps_of(r)} steps)"
         vals = [f"{sm[c]:.3f}" if c in sm else "—" for c in columns]
         lines.append(f"| {name} | " + " | ".join(vals) + " |")
     return "\n".join(lines)

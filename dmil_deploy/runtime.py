@@ -44,6 +44,10 @@ class InputError(ValueError):
         self.code, self.detail = code, detail
 
 
+# AdaptSettings.levels -> (adapt the high level, adapt the sub-skills); None leaves it to the variant.
+ADAPT_LEVELS = {None: (None, None), "both": (True, True), "high": (True, False), "low": (False, True)}
+
+
 @dataclass
 class AdaptSettings:
     """Per-call adaptation settings; None means the bundle's default."""
@@ -174,10 +178,9 @@ def adapt(bundle: Bundle, demonstrations: list, settings: AdaptSettings | None =
     seed = int(defaults["seed"] if settings.seed is None else settings.seed)
     if steps < 0 or not np.isfinite(lr) or lr <= 0:
         raise InputError("bad_settings", f"steps must be >= 0 and lr > 0 (got steps={steps}, lr={lr})")
-    levels = {None: (None, None), "both": (True, True), "high": (True, False), "low": (False, True)}
-    if settings.levels not in levels:
+    if settings.levels not in ADAPT_LEVELS:
         raise InputError("bad_settings", f"levels must be 'both', 'high' or 'low' (got {settings.levels!r})")
-    adapt_high, adapt_low = levels[settings.levels]
+    adapt_high, adapt_low = ADAPT_LEVELS[settings.levels]
     demos, clipped = validate_demos(bundle, as_demos(demonstrations), settings.clip_actions)
     cfg = replace(bundle.config, continuity=defaults["continuity"], em=defaults["em"])
     start = time.perf_counter()
