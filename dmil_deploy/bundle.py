@@ -2,8 +2,9 @@
 
 A bundle is a directory of exactly three files:
 
-    spec.json            format version, embodiment, dims, names, bounds, obs_keys, channels, hold_action, K,
-                         architecture, normalisation, control rate, default adaptation settings, provenance
+    spec.json            format version, embodiment, dims, names, bounds, observation limits, obs_keys, channels,
+                         hold_action, K, architecture, normalisation, control rate, default adaptation settings,
+                         provenance
     weights.safetensors  the hierarchy's parameters (the meta-trained ones, or an adapted policy's)
     hierarchy.onnx       one graph: raw observation -> normalisation, skill choice, the skill's action, clipping;
                          outputs action, skill, skill_probs
@@ -35,10 +36,15 @@ from .config import TrainConfig
 from .data import Normalizer
 from .dmil import LevelParams
 from .embodiments import BY_ENV, EMBODIMENTS, Embodiment, generic
+from .export import Limits
 from .networks import Hierarchy
 
 FORMAT = "dmil-bundle/1"
 FILES = ("spec.json", "weights.safetensors", "hierarchy.onnx")
+# How far outside the training range (`obs_bounds`) an observation may lie, in units of the training std of its
+# dimension: the observation limits. A demonstration with a value beyond them is refused (out_of_range) and the
+# serving graph clamps observations to them. Set on the training tasks' demonstrations (docs/bundle.md).
+OBS_MARGIN_STD = 10.0
 
 
 class BundleError(ValueError):
@@ -71,6 +77,25 @@ class Bundle:
     @property
     def hold_action(self) -> np.ndarray:
         return np.asarray(self.spec["hold_action"], dtype=np.float32)
+
+    @property
+    def limits(self) -> Limits:
+        low, high = obs_limits(self.spec)
+        return Limits.of(low, high, self.act_low, self.act_high)
+
+
+def obs_limits_of(obs_bounds: dict, norm: Normalizer, margin: float = OBS_MARGIN_STD) -> dict[str, Any]:
+    """The observation limits: the training range widened by `margin` training stds on each side."""
+    std = np.asarray(norm.obs_std, np.float64)
+    low = np.asarray(obs_bounds["low"], np.float64) - margin * std
+    high = np.asarray(obs_bounds["high"], np.float64) + margin * std
+    return {"low": low.astype(np.float32).tolist(), "high": high.astype(np.float32).tolist(), "margin_std": margin}
+
+
+def obs_limits(spec: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high) float32 observation limits of a spec; bundles written before they existed get the default."""
+    lim = spec.get("obs_limits") or obs_limits_of(spec["obs_bounds"], Normalizer.from_dict(spec["normalization"]))
+    return np.asarray(lim["low"], np.float32), np.asarray(lim["high"], np.float32)
 
 
 def code_version() -> str:
@@ -119,6 +144,7 @@ def build_spec(
         "obs_dim": emb.obs_dim,
         "act_dim": len(emb.act_names),
         "obs_bounds": {"low": list(obs_bounds[0]), "high": list(obs_bounds[1])},
+        "obs_limits": obs_limits_of({"low": obs_bounds[0], "high": obs_bounds[1]}, norm),
         "act_bounds": {"low": list(act_bounds[0]), "high": list(act_bounds[1])},
         "num_skills": cfg.num_skills,
         "architecture": {
@@ -142,13 +168,14 @@ def write_bundle(out: str | Path, spec: dict[str, Any], model: Hierarchy, params
     if out.exists() and any(out.iterdir()):
         raise BundleError(f"{out} exists and is not empty; choose another --out or remove it")
     norm = Normalizer.from_dict(spec["normalization"])
+    limits = Limits.of(*obs_limits(spec), spec["act_bounds"]["low"], spec["act_bounds"]["high"])
     tensors = {f"high.{k}": v.detach().cpu().contiguous() for k, v in params.high.items()}
     tensors |= {f"skills.{k}": v.detach().cpu().contiguous() for k, v in params.skills.items()}
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
         save_file(tensors, str(tmp / "weights.safetensors"))
-        export_onnx(params, norm, spec["act_bounds"]["low"], spec["act_bounds"]["high"], tmp / "hierarchy.onnx")
+        export_onnx(params, norm, limits, tmp / "hierarchy.onnx")
         (tmp / "spec.json").write_text(json.dumps(spec, indent=1))
         for f in FILES:
             with open(tmp / f, "rb") as fh:

@@ -152,33 +152,61 @@ def low_loss(model: Hierarchy, skills: Params, batch: Batch, assignment: torch.T
 # The four steps.
 
 
-def sgd_update(params: Params, loss: torch.Tensor, lr: float, create_graph: bool, track: bool) -> Params:
-    """lambda = theta - lr * grad. `create_graph`: second-order; `track=False`: cut from theta (test time)."""
+def sgd_update(
+    params: Params, loss: torch.Tensor, lr: float, create_graph: bool, track: bool, max_norm: float | None = None
+) -> Params:
+    """lambda = theta - lr * grad. `create_graph`: second-order; `track=False`: cut from theta (test time).
+    `max_norm` (test time): a gradient whose global norm exceeds it is scaled down to it; one that does not is
+    left exactly as it is."""
     if not loss.requires_grad:
         return params
     grads = torch.autograd.grad(loss, tuple(params.values()), create_graph=create_graph, allow_unused=True)
+    if max_norm is not None:
+        grads = clip_grads(grads, max_norm)
     new = {n: p if g is None else p - lr * g for (n, p), g in zip(params.items(), grads, strict=True)}
     if not track:
         new = {n: p.detach().requires_grad_(True) for n, p in new.items()}
     return new
 
 
+def clip_grads(grads: tuple[torch.Tensor | None, ...], max_norm: float) -> tuple[torch.Tensor | None, ...]:
+    norm = torch.sqrt(sum(g.detach().double().pow(2).sum() for g in grads if g is not None))
+    if not norm > max_norm:  # also a NaN norm: the result check after adaptation refuses it
+        return grads
+    scale = max_norm / float(norm)
+    return tuple(None if g is None else g * scale for g in grads)
+
+
 def hi_step(
-    model: Hierarchy, params: LevelParams, tau1: Batch, cfg: TrainConfig, lr: float, create_graph: bool, track: bool
+    model: Hierarchy,
+    params: LevelParams,
+    tau1: Batch,
+    cfg: TrainConfig,
+    lr: float,
+    create_graph: bool,
+    track: bool,
+    max_norm: float | None = None,
 ) -> Params:
     """HI: label tau1 with the (frozen) sub-skills, take one SGD step of L_h on the high level."""
     targets = high_targets(model, params.skills, tau1, cfg)
     loss = high_loss(model, params.high, tau1, targets, cfg.continuity)
-    return sgd_update(params.high, loss, lr, create_graph, track)
+    return sgd_update(params.high, loss, lr, create_graph, track, max_norm)
 
 
 def li_step(
-    model: Hierarchy, params: LevelParams, tau2: Batch, cfg: TrainConfig, lr: float, create_graph: bool, track: bool
+    model: Hierarchy,
+    params: LevelParams,
+    tau2: Batch,
+    cfg: TrainConfig,
+    lr: float,
+    create_graph: bool,
+    track: bool,
+    max_norm: float | None = None,
 ) -> Params:
     """LI: the (frozen, adapted) high level splits tau2 into D_2k; one SGD step of L_BC on every sub-skill."""
     assignment = skill_assignment(model, params.high, tau2, cfg)
     loss = low_loss(model, params.skills, tau2, assignment, cfg.em == "soft")
-    return sgd_update(params.skills, loss, lr, create_graph, track)
+    return sgd_update(params.skills, loss, lr, create_graph, track, max_norm)
 
 
 def inner_loop(
@@ -194,14 +222,15 @@ def inner_loop(
     adapt_low: bool,
     create_graph: bool,
     track: bool = True,
+    max_norm: float | None = None,
 ) -> LevelParams:
     """HI then LI, `steps` times. A level that is not adapted keeps theta (DMIL-High / DMIL-Low)."""
     lam = LevelParams(theta.high, theta.skills)
     for _ in range(steps):
         if adapt_high:
-            lam = LevelParams(hi_step(model, lam, tau1, cfg, lr, create_graph, track), lam.skills)
+            lam = LevelParams(hi_step(model, lam, tau1, cfg, lr, create_graph, track, max_norm), lam.skills)
         if adapt_low:
-            lam = LevelParams(lam.high, li_step(model, lam, tau2, cfg, lr, create_graph, track))
+            lam = LevelParams(lam.high, li_step(model, lam, tau2, cfg, lr, create_graph, track, max_norm))
     return lam
 
 
@@ -268,9 +297,11 @@ def adapt_params(
     lr: float,
     adapt_high: bool | None = None,
     adapt_low: bool | None = None,
+    max_norm: float | None = None,
 ) -> LevelParams:
     """HI then LI on the demonstrations (tau1 = tau2 = the demos), `steps` times. Returns detached lambda. Which
-    levels change follows the variant unless `adapt_high` / `adapt_low` say otherwise."""
+    levels change follows the variant unless `adapt_high` / `adapt_low` say otherwise; `max_norm` bounds each
+    step's gradient norm (a safeguard for unusual demonstrations, not reached on ordinary ones)."""
     theta = LevelParams(
         {n: p.detach().clone().requires_grad_(True) for n, p in model.high.named_parameters()},
         {n: p.detach().clone().requires_grad_(True) for n, p in model.skills.named_parameters()},
@@ -287,6 +318,7 @@ def adapt_params(
         adapt_low=cfg.adapt_low if adapt_low is None else adapt_low,
         create_graph=False,
         track=False,
+        max_norm=max_norm,
     )
     return LevelParams({n: p.detach() for n, p in lam.high.items()}, {n: p.detach() for n, p in lam.skills.items()})
 

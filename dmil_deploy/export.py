@@ -1,13 +1,16 @@
 """The whole hierarchy as one inference graph: raw observation in; action, skill and skill probabilities out.
 
-`InferenceHierarchy` folds the normalisation into the first and last layers (so a forward pass is exactly the
-networks' matmuls), runs the high level, picks `z = argmax p(z|s)`, runs every skill in one batched matmul,
-gathers skill z's action and clips it to the action bounds. It is what `hierarchy.onnx` contains, and the
-torch backend of the runtime.
+`InferenceHierarchy` first clamps the raw observation to the bundle's observation limits (the training range
+widened by a margin, `bundle.obs_limits`), so the normalised input of every layer is bounded whatever finite
+value a robot sends; inside the limits the clamp is the identity. It then folds the normalisation into the first
+and last layers (so a forward pass is exactly the networks' matmuls), runs the high level, picks
+`z = argmax p(z|s)`, runs every skill in one batched matmul, gathers skill z's action and clips it to the action
+bounds. It is what `hierarchy.onnx` contains, and the torch backend of the runtime.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +19,21 @@ from torch import nn
 
 from .data import Normalizer
 from .dmil import LevelParams
+
+
+@dataclass(frozen=True)
+class Limits:
+    """What the serving graph clamps to (float32): observations to [obs_low, obs_high] before the first layer,
+    actions to [act_low, act_high] after the last."""
+
+    obs_low: np.ndarray
+    obs_high: np.ndarray
+    act_low: np.ndarray
+    act_high: np.ndarray
+
+    @classmethod
+    def of(cls, obs_low, obs_high, act_low, act_high) -> Limits:
+        return cls(*(np.ascontiguousarray(v, dtype=np.float32) for v in (obs_low, obs_high, act_low, act_high)))
 
 
 def folded_layers(params: LevelParams, norm: Normalizer) -> tuple[list[tuple[np.ndarray, np.ndarray]], list]:
@@ -54,7 +72,7 @@ def folded_layers(params: LevelParams, norm: Normalizer) -> tuple[list[tuple[np.
 class InferenceHierarchy(nn.Module):
     """obs [N, obs_dim] (raw) -> action [N, act_dim] (raw, clipped), skill [N] (int64), probs [N, K]."""
 
-    def __init__(self, params: LevelParams, norm: Normalizer, act_low, act_high) -> None:
+    def __init__(self, params: LevelParams, norm: Normalizer, limits: Limits) -> None:
         super().__init__()
         high, skills = folded_layers(params, norm)
         self.high_w = nn.ParameterList([nn.Parameter(torch.from_numpy(w), requires_grad=False) for w, _ in high])
@@ -64,10 +82,13 @@ class InferenceHierarchy(nn.Module):
             [nn.Parameter(torch.from_numpy(b[:, None, :]).contiguous(), requires_grad=False) for _, b in skills]
         )
         self.num_skills = int(skills[0][0].shape[0])
-        self.register_buffer("low", torch.as_tensor(np.asarray(act_low, np.float32)))
-        self.register_buffer("high", torch.as_tensor(np.asarray(act_high, np.float32)))
+        self.register_buffer("obs_low", torch.as_tensor(limits.obs_low))
+        self.register_buffer("obs_high", torch.as_tensor(limits.obs_high))
+        self.register_buffer("low", torch.as_tensor(limits.act_low))
+        self.register_buffer("high", torch.as_tensor(limits.act_high))
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        obs = torch.clamp(obs, self.obs_low, self.obs_high)
         h = obs
         last = len(self.high_w) - 1
         for i, (w, b) in enumerate(zip(self.high_w, self.high_b, strict=True)):
@@ -86,7 +107,7 @@ class InferenceHierarchy(nn.Module):
         return torch.clamp(action, self.low, self.high), skill, probs
 
 
-def onnx_model(params: LevelParams, norm: Normalizer, act_low, act_high):
+def onnx_model(params: LevelParams, norm: Normalizer, limits: Limits):
     """The same computation as `InferenceHierarchy`, built directly as an ONNX graph from the folded weights
     (milliseconds, no tracing): observation [N, obs] -> action [N, act], skill [N] (int64), skill_probs [N, K]."""
     import onnx
@@ -108,12 +129,14 @@ def onnx_model(params: LevelParams, norm: Normalizer, act_low, act_high):
         nodes.append(helper.make_node("Relu", [f"{tag}_z"], [f"{tag}_h"]))
         return f"{tag}_h"
 
-    h = "observation"
+    nodes.append(helper.make_node("Max", ["observation", const("obs_low", limits.obs_low)], ["obs_lo"]))
+    nodes.append(helper.make_node("Min", ["obs_lo", const("obs_high", limits.obs_high)], ["obs"]))
+    h = "obs"
     for i, (w, b) in enumerate(high):
         h = dense(h, w, b, f"high{i}", relu=i < len(high) - 1)
     nodes.append(helper.make_node("Softmax", [h], ["skill_probs"], axis=-1))
     nodes.append(helper.make_node("ArgMax", [h], ["skill"], axis=1, keepdims=0))
-    nodes.append(helper.make_node("Unsqueeze", ["observation", const("axis0", np.array([0], np.int64))], ["obs_k"]))
+    nodes.append(helper.make_node("Unsqueeze", ["obs", const("axis0", np.array([0], np.int64))], ["obs_k"]))
     a = "obs_k"
     for i, (w, b) in enumerate(skills):  # every skill in one batched MatMul: [1, N, in] x [K, in, out]
         a = dense(a, w, b[:, None, :], f"skill{i}", relu=i < len(skills) - 1)
@@ -130,8 +153,8 @@ def onnx_model(params: LevelParams, norm: Normalizer, act_low, act_high):
     nodes.append(helper.make_node("Expand", ["skill_idx", "idx_shape"], ["skill_idx_full"]))
     nodes.append(helper.make_node("GatherElements", [a, "skill_idx_full"], ["chosen"], axis=0))
     nodes.append(helper.make_node("Squeeze", ["chosen", "axis0"], ["raw_action"]))
-    nodes.append(helper.make_node("Min", ["raw_action", const("act_high", np.asarray(act_high, np.float32))], ["hi"]))
-    nodes.append(helper.make_node("Max", ["hi", const("act_low", np.asarray(act_low, np.float32))], ["action"]))
+    nodes.append(helper.make_node("Min", ["raw_action", const("act_high", limits.act_high)], ["hi"]))
+    nodes.append(helper.make_node("Max", ["hi", const("act_low", limits.act_low)], ["action"]))
     obs_dim = high[0][0].shape[0]
     graph = helper.make_graph(
         nodes,
@@ -150,7 +173,7 @@ def onnx_model(params: LevelParams, norm: Normalizer, act_low, act_high):
     return model
 
 
-def export_onnx(params: LevelParams, norm: Normalizer, act_low, act_high, path: str | Path) -> None:
+def export_onnx(params: LevelParams, norm: Normalizer, limits: Limits, path: str | Path) -> None:
     import onnx
 
-    onnx.save(onnx_model(params, norm, act_low, act_high), str(path))
+    onnx.save(onnx_model(params, norm, limits), str(path))

@@ -13,14 +13,14 @@ import hashlib
 import math
 import time
 import warnings
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
 
-from .bundle import Bundle, code_version, write_bundle
+from .bundle import OBS_MARGIN_STD, Bundle, code_version, write_bundle
 from .data import Demo, demos_to_batch
 from .dmil import (
     LevelParams,
@@ -34,6 +34,9 @@ from .dmil import (
 from .export import InferenceHierarchy, folded_layers
 
 BACKENDS = ("numpy", "onnxruntime", "torch")
+# The bound on each test-time step's gradient norm (per level). Set on the training tasks' demonstrations, where
+# the largest norm seen is far below it (docs/bundle.md), so ordinary adaptations are untouched by it.
+MAX_GRAD_NORM = 100.0
 
 
 class InputError(ValueError):
@@ -50,7 +53,12 @@ ADAPT_LEVELS = {None: (None, None), "both": (True, True), "high": (True, False),
 
 @dataclass
 class AdaptSettings:
-    """Per-call adaptation settings; None means the bundle's default."""
+    """Per-call adaptation settings; None means the bundle's default. `check()` is the one validation of them
+    (the server's limits are the class constants)."""
+
+    MAX_STEPS: ClassVar[int] = 2000
+    MAX_LR: ClassVar[float] = 1.0
+    SEED_LIMIT: ClassVar[int] = 2**31
 
     steps: int | None = None
     lr: float | None = None
@@ -58,6 +66,25 @@ class AdaptSettings:
     levels: str | None = None  # which levels adaptation changes: "both", "high" or "low" (None: the variant's)
     clip_actions: bool = False  # out-of-bounds demo actions: clip with a warning (True) or refuse (False)
     backend: str = "auto"  # act backend: auto (measured), numpy, onnxruntime, torch
+
+    def check(self) -> AdaptSettings:
+        """Raise InputError("bad_settings") on a value outside its bounds; returns self."""
+        is_int = lambda v: isinstance(v, int | np.integer) and not isinstance(v, bool)  # noqa: E731
+        if self.steps is not None and not (is_int(self.steps) and 0 <= self.steps <= self.MAX_STEPS):
+            raise InputError("bad_settings", f"steps must be an integer in [0, {self.MAX_STEPS}] (got {self.steps!r})")
+        if self.lr is not None and not (
+            isinstance(self.lr, int | float) and not isinstance(self.lr, bool) and 0 < self.lr <= self.MAX_LR
+        ):
+            raise InputError("bad_settings", f"lr must be a number in (0, {self.MAX_LR:g}] (got {self.lr!r})")
+        if self.seed is not None and not (is_int(self.seed) and 0 <= self.seed < self.SEED_LIMIT):
+            raise InputError("bad_settings", f"seed must be an integer in [0, 2^31) (got {self.seed!r})")
+        if self.levels not in ADAPT_LEVELS:
+            raise InputError("bad_settings", f"levels must be 'both', 'high' or 'low' (got {self.levels!r})")
+        if not isinstance(self.clip_actions, bool):
+            raise InputError("bad_settings", f"clip_actions must be true or false (got {self.clip_actions!r})")
+        if self.backend != "auto" and self.backend not in BACKENDS:
+            raise ValueError(f"unknown backend {self.backend!r}; choose auto or one of {BACKENDS}")
+        return self
 
 
 @dataclass
@@ -77,6 +104,8 @@ class AdaptationReport:
     demo_digest: str
     clipped_actions: int = 0
     levels: str = "variant"  # which levels were adapted: the variant's choice, or "both" / "high" / "low"
+    # observation dimensions (names) where the demonstrations left the training range (within the limits)
+    outside_training_range: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -129,6 +158,7 @@ def validate_demos(bundle: Bundle, demos: list[Demo], clip_actions: bool) -> tup
             if not np.isfinite(arr).all():
                 step = int(np.argwhere(~np.isfinite(arr))[0][0])
                 raise InputError("non_finite", f"demonstration {i}: {name} contain NaN or inf (first at step {step})")
+        check_obs_range(bundle, d.observations, f"demonstration {i}")
         outside = (d.actions < bundle.act_low) | (d.actions > bundle.act_high)
         if outside.any():
             if not clip_actions:
@@ -145,6 +175,40 @@ def validate_demos(bundle: Bundle, demos: list[Demo], clip_actions: bool) -> tup
     if clipped:
         warnings.warn(f"clipped {clipped} demonstration action values to the action bounds", stacklevel=3)
     return checked, clipped
+
+
+def check_obs_range(bundle: Bundle, obs: np.ndarray, where: str) -> None:
+    """Refuse (out_of_range) observations beyond the bundle's limits, naming the dimensions: adaptation on
+    them is not meaningful, and far outside the training range its gradients diverge."""
+    limits = bundle.limits
+    outside = (obs < limits.obs_low) | (obs > limits.obs_high)
+    if not outside.any():
+        return
+    names = bundle.spec.get("obs_names") or [f"obs[{j}]" for j in range(bundle.obs_dim)]
+    dims = np.flatnonzero(outside.any(0))
+    parts = []
+    for j in dims[:5]:
+        step = int(np.flatnonzero(outside[:, j])[0])
+        parts.append(
+            f"{j} ({names[j]}) = {obs[step, j]:.4g} at step {step}, limits "
+            f"[{limits.obs_low[j]:.4g}, {limits.obs_high[j]:.4g}]"
+        )
+    more = f" and {len(dims) - 5} more" if len(dims) > 5 else ""
+    margin = (bundle.spec.get("obs_limits") or {}).get("margin_std", OBS_MARGIN_STD)
+    raise InputError(
+        "out_of_range",
+        f"{where}: observations outside the model's limits (its training range widened by {margin:g} training "
+        f"stds) in {len(dims)} dimension(s): " + "; ".join(parts) + more,
+    )
+
+
+def outside_training_range(bundle: Bundle, demos: list[Demo]) -> list[str]:
+    """Names of the observation dimensions where the demonstrations leave the training range (`obs_bounds`)."""
+    low = np.asarray(bundle.spec["obs_bounds"]["low"], np.float32)
+    high = np.asarray(bundle.spec["obs_bounds"]["high"], np.float32)
+    obs = np.concatenate([d.observations for d in demos])
+    names = bundle.spec.get("obs_names") or [f"obs[{j}]" for j in range(bundle.obs_dim)]
+    return [names[j] for j in np.flatnonzero(((obs < low) | (obs > high)).any(0))]
 
 
 def demo_digest(demos: list[Demo]) -> str:
@@ -170,16 +234,14 @@ def _losses(bundle: Bundle, params: LevelParams, batch, cfg) -> tuple[float, flo
 
 def adapt(bundle: Bundle, demonstrations: list, settings: AdaptSettings | None = None) -> AdaptedPolicy:
     """HI then LI on one (or a few) demonstrations. Deterministic for a given seed. Bad input raises InputError
-    before any work, and nothing about the bundle changes."""
-    settings = settings or AdaptSettings()
+    before any work, and nothing about the bundle changes. The result is checked before it is returned: an
+    adaptation that diverged (non-finite weights, losses or actions) raises InputError("diverged")."""
+    settings = (settings or AdaptSettings()).check()
     defaults = bundle.spec["adaptation"]
     steps = int(defaults["steps"] if settings.steps is None else settings.steps)
     lr = float(defaults["lr"] if settings.lr is None else settings.lr)
     seed = int(defaults["seed"] if settings.seed is None else settings.seed)
-    if steps < 0 or not np.isfinite(lr) or lr <= 0:
-        raise InputError("bad_settings", f"steps must be >= 0 and lr > 0 (got steps={steps}, lr={lr})")
-    if settings.levels not in ADAPT_LEVELS:
-        raise InputError("bad_settings", f"levels must be 'both', 'high' or 'low' (got {settings.levels!r})")
+    max_norm = float(defaults.get("max_grad_norm", MAX_GRAD_NORM))
     adapt_high, adapt_low = ADAPT_LEVELS[settings.levels]
     demos, clipped = validate_demos(bundle, as_demos(demonstrations), settings.clip_actions)
     cfg = replace(bundle.config, continuity=defaults["continuity"], em=defaults["em"])
@@ -187,7 +249,8 @@ def adapt(bundle: Bundle, demonstrations: list, settings: AdaptSettings | None =
     torch.manual_seed(seed)
     batch = demos_to_batch(demos, bundle.normalizer)
     before = _losses(bundle, bundle.params, batch, cfg)
-    lam = adapt_params(bundle.model, batch, cfg, steps, lr, adapt_high, adapt_low)
+    lam = adapt_params(bundle.model, batch, cfg, steps, lr, adapt_high, adapt_low, max_norm)
+    check_finite_params(lam, "the adapted weights")
     after = _losses(bundle, lam, batch, cfg)
     usage = skill_assignment(bundle.model, lam.high, batch, cfg).mul(batch.flat_mask[:, None]).sum(0)
     report = AdaptationReport(
@@ -206,8 +269,20 @@ def adapt(bundle: Bundle, demonstrations: list, settings: AdaptSettings | None =
         demo_digest=demo_digest(demos),
         clipped_actions=clipped,
         levels=settings.levels or "variant",
+        outside_training_range=outside_training_range(bundle, demos),
     )
-    return AdaptedPolicy(bundle, lam, report, backend=settings.backend)
+    if not all(math.isfinite(v) for v in (*before, *after, report.switch_rate, *report.skill_usage)):
+        raise InputError("diverged", f"adaptation diverged: non-finite losses {before} -> {after}; nothing installed")
+    policy = AdaptedPolicy(bundle, lam, report, backend=settings.backend)
+    policy.check_on(np.concatenate([d.observations for d in demos]))
+    return policy
+
+
+def check_finite_params(params: LevelParams, what: str) -> None:
+    bad = [f"{level}.{n}" for level, p in (("high", params.high), ("skills", params.skills)) for n, t in p.items()
+           if not bool(torch.isfinite(t).all())]  # fmt: skip
+    if bad:
+        raise InputError("diverged", f"{what} hold NaN or inf ({', '.join(bad[:4])}); nothing installed")
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -222,12 +297,16 @@ class AdaptedPolicy:
     ) -> None:
         self.bundle, self.params, self.report = bundle, params, report
         self.obs_dim, self.act_dim = bundle.obs_dim, bundle.act_dim
-        self._low, self._high = bundle.act_low, bundle.act_high
+        self.limits = bundle.limits
+        self._obs_low, self._obs_high = self.limits.obs_low, self.limits.obs_high
+        self._low, self._high = self.limits.act_low, self.limits.act_high
         high, skills = folded_layers(params, bundle.normalizer)
+        if not all(np.isfinite(w).all() and np.isfinite(b).all() for w, b in (*high, *skills)):
+            raise InputError("diverged", "the weights overflow float32 once the normalisation is folded in")
         self._np_high = high[:-1]
         self._np_logits = high[-1]
         self._np_skills = skills
-        self._torch = InferenceHierarchy(params, bundle.normalizer, bundle.act_low, bundle.act_high).eval()
+        self._torch = InferenceHierarchy(params, bundle.normalizer, self.limits).eval()
         self._ort = None
         self.backend_timings_us: dict[str, float] = {}
         self.backend = self._choose_backend(backend)
@@ -240,14 +319,25 @@ class AdaptedPolicy:
             obs = np.asarray(obs, dtype=np.float32)
         if obs.shape != self._shape:
             raise InputError("bad_size", f"observation has shape {obs.shape}; expected ({self.obs_dim},)")
-        # One reduction instead of an elementwise mask: NaN or inf anywhere makes the sum non-finite (so does a
-        # sum that overflows float32, i.e. values beyond ~1e37, which no robot sends).
-        if not math.isfinite(obs.sum()):
+        # One reduction instead of an elementwise mask: NaN or inf anywhere makes the sum non-finite. In float64,
+        # finite float32 values cannot overflow it.
+        if not math.isfinite(obs.sum(dtype=np.float64)):
             raise InputError("non_finite", "observation contains NaN or inf")
         return obs
 
+    def check_on(self, observations: np.ndarray) -> None:
+        """The actions on these observations are finite, by the serving backend and the batched graph (an
+        adaptation's last check)."""
+        for obs in (observations[0], observations[len(observations) // 2], observations[-1]):
+            if not np.isfinite(self._forward(np.ascontiguousarray(obs, np.float32))[0]).all():
+                raise InputError("diverged", f"the adapted policy's actions ({self.backend}) are not finite")
+        actions, _ = self.act_batch(observations)
+        if not np.isfinite(actions).all():
+            raise InputError("diverged", "the adapted policy's actions on the demonstration states are not finite")
+
     # -- backends (raw forward passes, no validation)
     def _numpy(self, obs: np.ndarray) -> tuple[np.ndarray, int]:
+        obs = np.minimum(np.maximum(obs, self._obs_low), self._obs_high)  # the identity inside the limits
         h = obs
         for w, b in self._np_high:
             h = np.maximum(h @ w + b, 0.0)
@@ -282,7 +372,7 @@ class AdaptedPolicy:
     def _onnx_bytes(self) -> bytes:
         from .export import onnx_model
 
-        return onnx_model(self.params, self.bundle.normalizer, self._low, self._high).SerializeToString()
+        return onnx_model(self.params, self.bundle.normalizer, self.limits).SerializeToString()
 
     def _available(self) -> list[str]:
         try:
@@ -314,8 +404,12 @@ class AdaptedPolicy:
 
     # -- the policy interface
     def act(self, obs) -> tuple[np.ndarray, int]:
-        """One observation -> (action clipped to the bounds, chosen skill)."""
-        return self._forward(self._check(obs))
+        """One observation -> (action clipped to the bounds, chosen skill). The observation is clamped to the
+        bundle's limits first; an action that is not finite is never returned (InputError "bad_action")."""
+        action, skill = self._forward(self._check(obs))
+        if not math.isfinite(action.sum(dtype=np.float64)):
+            raise InputError("bad_action", "the policy produced a non-finite action; hold")
+        return action, skill
 
     def act_batch(self, obs) -> tuple[np.ndarray, np.ndarray]:
         """Many observations [N, obs_dim] -> (actions [N, act_dim], skills [N])."""
@@ -326,7 +420,7 @@ class AdaptedPolicy:
             raise InputError("non_finite", "observations contain NaN or inf")
         with torch.inference_mode():
             action, skill, _ = self._torch(torch.from_numpy(obs))
-        return action.numpy(), skill.numpy()
+        return action.numpy(), skill.numpy()  # check_on() checks these at adaptation time
 
     def save(self, out: str | Path, name: str | None = None) -> Path:
         """This policy as a bundle of its own (runs with onnxruntime alone), with its parent's provenance."""

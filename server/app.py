@@ -1,8 +1,10 @@
 """The policy server: FastAPI for registration and adaptation, Zenoh for actions (docs/protocol.md).
 
 One process. The Zenoh session is opened in the app's lifespan. Adaptation runs in a worker thread, never on
-the event loop and never on the act path; its result is installed for the robot atomically with a new version
-number, and a rejected or failed adaptation leaves the previous policy serving.
+the event loop and never on the act path; its result is checked (finite weights, losses and actions) and only
+then installed for the robot atomically with a new version number; a rejected, refused or failed adaptation
+leaves the previous policy serving. Every request body is read by one size- and time-limited reader, parsed
+with bounds and validated against the schema the OpenAPI document shows; every error is JSON {error, detail}.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import json
 import logging
 import time
 import uuid
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
@@ -21,15 +24,31 @@ from typing import Any
 
 import zenoh
 from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse, PlainTextResponse
+from starlette.datastructures import Headers
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.formparsers import MultiPartException, MultiPartParser
 
 from dmil_deploy.bundle import Bundle
-from dmil_deploy.runtime import AdaptSettings, InputError, adapt, validate_demos
+from dmil_deploy.runtime import InputError, adapt, validate_demos
 
 from .metrics import Metrics
 from .models import Registry, Robot, ServerError
-from .uploads import demos_from_hdf5, demos_from_json, demos_from_npz, parse_settings
-from .zenoh_io import ZenohServer, robot_spec, zenoh_config
+from .uploads import (
+    ADAPT_MULTIPART_SCHEMA,
+    AdaptBody,
+    RegisterBody,
+    RollbackBody,
+    adapt_settings,
+    demos_from_hdf5,
+    demos_from_json,
+    demos_from_npz,
+    parse_json,
+    validated,
+)
+from .zenoh_io import ZenohServer, obs_limits_dict, robot_spec, zenoh_config
 
 log = logging.getLogger("dmil.server")
 
@@ -45,12 +64,24 @@ class ServerSettings:
     zenoh_config_file: str | None = None
     keep_versions: int = 5
     max_body_bytes: int = 64 * 1024 * 1024
+    body_timeout_s: float = 10.0  # the longest wait for the next chunk of a request body
     server_id: str = field(default_factory=lambda: uuid.uuid4().hex[:12])
     adapt_workers: int = 1
 
 
+HTTP_CODES = {404: "not_found", 405: "method_not_allowed"}
+
+
 def error_response(status: int, code: str, detail: str) -> JSONResponse:
     return JSONResponse({"error": code, "detail": detail}, status_code=status)
+
+
+def body_schema(schema: type, multipart: dict | None = None) -> dict:
+    """`openapi_extra` documenting a body that the handler reads itself (size- and time-limited)."""
+    content: dict[str, Any] = {"application/json": {"schema": {"$ref": f"#/components/schemas/{schema.__name__}"}}}
+    if multipart:
+        content["multipart/form-data"] = {"schema": multipart}
+    return {"requestBody": {"required": True, "content": content}}
 
 
 def create_app(settings: ServerSettings) -> FastAPI:
@@ -69,10 +100,12 @@ def create_app(settings: ServerSettings) -> FastAPI:
             zs.serve(robot)
         app.state.registry, app.state.zenoh = registry, zs
         app.state.executor = ThreadPoolExecutor(settings.adapt_workers, thread_name_prefix="adapt")
+        failed = sum(r.failure is not None for r in registry.robots.values())
         log.info(
-            "serving models %s, %d robots restored, server id %s",
+            "serving models %s, %d robots restored (%d set aside as failed), server id %s",
             sorted(settings.bundles),
-            len(registry.robots),
+            len(registry.robots) - failed,
+            failed,
             settings.server_id,
         )
         try:
@@ -90,10 +123,43 @@ def create_app(settings: ServerSettings) -> FastAPI:
         "(dmil/@v1/robots/<id>/act). See docs/protocol.md.",
     )
 
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+            schemas = doc.setdefault("components", {}).setdefault("schemas", {})
+            for model in (AdaptBody, RegisterBody, RollbackBody):
+                schema = model.model_json_schema(ref_template="#/components/schemas/{model}")
+                schemas.update(schema.pop("$defs", {}))
+                schemas[model.__name__] = schema
+            app.openapi_schema = doc
+        return app.openapi_schema
+
+    app.openapi = openapi
+
+    # ------------------------------------------------------------------------------------------ errors
     @app.exception_handler(ServerError)
     async def on_server_error(request: Request, err: ServerError):
         metrics.error(err.code)
         return error_response(err.status, err.code, err.detail)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def on_http_error(request: Request, err: StarletteHTTPException):
+        code = HTTP_CODES.get(err.status_code, f"http_{err.status_code}")
+        metrics.error(code)
+        detail = f"{request.method} {request.url.path}: {err.detail}"
+        return JSONResponse({"error": code, "detail": detail}, status_code=err.status_code, headers=err.headers)
+
+    @app.exception_handler(RequestValidationError)
+    async def on_validation_error(request: Request, err: RequestValidationError):
+        metrics.error("bad_request")
+        first = err.errors()[0] if err.errors() else {"loc": (), "msg": "invalid request"}
+        return error_response(422, "bad_request", f"{'.'.join(map(str, first['loc']))}: {first['msg']}")
+
+    @app.exception_handler(Exception)
+    async def on_unexpected(request: Request, err: Exception):
+        metrics.error("internal")
+        log.exception("unexpected error in %s %s", request.method, request.url.path)
+        return error_response(500, "internal", f"unexpected server error ({type(err).__name__}); it is logged")
 
     def authorize(request: Request) -> None:
         if settings.token is None:
@@ -106,6 +172,22 @@ def create_app(settings: ServerSettings) -> FastAPI:
 
     def registry(request: Request) -> Registry:
         return request.app.state.registry
+
+    async def in_thread(fn: Callable, *args):
+        """Lifecycle operations write files and wait for a robot's lock: off the event loop."""
+        return await asyncio.get_running_loop().run_in_executor(None, fn, *args)
+
+    async def json_body(request: Request, schema: type, required: bool = True):
+        body = await read_body(request, settings.max_body_bytes, settings.body_timeout_s)
+        if not body and not required:
+            return schema()
+        ctype = request.headers.get("content-type", "")
+        if not ctype.startswith("application/json"):
+            raise ServerError(415, "unsupported_media_type", f"send application/json, not {ctype or 'nothing'!r}")
+        data = parse_json(body)
+        if not isinstance(data, dict):
+            raise ServerError(422, "bad_json", "the body must be a JSON object")
+        return validated(schema, data)
 
     # ------------------------------------------------------------------------------------------ health, models
     @app.get("/v2/health/live")
@@ -132,17 +214,17 @@ def create_app(settings: ServerSettings) -> FastAPI:
     # ------------------------------------------------------------------------------------------ robots
     @app.get("/robots")
     async def robots(request: Request):
-        return {"robots": [r.describe() for r in registry(request).robots.values()]}
+        return {"robots": [r.describe() for r in list(registry(request).robots.values())]}
 
     @app.get("/robots/{robot_id}")
     async def get_robot(robot_id: str, request: Request):
         return registry(request).robot(robot_id).describe()
 
-    @app.put("/robots/{robot_id}")
+    @app.put("/robots/{robot_id}", openapi_extra=body_schema(RegisterBody))
     async def put_robot(robot_id: str, request: Request):
         authorize(request)
-        body = await read_json(request, settings.max_body_bytes, required=False)
-        robot, created = registry(request).register(robot_id, body.get("model"))
+        body = await json_body(request, RegisterBody, required=False)
+        robot, created = await in_thread(registry(request).register, robot_id, body.model)
         request.app.state.zenoh.serve(robot)
         return JSONResponse(robot.describe(), status_code=201 if created else 200)
 
@@ -150,48 +232,46 @@ def create_app(settings: ServerSettings) -> FastAPI:
     async def delete_robot(robot_id: str, request: Request):
         authorize(request)
         robot = registry(request).robot(robot_id)
-        if robot.adapting:
-            raise ServerError(409, "adapting", f"robot {robot_id!r} is adapting; try again when it is done")
-        request.app.state.zenoh.unserve(robot_id)
-        registry(request).delete(robot)
+        await in_thread(registry(request).delete, robot)
+        request.app.state.zenoh.unserve(robot)
         return {"deleted": robot_id}
 
-    @app.post("/robots/{robot_id}/rollback")
+    @app.post("/robots/{robot_id}/rollback", openapi_extra=body_schema(RollbackBody))
     async def rollback(robot_id: str, request: Request):
         authorize(request)
-        body = await read_json(request, settings.max_body_bytes)
-        if not isinstance(body.get("version"), int):
-            raise ServerError(422, "bad_request", 'send {"version": <int>} (0 = the base hierarchy)')
-        robot = registry(request).robot(robot_id)
-        await asyncio.get_running_loop().run_in_executor(None, registry(request).rollback, robot, body["version"])
+        body = await json_body(request, RollbackBody)
+        robot = registry(request).serving(robot_id)
+        await in_thread(registry(request).rollback, robot, body.version)
         return robot.describe()
 
-    def set_stopped(robot_id: str, request: Request, stopped: bool) -> dict[str, Any]:
+    async def set_stopped(robot_id: str, request: Request, stopped: bool) -> dict[str, Any]:
         authorize(request)
-        robot = registry(request).robot(robot_id)
-        registry(request).set_stopped(robot, stopped)
+        robot = registry(request).serving(robot_id)
+        await in_thread(registry(request).set_stopped, robot, stopped)
         return robot.describe()
 
     @app.post("/robots/{robot_id}/stop")
     async def stop(robot_id: str, request: Request):
         """The robot gets its hold action (with "stopped": true) until resumed."""
-        return set_stopped(robot_id, request, True)
+        return await set_stopped(robot_id, request, True)
 
     @app.post("/robots/{robot_id}/resume")
     async def resume(robot_id: str, request: Request):
-        return set_stopped(robot_id, request, False)
+        return await set_stopped(robot_id, request, False)
 
     @app.get("/robots/{robot_id}/spec")
     async def get_spec(robot_id: str, request: Request):
-        return robot_spec(registry(request), registry(request).robot(robot_id))
+        return robot_spec(registry(request), registry(request).serving(robot_id))
 
     # ------------------------------------------------------------------------------------------ adaptation
-    @app.post("/adapt")
+    @app.post("/adapt", openapi_extra=body_schema(AdaptBody, ADAPT_MULTIPART_SCHEMA))
     async def post_adapt(request: Request):
         authorize(request)
         reg = registry(request)
-        robot_id, model_name, demos, raw_settings = await parse_adapt_request(request, reg, settings.max_body_bytes)
+        robot_id, model_name, demos, opts = await parse_adapt_request(request, reg, settings)
         existing = reg.robots.get(robot_id)
+        if existing is not None:
+            reg.serving(robot_id)  # a robot set aside at start-up must be deleted first
         name = existing.model if existing is not None and model_name is None else reg.model(model_name)
         if existing is not None and existing.model != name:
             raise ServerError(
@@ -199,11 +279,10 @@ def create_app(settings: ServerSettings) -> FastAPI:
             )
         bundle = reg.models[name]
         try:
-            validate_demos(bundle, demos, clip_actions=False)  # cheap, before registering anything
+            validate_demos(bundle, demos, clip_actions=opts.clip_actions)  # cheap, before registering anything
         except InputError as err:
             raise ServerError(422, err.code, err.detail) from err
-        opts = AdaptSettings(**parse_settings(raw_settings))
-        robot, _ = reg.register(robot_id, name)
+        robot, _ = await in_thread(reg.register, robot_id, name)
         request.app.state.zenoh.serve(robot)
         claim(robot)
         start = time.perf_counter()
@@ -211,10 +290,14 @@ def create_app(settings: ServerSettings) -> FastAPI:
             loop = asyncio.get_running_loop()
             policy = await loop.run_in_executor(request.app.state.executor, adapt, bundle, demos, opts)
             report = policy.report.to_dict()
+            json.dumps(report, allow_nan=False)  # what is answered and persisted must be plain JSON
             version = await loop.run_in_executor(request.app.state.executor, reg.install, robot, policy, report)
         except InputError as err:
-            metrics.adaptation("rejected")
+            metrics.adaptation("refused" if err.code == "diverged" else "rejected")
             raise ServerError(422, err.code, err.detail) from err
+        except ServerError:
+            metrics.adaptation("failed")
+            raise
         except Exception:
             metrics.adaptation("failed")
             log.exception("adaptation of robot %s failed; the previous policy keeps serving", robot_id)
@@ -236,92 +319,100 @@ def claim(robot: Robot) -> None:
         robot.adapting = True
 
 
-DRAIN_LIMIT = 256 * 1024 * 1024  # an oversized body is read and dropped up to this, so the client sees the 413
+def declared_length(request: Request) -> int | None:
+    declared = request.headers.get("content-length")
+    if declared is None:
+        return None
+    if not declared.isascii() or not declared.isdigit() or len(declared) > 18:
+        raise ServerError(400, "bad_request", f"Content-Length {declared!r:.40} is not a byte count")
+    return int(declared)
 
 
-async def too_large(request: Request, limit: int, declared: str | None) -> ServerError:
-    drained = 0
-    async for chunk in request.stream():
-        drained += len(chunk)
-        if drained > DRAIN_LIMIT:
-            break
-    size = f"{declared} bytes" if declared else "the request body"
+def too_large(limit: int, size: str) -> ServerError:
     return ServerError(413, "too_large", f"{size} exceeds the limit of {limit} bytes (--max-body-mb)")
 
 
-async def read_body(request: Request, limit: int) -> bytes:
-    declared = request.headers.get("content-length")
-    if declared is not None and declared.isdigit() and int(declared) > limit:
-        raise await too_large(request, limit, declared)
+async def read_body(request: Request, limit: int, idle_timeout: float) -> bytes:
+    """The request body, at most `limit` bytes whether its length is declared or it is chunked, with at most
+    `idle_timeout` seconds between chunks. An over-long declared length is refused before any of it is read
+    (the connection then closes)."""
+    declared = declared_length(request)
+    if declared is not None and declared > limit:
+        raise too_large(limit, f"the declared body of {declared} bytes")
     chunks, size = [], 0
-    async for chunk in request.stream():
+    stream = request.stream().__aiter__()
+    while True:
+        try:
+            chunk = await asyncio.wait_for(stream.__anext__(), idle_timeout)
+        except StopAsyncIteration:
+            break
+        except TimeoutError:
+            expected = f" of the {declared} declared" if declared is not None else ""
+            raise ServerError(
+                408, "body_timeout", f"received {size} bytes{expected}, then nothing for {idle_timeout:g} s"
+            ) from None
         size += len(chunk)
         if size > limit:
-            raise await too_large(request, limit, declared)
+            raise too_large(limit, "the request body")
         chunks.append(chunk)
     body = b"".join(chunks)
-    if declared is not None and declared.isdigit() and len(body) != int(declared):
+    if declared is not None and len(body) != declared:
         raise ServerError(400, "truncated", f"body has {len(body)} of the {declared} bytes declared")
     return body
 
 
-async def read_json(request: Request, limit: int, required: bool = True) -> dict[str, Any]:
-    body = await read_body(request, limit)
-    if not body and not required:
-        return {}
-    ctype = request.headers.get("content-type", "")
-    if not ctype.startswith("application/json"):
-        raise ServerError(415, "unsupported_media_type", f"send application/json, not {ctype or 'nothing'!r}")
+async def parse_multipart(request: Request, body: bytes, limit: int):
+    async def stream():
+        yield body
+
     try:
-        data = json.loads(body)
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise ServerError(422, "bad_json", f"the body is not valid JSON ({err})") from err
-    if not isinstance(data, dict):
-        raise ServerError(422, "bad_json", "the body must be a JSON object")
-    return data
+        return await MultiPartParser(Headers(scope=request.scope), stream(), max_part_size=limit).parse()
+    except (MultiPartException, ValueError, KeyError) as err:
+        raise ServerError(422, "bad_multipart", f"the multipart body cannot be parsed ({err})") from err
 
 
-async def parse_adapt_request(request: Request, reg: Registry, limit: int):
-    """(robot_id, model or None, demos, settings) from a JSON body or a multipart upload."""
+async def parse_adapt_request(request: Request, reg: Registry, settings: ServerSettings):
+    """(robot_id, model or None, demos, AdaptSettings) from a JSON body or a multipart upload."""
     ctype = request.headers.get("content-type", "")
+    limit = settings.max_body_bytes
+    if not ctype.startswith(("application/json", "multipart/form-data")):
+        raise ServerError(
+            415,
+            "unsupported_media_type",
+            f"POST /adapt takes application/json or multipart/form-data, not {ctype or 'nothing'!r}",
+        )
+    body = await read_body(request, limit, settings.body_timeout_s)
     if ctype.startswith("application/json"):
-        body = await read_json(request, limit)
-        robot_id = body.get("robot_id")
-        if not isinstance(robot_id, str):
+        data = parse_json(body)
+        if not isinstance(data, dict):
+            raise ServerError(422, "bad_json", "the body must be a JSON object")
+        if not isinstance(data.get("robot_id"), str):
             raise ServerError(422, "bad_request", "'robot_id' (a string) is required")
-        if "demonstrations" not in body:
-            raise ServerError(422, "empty", "'demonstrations' is required (a list of {observations, actions})")
-        return robot_id, body.get("model"), demos_from_json(body["demonstrations"]), body.get("settings")
-    if ctype.startswith("multipart/form-data"):
-        declared = request.headers.get("content-length")
-        if declared is not None and declared.isdigit() and int(declared) > limit:
-            raise await too_large(request, limit, declared)
-        try:
-            form = await request.form(max_part_size=limit)
-        except Exception as err:
-            raise ServerError(422, "bad_multipart", f"the multipart body cannot be parsed ({err})") from err
-        robot_id, upload = form.get("robot_id"), form.get("file")
-        if not isinstance(robot_id, str):
-            raise ServerError(422, "bad_request", "form field 'robot_id' is required")
-        if upload is None or isinstance(upload, str):
-            raise ServerError(422, "empty", "form field 'file' (an .npz or .hdf5 upload) is required")
-        data = await upload.read()
-        model = form.get("model") if isinstance(form.get("model"), str) else None
-        filename = (upload.filename or "").lower()
-        if filename.endswith((".hdf5", ".h5")):
-            existing = reg.robots.get(robot_id)
-            name = existing.model if existing is not None and model is None else reg.model(model)
-            demos = demos_from_hdf5(data, reg.models[name].spec["obs_keys"])
-        elif filename.endswith(".npz"):
-            demos = demos_from_npz(data)
-        else:
-            raise ServerError(415, "unsupported_media_type", f"upload an .npz or .hdf5 file, not {filename!r}")
-        return robot_id, model, demos, form.get("settings")
-    raise ServerError(
-        415,
-        "unsupported_media_type",
-        f"POST /adapt takes application/json or multipart/form-data, not {ctype or 'nothing'!r}",
-    )
+        parsed = validated(AdaptBody, data)
+        return parsed.robot_id, parsed.model, demos_from_json(parsed.demonstrations), adapt_settings(parsed.settings)
+    form = await parse_multipart(request, body, limit)
+    robot_id, upload, model = form.get("robot_id"), form.get("file"), form.get("model")
+    if not isinstance(robot_id, str):
+        raise ServerError(422, "bad_request", "form field 'robot_id' is required")
+    if model is not None and not isinstance(model, str):
+        raise ServerError(422, "bad_request", "form field 'model' must be text")
+    if upload is None or isinstance(upload, str):
+        raise ServerError(422, "empty", "form field 'file' (an .npz or .hdf5 upload) is required")
+    settings_field = form.get("settings")
+    if settings_field is not None and not isinstance(settings_field, str):
+        raise ServerError(422, "bad_settings", "form field 'settings' must be JSON text")
+    opts = adapt_settings(settings_field)
+    data = await upload.read()
+    filename = (upload.filename or "").lower()
+    if filename.endswith((".hdf5", ".h5")):
+        existing = reg.robots.get(robot_id)
+        name = existing.model if existing is not None and existing.model and model is None else reg.model(model)
+        demos = demos_from_hdf5(data, reg.models[name].spec["obs_keys"], limit)
+    elif filename.endswith(".npz"):
+        demos = demos_from_npz(data, limit)
+    else:
+        raise ServerError(415, "unsupported_media_type", f"upload an .npz or .hdf5 file, not {filename!r:.80}")
+    return robot_id, model, demos, opts
 
 
 def model_metadata(bundle: Bundle) -> dict[str, Any]:
@@ -337,16 +428,20 @@ def model_metadata(bundle: Bundle) -> dict[str, Any]:
             {"name": "skill_probs", "datatype": "FP32", "shape": [-1, spec["num_skills"]]},
         ],
         "parameters": {
-            k: spec[k]
-            for k in (
-                "embodiment",
-                "control_rate_hz",
-                "num_skills",
-                "obs_keys",
-                "channels",
-                "hold_action",
-                "act_bounds",
-                "adaptation",
-            )
+            **{
+                k: spec[k]
+                for k in (
+                    "embodiment",
+                    "control_rate_hz",
+                    "num_skills",
+                    "obs_keys",
+                    "channels",
+                    "hold_action",
+                    "obs_bounds",
+                    "act_bounds",
+                    "adaptation",
+                )
+            },
+            "obs_limits": obs_limits_dict(bundle),
         },
     }

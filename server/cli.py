@@ -50,6 +50,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="largest accepted request body in MiB (env DMIL_MAX_BODY_MB)",
     )
     p.add_argument(
+        "--body-timeout-s",
+        type=float,
+        default=float(os.environ.get("DMIL_BODY_TIMEOUT_S", "10")),
+        help="longest wait for the next chunk of a request body before answering 408 (env DMIL_BODY_TIMEOUT_S)",
+    )
+    p.add_argument(
         "--zenoh-mode",
         default=os.environ.get("DMIL_ZENOH_MODE", "peer"),
         choices=["peer", "client", "router"],
@@ -143,6 +149,7 @@ def main(argv: list[str] | None = None) -> int:
         zenoh_config_file=args.zenoh_config,
         keep_versions=args.keep_versions,
         max_body_bytes=int(args.max_body_mb * 1024 * 1024),
+        body_timeout_s=args.body_timeout_s,
     )
     uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level.lower())
     return 0

@@ -5,6 +5,11 @@
 
 A version's weights are written and fsynced before robot.json names it, so a kill -9 at any moment leaves
 robot.json pointing at a version that is complete on disk. Only the last `keep_versions` versions are kept.
+
+Each robot stands alone: at start-up a robot whose state cannot be read, does not match its model, or points
+outside the state directory is set aside as `failed` (with the reason), and every other robot is served. The
+lifecycle operations of one robot (install, rollback, stop/resume, delete) hold that robot's `ops` lock, so
+they never interleave; an operation on a robot that was deleted meanwhile is refused.
 """
 
 from __future__ import annotations
@@ -12,6 +17,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 import threading
 import time
 from dataclasses import dataclass, field
@@ -19,12 +25,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from dmil_deploy.bundle import Bundle, bundle_from_parts
 from dmil_deploy.runtime import AdaptedPolicy, base_policy
 
-ROBOT_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+ROBOT_ID = re.compile(r"[A-Za-z0-9_-]{1,64}")  # matched with fullmatch (`$` would let a final newline through)
 
 
 class ServerError(Exception):
@@ -33,6 +40,10 @@ class ServerError(Exception):
     def __init__(self, status: int, code: str, detail: str) -> None:
         super().__init__(detail)
         self.status, self.code, self.detail = status, code, detail
+
+
+class StateError(ValueError):
+    """A robot's persisted state that cannot be served; the message says why."""
 
 
 @dataclass
@@ -46,35 +57,43 @@ class Active:
 @dataclass
 class Robot:
     robot_id: str
-    model: str
-    active: Active
+    model: str | None
+    active: Active | None  # None only for a failed robot
     stopped: bool = False
     adapting: bool = False
     history: list[dict[str, Any]] = field(default_factory=list)
     last_action: np.ndarray | None = None  # what the robot was last sent (its gripper value is held)
-    lock: threading.Lock = field(default_factory=threading.Lock)
+    failure: str | None = None  # why a restored robot is set aside (it is then never served)
+    deleted: bool = False
+    lock: threading.Lock = field(default_factory=threading.Lock)  # the adapting claim
+    ops: threading.Lock = field(default_factory=threading.Lock)  # one lifecycle operation at a time
 
     @property
     def state(self) -> str:
+        if self.failure is not None:
+            return "failed"
         return "stopped" if self.stopped else ("adapting" if self.adapting else "serving")
 
     def describe(self) -> dict[str, Any]:
-        return {
+        out = {
             "robot_id": self.robot_id,
             "model": self.model,
-            "version": self.active.version,
+            "version": self.active.version if self.active else None,
             "state": self.state,
             "stopped": self.stopped,
-            "backend": self.active.policy.backend,
+            "backend": self.active.policy.backend if self.active else None,
             "history": self.history,
         }
+        if self.failure is not None:
+            out["reason"] = self.failure
+        return out
 
 
-def atomic_write(path: Path, data: bytes) -> None:
+def atomic_write(path: Path, write) -> None:
+    """`write(tmp_path)`, fsync, rename over `path`, fsync the directory: a crash leaves the old or the new file."""
     tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
+    write(tmp)
+    with open(tmp, "rb") as f:
         os.fsync(f.fileno())
     os.replace(tmp, path)
     fd = os.open(path.parent, os.O_RDONLY)
@@ -93,15 +112,18 @@ class Registry:
         self.state_dir = Path(state_dir)
         self.keep_versions = max(1, keep_versions)
         self.robots: dict[str, Robot] = {}
-        self.lock = threading.Lock()
+        self.lock = threading.Lock()  # membership of `robots`
         (self.state_dir / "robots").mkdir(parents=True, exist_ok=True)
+        self.root = (self.state_dir / "robots").resolve()
 
     # -- lookups
-    def model(self, name: str | None) -> str:
+    def model(self, name: Any) -> str:
         if name is None:
             if len(self.models) == 1:
                 return next(iter(self.models))
             raise ServerError(422, "model_required", f"several models are loaded ({sorted(self.models)}): name one")
+        if not isinstance(name, str):
+            raise ServerError(422, "bad_request", f"'model' must be a model name (a string), not {name!r:.80}")
         if name not in self.models:
             raise ServerError(404, "unknown_model", f"no model {name!r} is loaded (loaded: {sorted(self.models)})")
         return name
@@ -113,6 +135,10 @@ class Registry:
             raise ServerError(404, "unknown_robot", f"robot {robot_id!r} is not registered on this server")
         return robot
 
+    def serving(self, robot_id: str) -> Robot:
+        """The robot, refusing one that was set aside at start-up."""
+        return usable(self.robot(robot_id))
+
     # -- changes
     def register(self, robot_id: str, model: str | None) -> tuple[Robot, bool]:
         """Bind a robot to a model (the binding persists). Returns (robot, created)."""
@@ -121,6 +147,7 @@ class Registry:
         with self.lock:
             robot = self.robots.get(robot_id)
             if robot is not None:
+                usable(robot)
                 if model is not None and robot.model != name:
                     raise ServerError(
                         409,
@@ -129,45 +156,45 @@ class Registry:
                     )
                 return robot, False
             robot = Robot(robot_id, name, Active(0, self.base[name]))
-            self.robots[robot_id] = robot
+            self._dir(robot_id).mkdir(exist_ok=True)
             self._persist(robot)
+            self.robots[robot_id] = robot
             return robot, True
 
     def install(self, robot: Robot, policy: AdaptedPolicy, report: dict[str, Any]) -> int:
         """Persist the adapted weights, then switch the robot to them."""
-        version = max([h["version"] for h in robot.history], default=0) + 1
-        tensors = {f"high.{k}": v.contiguous() for k, v in policy.params.high.items()}
-        tensors |= {f"skills.{k}": v.contiguous() for k, v in policy.params.skills.items()}
-        path = self._dir(robot.robot_id) / f"v{version}.safetensors"
-        tmp = path.with_name(f".{path.name}.tmp")
-        save_file(tensors, str(tmp))
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-        entry = {"version": version, "created": time.time(), "report": report}
-        with robot.lock:
+        with robot.ops:
+            self._alive(robot)
+            version = max([h["version"] for h in robot.history], default=0) + 1
+            tensors = {f"high.{k}": v.contiguous() for k, v in policy.params.high.items()}
+            tensors |= {f"skills.{k}": v.contiguous() for k, v in policy.params.skills.items()}
+            atomic_write(self._dir(robot.robot_id) / f"v{version}.safetensors", lambda p: save_file(tensors, str(p)))
+            entry = {"version": version, "created": time.time(), "report": report}
+            previous = robot.active, list(robot.history)
             robot.history.append(entry)
-            previous = robot.active
             robot.active = Active(version, policy)
             try:
                 self._persist(robot)
             except Exception:
-                robot.history.pop()
-                robot.active = previous
+                robot.active, robot.history = previous
                 raise
-        self._prune(robot)
+            self._prune(robot)
         return version
 
     def rollback(self, robot: Robot, version: int) -> None:
-        kept = {h["version"] for h in robot.history}
-        if version != 0 and version not in kept:
-            raise ServerError(
-                404,
-                "unknown_version",
-                f"robot {robot.robot_id!r} has no version {version} (kept: {[0, *sorted(kept)]})",
-            )
-        policy = self.base[robot.model] if version == 0 else self._load_version(robot.robot_id, robot.model, version)
-        with robot.lock:
+        with robot.ops:
+            self._alive(robot)
+            kept = {h["version"] for h in robot.history}
+            if version != 0 and version not in kept:
+                raise ServerError(
+                    404,
+                    "unknown_version",
+                    f"robot {robot.robot_id!r} has no version {version} (kept: {[0, *sorted(kept)]})",
+                )
+            try:
+                policy = self._policy(robot.robot_id, robot.model, version)
+            except StateError as err:
+                raise ServerError(409, "version_unreadable", f"version {version} cannot be served: {err}") from err
             previous = robot.active
             robot.active = Active(version, policy)
             try:
@@ -177,23 +204,37 @@ class Registry:
                 raise
 
     def set_stopped(self, robot: Robot, stopped: bool) -> None:
-        with robot.lock:
-            robot.stopped = stopped
-            self._persist(robot)
+        with robot.ops:
+            self._alive(robot)
+            previous, robot.stopped = robot.stopped, stopped
+            try:
+                self._persist(robot)
+            except Exception:
+                robot.stopped = previous
+                raise
 
     def delete(self, robot: Robot) -> None:
-        with self.lock:
-            self.robots.pop(robot.robot_id, None)
+        with robot.ops:
+            self._alive(robot)
+            if robot.adapting:
+                raise ServerError(409, "adapting", f"robot {robot.robot_id!r} is adapting; try again when it is done")
+            robot.deleted = True
+            with self.lock:
+                if self.robots.get(robot.robot_id) is robot:
+                    del self.robots[robot.robot_id]
             d = self._dir(robot.robot_id)
-            for p in d.glob("*"):
-                p.unlink()
-            d.rmdir()
+            if d.is_symlink():  # a failed robot whose directory pointed elsewhere: remove the link only
+                d.unlink()
+            else:
+                shutil.rmtree(d, ignore_errors=True)
+
+    def _alive(self, robot: Robot) -> None:
+        if robot.deleted:
+            raise ServerError(404, "unknown_robot", f"robot {robot.robot_id!r} was deleted meanwhile")
 
     # -- persistence
     def _dir(self, robot_id: str) -> Path:
-        d = self.state_dir / "robots" / robot_id
-        d.mkdir(parents=True, exist_ok=True)
-        return d
+        return self.state_dir / "robots" / robot_id
 
     def _persist(self, robot: Robot) -> None:
         meta = {
@@ -203,51 +244,123 @@ class Registry:
             "stopped": robot.stopped,
             "history": robot.history,
         }
-        atomic_write(self._dir(robot.robot_id) / "robot.json", json.dumps(meta, indent=1).encode())
+        data = json.dumps(meta, indent=1, allow_nan=False).encode()  # never a NaN literal a restart cannot read
+        atomic_write(self._dir(robot.robot_id) / "robot.json", lambda p: p.write_bytes(data))
 
     def _prune(self, robot: Robot) -> None:
-        with robot.lock:
-            versions = sorted(h["version"] for h in robot.history)
-            drop = [v for v in versions[: -self.keep_versions] if v != robot.active.version]
-            if not drop:
-                return
-            robot.history = [h for h in robot.history if h["version"] not in drop]
-            self._persist(robot)
+        versions = sorted(h["version"] for h in robot.history)
+        drop = [v for v in versions[: -self.keep_versions] if v != robot.active.version]
+        if not drop:
+            return
+        robot.history = [h for h in robot.history if h["version"] not in drop]
+        self._persist(robot)
         for v in drop:
             (self._dir(robot.robot_id) / f"v{v}.safetensors").unlink(missing_ok=True)
 
-    def _load_version(self, robot_id: str, model: str, version: int) -> AdaptedPolicy:
+    def _policy(self, robot_id: str, model: str, version: int) -> AdaptedPolicy:
+        """The policy of a robot's version, checked (raises StateError saying why it cannot be served)."""
+        if version == 0:
+            return self.base[model]
+        path = self._inside(self._dir(robot_id) / f"v{version}.safetensors")
+        if not path.is_file():
+            raise StateError(f"the weights of version {version} ({path.name}) are missing")
         bundle = self.models[model]
-        tensors = load_file(str(self._dir(robot_id) / f"v{version}.safetensors"))
-        adapted = bundle_from_parts(bundle.spec, tensors)
-        return AdaptedPolicy(bundle, adapted.params)
+        try:
+            adapted = bundle_from_parts(bundle.spec, load_file(str(path)))
+            return AdaptedPolicy(bundle, adapted.params, backend=self.base[model].backend)
+        except (SafetensorError, OSError, ValueError) as err:  # BundleError and InputError are ValueErrors
+            raise StateError(f"{path.name} cannot be served with model {model!r}: {err}") from err
+
+    def _inside(self, path: Path) -> Path:
+        resolved = path.resolve()
+        if not resolved.is_relative_to(self.root):
+            raise StateError(f"{path} points outside the state directory ({resolved})")
+        return resolved
 
     def restore(self) -> list[str]:
-        """Reload every persisted robot at its last committed version. Returns warnings."""
+        """Reload every persisted robot at its last committed version; a robot that cannot be is set aside as
+        failed. Returns one warning per robot set aside or skipped."""
         warnings = []
-        for meta_path in sorted((self.state_dir / "robots").glob("*/robot.json")):
-            meta = json.loads(meta_path.read_text())
-            for tmp in meta_path.parent.glob(".*.tmp"):  # a write that a crash interrupted
-                tmp.unlink()
-            if meta["model"] not in self.models:
-                warnings.append(f"robot {meta['robot_id']!r}: model {meta['model']!r} is not loaded; not served")
+        for robot_dir in sorted((self.state_dir / "robots").iterdir()):
+            robot_id = robot_dir.name
+            if not robot_dir.is_dir() or robot_id.startswith("."):
                 continue
-            version = int(meta["version"])
-            policy = (
-                self.base[meta["model"]]
-                if version == 0
-                else self._load_version(meta["robot_id"], meta["model"], version)
-            )
-            self.robots[meta["robot_id"]] = Robot(
-                meta["robot_id"],
-                meta["model"],
-                Active(version, policy),
-                stopped=bool(meta["stopped"]),
-                history=meta["history"],
-            )
+            if not ROBOT_ID.fullmatch(robot_id):
+                warnings.append(f"{robot_dir}: not a robot id ([A-Za-z0-9_-]{{1,64}}); ignored")
+                continue
+            try:
+                robot = self._restore_one(robot_id)
+            except StateError as err:
+                meta = _read_json_quietly(robot_dir / "robot.json")
+                model = meta.get("model") if isinstance(meta.get("model"), str) else None
+                robot = Robot(robot_id, model, None, failure=str(err))
+                warnings.append(f"robot {robot_id!r} set aside (state: failed): {err}")
+            self.robots[robot_id] = robot
         return warnings
 
+    def _restore_one(self, robot_id: str) -> Robot:
+        robot_dir = self._inside(self._dir(robot_id))
+        for tmp in robot_dir.glob(".*.tmp"):  # a write that a crash interrupted
+            tmp.unlink()
+        meta = read_robot_json(self._inside(robot_dir / "robot.json"), robot_id)
+        if meta["model"] not in self.models:
+            raise StateError(f"its model {meta['model']!r} is not loaded (loaded: {sorted(self.models)})")
+        policy = self._policy(robot_id, meta["model"], meta["version"])
+        return Robot(
+            robot_id,
+            meta["model"],
+            Active(meta["version"], policy),
+            stopped=meta["stopped"],
+            history=meta["history"],
+        )
 
-def check_robot_id(robot_id: str) -> None:
-    if not ROBOT_ID.match(robot_id):
-        raise ServerError(422, "bad_robot_id", f"robot id {robot_id!r} must match [A-Za-z0-9_-]{{1,64}}")
+
+def read_robot_json(path: Path, robot_id: str) -> dict[str, Any]:
+    """robot.json, checked field by field (raises StateError)."""
+    if not path.is_file():
+        raise StateError("robot.json is missing")
+    try:
+        meta = json.loads(path.read_bytes())
+    except (ValueError, UnicodeDecodeError, RecursionError) as err:
+        raise StateError(f"robot.json is not valid JSON ({err})") from err
+    if not isinstance(meta, dict):
+        raise StateError("robot.json is not a JSON object")
+    if meta.get("robot_id") != robot_id:
+        raise StateError(f"robot.json names robot {meta.get('robot_id')!r:.80} but lies in robots/{robot_id}")
+    if not isinstance(meta.get("model"), str):
+        raise StateError("robot.json has no model name")
+    version, history = meta.get("version"), meta.get("history")
+    if not isinstance(version, int) or isinstance(version, bool) or version < 0:
+        raise StateError(f"robot.json: version must be an integer >= 0 (got {version!r:.40})")
+    if not isinstance(meta.get("stopped"), bool):
+        raise StateError("robot.json: stopped must be true or false")
+    if not isinstance(history, list) or not all(
+        isinstance(h, dict) and isinstance(h.get("version"), int) and h["version"] >= 1 for h in history
+    ):
+        raise StateError("robot.json: history must be a list of {version >= 1, ...}")
+    if version != 0 and version not in {h["version"] for h in history}:
+        raise StateError(f"robot.json: version {version} is not in its history")
+    return meta
+
+
+def _read_json_quietly(path: Path) -> dict:
+    try:
+        meta = json.loads(path.read_bytes())
+    except (OSError, ValueError, UnicodeDecodeError, RecursionError):
+        return {}
+    return meta if isinstance(meta, dict) else {}
+
+
+def usable(robot: Robot) -> Robot:
+    if robot.failure is not None:
+        raise ServerError(
+            409,
+            "robot_failed",
+            f"robot {robot.robot_id!r} was set aside at start-up ({robot.failure}); DELETE it to start over",
+        )
+    return robot
+
+
+def check_robot_id(robot_id: Any) -> None:
+    if not isinstance(robot_id, str) or not ROBOT_ID.fullmatch(robot_id):
+        raise ServerError(422, "bad_robot_id", f"robot id {robot_id!r:.80} must match [A-Za-z0-9_-]{{1,64}}")

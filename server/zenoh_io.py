@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import threading
 import time
 from typing import TYPE_CHECKING
 
@@ -19,6 +20,8 @@ import zenoh
 from dmil_deploy.runtime import InputError
 
 if TYPE_CHECKING:
+    from dmil_deploy.bundle import Bundle
+
     from .metrics import Metrics
     from .models import Registry, Robot
 
@@ -68,24 +71,40 @@ def hold_action(robot: Robot, spec: dict) -> np.ndarray:
 class ZenohServer:
     def __init__(self, session: zenoh.Session, registry: Registry, metrics: Metrics, server_id: str) -> None:
         self.session, self.registry, self.metrics, self.server_id = session, registry, metrics, server_id
-        self.queryables: dict[str, list] = {}
+        self.queryables: dict[str, tuple[Robot, list]] = {}
+        self.lock = threading.Lock()
         self.token = session.liveliness().declare_token(server_key(server_id))
 
-    # -- robots
+    # -- robots (a robot id re-registered after a delete is a new Robot object with queryables of its own)
     def serve(self, robot: Robot) -> None:
-        if robot.robot_id in self.queryables:
-            return
-        act = self.session.declare_queryable(act_key(robot.robot_id), lambda q, r=robot: self._on_act(q, r))
-        spec = self.session.declare_queryable(spec_key(robot.robot_id), lambda q, r=robot: self._on_spec(q, r))
-        self.queryables[robot.robot_id] = [act, spec]
+        with self.lock:
+            current = self.queryables.get(robot.robot_id)
+            if current is not None and current[0] is robot:
+                return
+            if current is not None:
+                self._undeclare(current[1])
+            act = self.session.declare_queryable(act_key(robot.robot_id), lambda q, r=robot: self._on_act(q, r))
+            spec = self.session.declare_queryable(spec_key(robot.robot_id), lambda q, r=robot: self._on_spec(q, r))
+            self.queryables[robot.robot_id] = (robot, [act, spec])
 
-    def unserve(self, robot_id: str) -> None:
-        for q in self.queryables.pop(robot_id, []):
-            q.undeclare()
+    def unserve(self, robot: Robot) -> None:
+        with self.lock:
+            current = self.queryables.get(robot.robot_id)
+            if current is not None and current[0] is robot:
+                del self.queryables[robot.robot_id]
+                self._undeclare(current[1])
+
+    @staticmethod
+    def _undeclare(queryables: list) -> None:
+        for q in queryables:
+            with contextlib.suppress(Exception):
+                q.undeclare()
 
     def close(self) -> None:
-        for robot_id in list(self.queryables):
-            self.unserve(robot_id)
+        with self.lock:
+            for _, queryables in self.queryables.values():
+                self._undeclare(queryables)
+            self.queryables.clear()
         self.token.undeclare()
 
     # -- handlers (run on Zenoh's threads; never raise)
@@ -95,6 +114,8 @@ class ZenohServer:
         try:
             if query.attachment is not None:
                 seq = json.loads(query.attachment.to_bytes()).get("seq")
+            if robot.failure is not None:
+                raise InputError("robot_failed", f"robot {robot.robot_id!r} was set aside at start-up: {robot.failure}")
             spec = self.registry.models[robot.model].spec
             raw = query.payload.to_bytes() if query.payload is not None else b""
             obs_dim = spec["obs_dim"]
@@ -136,14 +157,19 @@ class ZenohServer:
 
     def _on_spec(self, query: zenoh.Query, robot: Robot) -> None:
         try:
+            if robot.failure is not None:
+                self._error(query, "robot_failed", f"robot {robot.robot_id!r} was set aside: {robot.failure}")
+                return
             query.reply(query.key_expr, json.dumps(robot_spec(self.registry, robot)).encode())
         except Exception as err:
             self._error(query, "internal", f"{type(err).__name__}: {err}")
 
 
 def robot_spec(registry: Registry, robot: Robot) -> dict:
-    """What a robot needs to talk to the server: dims, bounds, hold action, control rate, version."""
-    spec = registry.models[robot.model].spec
+    """What a robot needs to talk to the server: dims, bounds, observation range and limits, hold action,
+    control rate, version."""
+    bundle = registry.models[robot.model]
+    spec = bundle.spec
     keys = (
         "name",
         "embodiment",
@@ -152,6 +178,7 @@ def robot_spec(registry: Registry, robot: Robot) -> dict:
         "obs_keys",
         "obs_names",
         "act_names",
+        "obs_bounds",
         "act_bounds",
         "channels",
         "hold_action",
@@ -165,4 +192,10 @@ def robot_spec(registry: Registry, robot: Robot) -> dict:
         "version": robot.active.version,
         "stopped": robot.stopped,
         **{k: spec[k] for k in keys},
+        "obs_limits": obs_limits_dict(bundle),
     }
+
+
+def obs_limits_dict(bundle: Bundle) -> dict[str, list[float]]:
+    """The observations a demonstration may hold, and what `act` clamps observations to."""
+    return {"low": bundle.limits.obs_low.tolist(), "high": bundle.limits.obs_high.tolist()}
