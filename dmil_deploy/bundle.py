@@ -277,6 +277,16 @@ def export_checkpoint(
     return write_bundle(out, spec, model, LevelParams(*model.split_params()))
 
 
+def reexport_bundle(source: str | Path, out: str | Path, name: str | None = None) -> Path:
+    """`dmil export BUNDLE`: a bundle written again by this version, weights unchanged (a bundle from before the
+    observation limits gains them in its spec, and its ONNX graph gains the observation clamp)."""
+    bundle = load_bundle(source)
+    spec = json.loads(json.dumps(bundle.spec))
+    spec.setdefault("obs_limits", obs_limits_of(spec["obs_bounds"], bundle.normalizer))
+    spec["name"] = name or spec["name"]
+    return write_bundle(out, spec, bundle.model, bundle.params)
+
+
 def load_bundle(path: str | Path) -> Bundle:
     path = Path(path)
     if not path.is_dir():

@@ -117,9 +117,10 @@ def build_parser() -> argparse.ArgumentParser:
         "export",
         help="export a checkpoint as a bundle (spec.json + weights.safetensors + hierarchy.onnx)",
         description="Export a checkpoint's meta-trained hierarchy as a bundle that the server (or onnxruntime "
-        "alone) can load.",
+        "alone) can load. Given a bundle instead, write it again with this version (same weights; a bundle from "
+        "before observation limits gains them, and its ONNX graph the observation clamp).",
     )
-    export.add_argument("checkpoint", help="checkpoint directory")
+    export.add_argument("checkpoint", help="checkpoint directory (or a bundle directory to re-export)")
     export.add_argument("--out", required=True, help="bundle directory to create (must not exist or be empty)")
     export.add_argument("--name", default=None, help="model name in the spec (default: the --out directory's name)")
     export.add_argument("--embodiment", default=None, help="embodiment (default: from the training data's simulator)")
@@ -221,10 +222,13 @@ def cmd_collect(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from .bundle import export_checkpoint, load_bundle
+    from .bundle import export_checkpoint, load_bundle, reexport_bundle
 
     grippers = tuple(int(c) for c in args.gripper_channels.split(",") if c.strip())
-    out = export_checkpoint(args.checkpoint, args.out, args.name, args.embodiment, grippers)
+    if (Path(args.checkpoint) / "spec.json").is_file():
+        out = reexport_bundle(args.checkpoint, args.out, args.name)
+    else:
+        out = export_checkpoint(args.checkpoint, args.out, args.name, args.embodiment, grippers)
     bundle = load_bundle(out)
     print(
         f"wrote bundle {out} (model {bundle.name!r}, {bundle.spec['embodiment']}, obs {bundle.obs_dim}, "

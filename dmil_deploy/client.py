@@ -207,6 +207,14 @@ class ServerClient:
     def robot(self, robot_id: str) -> dict:
         return self._call("GET", self._robot(robot_id))
 
+    def robots(self) -> list[dict]:
+        """Every robot this server holds, those set aside at start-up (state "failed") included."""
+        return self._call("GET", "/robots")["robots"]
+
+    def spec(self, robot_id: str) -> dict:
+        """The robot's spec (dims, bounds, observation range and limits, hold action, version)."""
+        return self._call("GET", self._robot(robot_id) + "/spec")
+
     def stop(self, robot_id: str) -> dict:
         return self._call("POST", self._robot(robot_id) + "/stop", {})
 

@@ -37,6 +37,10 @@ BACKENDS = ("numpy", "onnxruntime", "torch")
 # The bound on each test-time step's gradient norm (per level). Set on the training tasks' demonstrations, where
 # the largest norm seen is far below it (docs/bundle.md), so ordinary adaptations are untouched by it.
 MAX_GRAD_NORM = 100.0
+# An adaptation whose sub-skill loss on its own demonstrations ends above this multiple of where it started has
+# diverged. On the training tasks' held-out demonstrations after/before is at most 1.9 (a re-assignment of states
+# between skills can raise it); an adaptation that blows up multiplies it by 1e4 or more (docs/bundle.md).
+DIVERGED_LOSS_RATIO = 10.0
 
 
 class InputError(ValueError):
@@ -273,6 +277,12 @@ def adapt(bundle: Bundle, demonstrations: list, settings: AdaptSettings | None =
     )
     if not all(math.isfinite(v) for v in (*before, *after, report.switch_rate, *report.skill_usage)):
         raise InputError("diverged", f"adaptation diverged: non-finite losses {before} -> {after}; nothing installed")
+    if after[1] > DIVERGED_LOSS_RATIO * before[1] + 1e-6:
+        raise InputError(
+            "diverged",
+            f"adaptation diverged: the sub-skills' imitation loss on the demonstrations rose from {before[1]:.4g} "
+            f"to {after[1]:.4g} (lower the lr or the steps); nothing installed",
+        )
     policy = AdaptedPolicy(bundle, lam, report, backend=settings.backend)
     policy.check_on(np.concatenate([d.observations for d in demos]))
     return policy

@@ -2,12 +2,18 @@
 
 from __future__ import annotations
 
+import io
+import json
 import os
 import signal
 import subprocess
 import sys
 import time
+import urllib.error
+import urllib.request
 from pathlib import Path
+
+import numpy as np
 
 from dmil_deploy.client import ServerClient
 from sim_clients.demo import free_port  # one helper for the demo, the tests and the benchmarks
@@ -50,9 +56,17 @@ class ServerProcess:
         env.pop("DMIL_TOKEN", None)
         if token:
             env["DMIL_TOKEN"] = token
+        self.args, self.env, self.state_dir = args, env, state_dir
         self.log = open(state_dir.parent / f"server-{self.http_port}.log", "w")  # noqa: SIM115
         self.proc = subprocess.Popen(args, stdout=self.log, stderr=subprocess.STDOUT, env=env)
         self.client = ServerClient(self.url, token=token)
+
+    def restart(self) -> ServerProcess:
+        """Stop (gracefully) and start again with the same arguments, ports and state directory."""
+        assert self.stop() in (0, -signal.SIGTERM), self.output()
+        self.log = open(self.log.name, "a")  # noqa: SIM115
+        self.proc = subprocess.Popen(self.args, stdout=self.log, stderr=subprocess.STDOUT, env=self.env)
+        return self.wait_ready()
 
     def wait_ready(self, timeout: float = 60.0) -> ServerProcess:
         deadline = time.monotonic() + timeout
@@ -79,3 +93,67 @@ class ServerProcess:
                 self.proc.wait(timeout)
         self.log.close()
         return self.proc.returncode
+
+
+# ---------------------------------------------------------------------------------------------------- wire helpers
+
+
+def raw_act(session, robot_id: str, payload: bytes, seq: int | None = 1):
+    att = json.dumps({"seq": seq}).encode() if seq is not None else None
+    return list(session.get(f"dmil/@v1/robots/{robot_id}/act", payload=payload, attachment=att, timeout=2.0))
+
+
+def act_ok(session, robot_id: str, obs: np.ndarray, seq: int = 1) -> tuple[np.ndarray, dict]:
+    replies = raw_act(session, robot_id, obs.astype("<f4").tobytes(), seq)
+    assert len(replies) == 1 and replies[0].ok is not None, replies
+    return np.frombuffer(replies[0].ok.payload.to_bytes(), "<f4"), json.loads(replies[0].ok.attachment.to_bytes())
+
+
+def act_err(session, robot_id: str, payload: bytes) -> dict:
+    replies = raw_act(session, robot_id, payload)
+    assert len(replies) == 1 and replies[0].err is not None, replies
+    return json.loads(replies[0].err.payload.to_bytes())
+
+
+def post(
+    server, path: str, body: bytes | None, ctype: str | None, token: str | None = TOKEN, method: str = "POST"
+) -> tuple[int, dict]:
+    """One HTTP request; (status, the JSON body), for errors too (a body that is not JSON fails the test)."""
+    status, payload = http(server, path, body, ctype, token, method)
+    return status, json.loads(payload)
+
+
+def http(
+    server, path: str, body: bytes | None = None, ctype: str | None = None, token: str | None = TOKEN,
+    method: str = "GET",
+) -> tuple[int, bytes]:  # fmt: skip
+    req = urllib.request.Request(server.url + path, data=body, method=method)
+    if ctype:
+        req.add_header("Content-Type", ctype)
+    if token:
+        req.add_header("Authorization", f"Bearer {token}")
+    try:
+        with urllib.request.urlopen(req, timeout=60) as r:
+            return r.status, r.read()
+    except urllib.error.HTTPError as err:
+        return err.code, err.read()
+
+
+def multipart(fields: dict[str, str], filename: str, data: bytes) -> tuple[bytes, str]:
+    boundary = "dmilboundary7"
+    parts = [
+        f'--{boundary}\r\nContent-Disposition: form-data; name="{k}"\r\n\r\n{v}\r\n'.encode() for k, v in fields.items()
+    ]
+    parts.append(
+        f'--{boundary}\r\nContent-Disposition: form-data; name="file"; filename="{filename}"\r\n'
+        f"Content-Type: application/octet-stream\r\n\r\n".encode()
+        + data
+        + b"\r\n"
+    )
+    return b"".join(parts) + f"--{boundary}--\r\n".encode(), f"multipart/form-data; boundary={boundary}"
+
+
+def npz_bytes(**arrays) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import io
 import json
 import signal
 import threading
@@ -14,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 import zenoh
-from server_harness import TOKEN, ServerProcess, free_port
+from server_harness import ServerProcess, act_err, act_ok, free_port, multipart, npz_bytes, post, raw_act
 
 from dmil_deploy.bundle import export_checkpoint, load_bundle
 from dmil_deploy.client import PREFIX, ActClient, HTTPError, NoServer, ServerClient, error_reply_reason, open_session
@@ -59,23 +58,6 @@ def session(server):
     s = open_session([server.zenoh_endpoint])
     yield s
     s.close()
-
-
-def raw_act(session, robot_id: str, payload: bytes, seq: int | None = 1):
-    att = json.dumps({"seq": seq}).encode() if seq is not None else None
-    return list(session.get(f"dmil/@v1/robots/{robot_id}/act", payload=payload, attachment=att, timeout=2.0))
-
-
-def act_ok(session, robot_id: str, obs: np.ndarray, seq: int = 1) -> tuple[np.ndarray, dict]:
-    replies = raw_act(session, robot_id, obs.astype("<f4").tobytes(), seq)
-    assert len(replies) == 1 and replies[0].ok is not None, replies
-    return np.frombuffer(replies[0].ok.payload.to_bytes(), "<f4"), json.loads(replies[0].ok.attachment.to_bytes())
-
-
-def act_err(session, robot_id: str, payload: bytes) -> dict:
-    replies = raw_act(session, robot_id, payload)
-    assert len(replies) == 1 and replies[0].err is not None, replies
-    return json.loads(replies[0].err.payload.to_bytes())
 
 
 # ---------------------------------------------------------------------------------------------------- basics
@@ -129,33 +111,6 @@ def unchanged(server, session, robot_id: str, before: tuple) -> None:
 def robot(server, session):
     server.client.register("arm-bad")
     return "arm-bad", act_ok(session, "arm-bad", OBS[1])
-
-
-def post(server, path: str, body: bytes, ctype: str | None, token: str | None = TOKEN) -> tuple[int, dict]:
-    req = urllib.request.Request(server.url + path, data=body, method="POST")
-    if ctype:
-        req.add_header("Content-Type", ctype)
-    if token:
-        req.add_header("Authorization", f"Bearer {token}")
-    try:
-        with urllib.request.urlopen(req, timeout=30) as r:
-            return r.status, json.loads(r.read())
-    except urllib.error.HTTPError as err:
-        return err.code, json.loads(err.read())
-
-
-def multipart(fields: dict[str, str], filename: str, data: bytes) -> tuple[bytes, str]:
-    boundary = "dmilboundary7"
-    parts = [
-        f'--{boundary}\r\nContent-Disposition: form-data; name="{k}"\r\n\r\n{v}\r\n'.encode() for k, v in fields.items()
-    ]
-    parts.append(
-        f'--{boundary}\r\nContent-Disposition: form-data; name="file"; filename="{filename}"\r\n'
-        f"Content-Type: application/octet-stream\r\n\r\n".encode()
-        + data
-        + b"\r\n"
-    )
-    return b"".join(parts) + f"--{boundary}--\r\n".encode(), f"multipart/form-data; boundary={boundary}"
 
 
 def adapt_json(robot_id: str, obs, act) -> bytes:
@@ -253,12 +208,6 @@ def test_wrong_content_type(server, session, robot) -> None:
     status, got = post(server, "/adapt", b"robot_id=arm-bad", "text/plain")
     assert status == 415 and "application/json or multipart/form-data" in got["detail"]
     unchanged(server, session, *robot)
-
-
-def npz_bytes(**arrays) -> bytes:
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    return buf.getvalue()
 
 
 def test_npz_upload_works(server, session) -> None:
