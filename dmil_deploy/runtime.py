@@ -34,9 +34,10 @@ from .dmil import (
 from .export import InferenceHierarchy, folded_layers
 
 BACKENDS = ("numpy", "onnxruntime", "torch")
-# The bound on each test-time step's gradient norm (per level). Set on the training tasks' demonstrations, where
-# the largest norm seen is far below it (docs/bundle.md), so ordinary adaptations are untouched by it.
-MAX_GRAD_NORM = 100.0
+# The bound on each test-time step's gradient norm (per level). Ordinary adaptations stay below it, so they are
+# bit-identical to unbounded ones; demonstrations at the edge of the observation limits diverge without it
+# (docs/bundle.md has the measurements and how it was set).
+MAX_GRAD_NORM = 500.0
 # An adaptation whose sub-skill loss on its own demonstrations ends above this multiple of where it started has
 # diverged. On the training tasks' held-out demonstrations after/before is at most 1.9 (a re-assignment of states
 # between skills can raise it); an adaptation that blows up multiplies it by 1e4 or more (docs/bundle.md).

@@ -5,7 +5,9 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -157,3 +159,33 @@ def npz_bytes(**arrays) -> bytes:
     buf = io.BytesIO()
     np.savez(buf, **arrays)
     return buf.getvalue()
+
+
+def raw_http(port: int, head: str, body_parts: list[bytes], timeout: float = 10.0) -> tuple[int, dict, float]:
+    """Send a request by hand (head, then body parts), then read the answer: (status, its JSON, seconds)."""
+    with socket.create_connection(("127.0.0.1", port), timeout=timeout) as sock:
+        sock.sendall(head.replace("\n", "\r\n").encode() + b"\r\n")
+        for part in body_parts:
+            sock.sendall(part)
+        start = time.monotonic()
+        data = b""
+        while b"\r\n\r\n" not in data or len(data.split(b"\r\n\r\n", 1)[1]) < content_length(data):
+            chunk = sock.recv(65536)
+            if not chunk:
+                break
+            data += chunk
+    header, _, payload = data.partition(b"\r\n\r\n")
+    return int(header.split()[1]), json.loads(payload), time.monotonic() - start
+
+
+def content_length(data: bytes) -> int:
+    match = re.search(rb"content-length: (\d+)", data.split(b"\r\n\r\n", 1)[0], re.IGNORECASE)
+    return int(match[1]) if match else 1
+
+
+def request_head(length: str | None, ctype: str = "application/json", chunked: bool = False) -> str:
+    """The head of a POST /adapt written by hand (raw_http)."""
+    lines = ["POST /adapt HTTP/1.1", "Host: 127.0.0.1", f"Authorization: Bearer {TOKEN}", f"Content-Type: {ctype}"]
+    lines += [f"Content-Length: {length}"] if length else []
+    lines += ["Transfer-Encoding: chunked"] if chunked else []
+    return "\n".join(lines) + "\n"

@@ -13,7 +13,6 @@ import io
 import json
 import re
 import shutil
-import socket
 import threading
 import time
 import zipfile
@@ -27,7 +26,18 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from safetensors.torch import load_file, save_file
-from server_harness import TOKEN, ServerProcess, act_err, act_ok, http, multipart, npz_bytes, post, raw_act
+from server_harness import (
+    ServerProcess,
+    act_err,
+    act_ok,
+    http,
+    multipart,
+    npz_bytes,
+    post,
+    raw_act,
+    raw_http,
+    request_head,
+)
 
 from dmil_deploy.bundle import initialised_bundle, load_bundle
 from dmil_deploy.client import open_session
@@ -565,35 +575,6 @@ def test_e_the_openapi_document_describes_every_body(tiny_server) -> None:
 # ---------------------------------------------------------------------------------------------------- F: limits
 
 
-def raw_http(port: int, head: str, body_parts: list[bytes], timeout: float = 10.0) -> tuple[int, dict, float]:
-    """Send a request by hand (headers, then body parts), then read the answer: (status, JSON, seconds)."""
-    with socket.create_connection(("127.0.0.1", port), timeout=timeout) as sock:
-        sock.sendall(head.replace("\n", "\r\n").encode() + b"\r\n")
-        for part in body_parts:
-            sock.sendall(part)
-        start = time.monotonic()
-        data = b""
-        while b"\r\n\r\n" not in data or len(data.split(b"\r\n\r\n", 1)[1]) < content_length(data):
-            chunk = sock.recv(65536)
-            if not chunk:
-                break
-            data += chunk
-    header, _, payload = data.partition(b"\r\n\r\n")
-    return int(header.split()[1]), json.loads(payload), time.monotonic() - start
-
-
-def content_length(data: bytes) -> int:
-    match = re.search(rb"content-length: (\d+)", data.split(b"\r\n\r\n", 1)[0], re.IGNORECASE)
-    return int(match[1]) if match else 1
-
-
-def headers(length: str | None, ctype: str = JSON, chunked: bool = False) -> str:
-    lines = ["POST /adapt HTTP/1.1", "Host: 127.0.0.1", f"Authorization: Bearer {TOKEN}", f"Content-Type: {ctype}"]
-    lines += [f"Content-Length: {length}"] if length else []
-    lines += ["Transfer-Encoding: chunked"] if chunked else []
-    return "\n".join(lines) + "\n"
-
-
 def zip_bomb(unpacked: int) -> bytes:
     """An .npz whose observations member inflates to `unpacked` bytes of zeros (a few MB on the wire)."""
     buf = io.BytesIO()
@@ -622,15 +603,15 @@ def test_f_limits_hold(tiny_server, mw_server) -> None:
     session = open_session([tiny_server.zenoh_endpoint])
     before = snapshot(session, "bystander", np.zeros(3, np.float32))
     # a body shorter than its Content-Length: answered once the idle timeout (1 s here) passes
-    status, got, waited = raw_http(port, headers(str(len(body) + 500)), [body])
+    status, got, waited = raw_http(port, request_head(str(len(body) + 500)), [body])
     assert (status, got["error"]) == (408, "body_timeout") and waited < 5 and "of the" in got["detail"]
     # a huge declared length: answered at once, before any of the body is sent
-    status, got, waited = raw_http(port, headers("100000000000"), [])
+    status, got, waited = raw_http(port, request_head("100000000000"), [])
     assert (status, got["error"]) == (413, "too_large") and waited < 2
     # chunked bodies count against the limit too (1 MiB here)
     chunk = b"x" * 65536
     chunks = [f"{len(chunk):x}\r\n".encode() + chunk + b"\r\n"] * 20  # 1.25 MiB
-    status, got, _ = raw_http(port, headers(None, "multipart/form-data; boundary=b", chunked=True), chunks)
+    status, got, _ = raw_http(port, request_head(None, "multipart/form-data; boundary=b", chunked=True), chunks)
     assert (status, got["error"]) == (413, "too_large")
     # an id with a final newline is not an id
     status, got = post(tiny_server, "/robots/x%0A", b"", None, method="PUT")

@@ -13,7 +13,18 @@ import numpy as np
 import pytest
 import torch
 import zenoh
-from server_harness import ServerProcess, act_err, act_ok, free_port, multipart, npz_bytes, post, raw_act
+from server_harness import (
+    ServerProcess,
+    act_err,
+    act_ok,
+    free_port,
+    multipart,
+    npz_bytes,
+    post,
+    raw_act,
+    raw_http,
+    request_head,
+)
 
 from dmil_deploy.bundle import export_checkpoint, load_bundle
 from dmil_deploy.client import PREFIX, ActClient, HTTPError, NoServer, ServerClient, error_reply_reason, open_session
@@ -199,7 +210,8 @@ def test_adapt_json_refusals(server, session, robot, body, status, code, text) -
 def test_oversized_body(server, session, robot) -> None:
     big = adapt_json(robot[0], np.zeros((60000, 2)).tolist(), np.zeros((60000, 2)).tolist())
     assert len(big) > 1024 * 1024
-    status, got = post(server, "/adapt", big, "application/json")
+    # answered before the body is read (the connection then closes), so read the answer before sending it
+    status, got, _ = raw_http(server.http_port, request_head(str(len(big))), [])
     assert status == 413 and got["error"] == "too_large"
     unchanged(server, session, *robot)
 
