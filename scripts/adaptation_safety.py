@@ -67,21 +67,25 @@ def main() -> None:
         print(f"{role:8s} {excess:16.2f} {norm:14.2f} {ratio:15.3f}  ({where})")
 
     lim, rng = bundle.limits, np.random.default_rng(0)
-    print(f"\ndemonstrations at the edge of the limits ({args.edge_demos}), default lr and steps:")
-    for bound in (float("inf"), MAX_GRAD_NORM):
-        label = f"bound {bound:g}"
+    edge = []  # uniform within the limits; every value at the upper limit; each value at one limit or the other
+    for i in range(args.edge_demos):
+        shape = (80, bundle.obs_dim)
+        kind = i % 3
+        obs = [rng.uniform(lim.obs_low, lim.obs_high, shape), np.tile(lim.obs_high, (80, 1)),
+               np.where(rng.random(shape) < 0.5, lim.obs_low, lim.obs_high)][kind]  # fmt: skip
+        edge.append((obs.astype(np.float32), rng.uniform(bundle.act_low, bundle.act_high, (80, bundle.act_dim))))
+    print(f"\n{len(edge)} demonstrations at the edge of the observation limits, default lr and steps:")
+    for bound in (float("inf"), MAX_GRAD_NORM, 2 * MAX_GRAD_NORM, 4 * MAX_GRAD_NORM):
         bundle.spec["adaptation"]["max_grad_norm"] = bound
         outcomes = []
-        for i in range(args.edge_demos):
-            obs = [rng.uniform(lim.obs_low, lim.obs_high, (80, bundle.obs_dim)), np.tile(lim.obs_high, (80, 1))][i % 2]
-            act = rng.uniform(bundle.act_low, bundle.act_high, (80, bundle.act_dim))
+        for obs, act in edge:
             try:
-                adapt(bundle, [(obs.astype(np.float32), act.astype(np.float32))])
+                adapt(bundle, [(obs, act.astype(np.float32))])
                 outcomes.append("ok")
             except InputError as err:
                 outcomes.append(err.code)
-        print(f"  {label:14s} {outcomes}")
-        bundle.spec["adaptation"].pop("max_grad_norm")
+        print(f"  gradient bound {bound:g}: {outcomes.count('ok')} adapted, {len(edge) - outcomes.count('ok')} refused")
+    bundle.spec["adaptation"].pop("max_grad_norm")
 
 
 if __name__ == "__main__":
