@@ -87,7 +87,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--insecure",
         action="store_true",
-        help="run WITHOUT a token: anyone who reaches the port can adapt, stop or delete robots",
+        default=os.environ.get("DMIL_INSECURE", "").lower() in ("1", "true", "yes"),
+        help="run WITHOUT a token: anyone who reaches the port can adapt, stop or delete robots (env DMIL_INSECURE=1)",
     )
     p.add_argument("--log-level", default=os.environ.get("DMIL_LOG_LEVEL", "info"))
     return p
