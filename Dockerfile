@@ -20,15 +20,18 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 RUN python3 -m venv /opt/dmil
 ENV PATH=/opt/dmil/bin:$PATH
 
-# The largest layer first (it changes least): torch for the CPU.
-COPY wheels/ /tmp/wheels/
-RUN set -eu; \
+# The largest layer first (it changes least): torch for the CPU. wheels/ is bind-mounted, not copied, so the
+# wheel itself is in no layer. torch's own tests and C++ headers (145 MB; only C++ extensions need the headers)
+# are not needed to serve.
+RUN --mount=type=bind,source=wheels,target=/tmp/wheels \
+    set -eu; \
     if ls /tmp/wheels/torch-"${TORCH_VERSION}"*.whl >/dev/null 2>&1; then \
         pip install /tmp/wheels/torch-"${TORCH_VERSION}"*.whl; \
     else \
         pip install --index-url "${TORCH_INDEX_URL}" --extra-index-url https://pypi.org/simple "torch==${TORCH_VERSION}"; \
     fi; \
-    rm -rf /tmp/wheels
+    site="$(python3 -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')"; \
+    rm -rf "${site}/torch/test" "${site}/torch/include"
 
 # The package with the server's dependencies only (no simulators, no test tools).
 WORKDIR /opt/dmil/src

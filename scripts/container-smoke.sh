@@ -47,6 +47,7 @@ fi
 cleanup() {
   local rc=$?
   log "cleaning up"
+  [ "$rc" = 0 ] || $ENGINE logs "$NAME" 2>/dev/null | tail -20 || true
   $ENGINE rm -f "$NAME" "$NAME-notoken" >/dev/null 2>&1 || true
   $ENGINE volume rm -f "$VOLUME" >/dev/null 2>&1 || true
   if [ "$built" = 1 ] && [ -z "${KEEP_IMAGE:-}" ]; then $ENGINE rmi -f "$IMAGE" >/dev/null 2>&1 || true; fi
@@ -93,7 +94,9 @@ log "   exited $rc: $(grep -m1 'no API token' "$OUT/notoken.log")"
 # ---------------------------------------------------------------------------------------------- 2. ready
 log "2. with a token: ready within 120 s"
 $ENGINE volume create "$VOLUME" >/dev/null
-"${RUN[@]}" -d --name "$NAME" "${NET[@]}" -e "DMIL_TOKEN=$TOKEN" -v "$VOLUME:/var/lib/dmil" "$IMAGE" >/dev/null
+# (podman without systemd logs that it cannot schedule the HEALTHCHECK; step 4 runs it by hand)
+"${RUN[@]}" -d --name "$NAME" "${NET[@]}" -e "DMIL_TOKEN=$TOKEN" -v "$VOLUME:/var/lib/dmil" "$IMAGE" >/dev/null \
+  2>>"$OUT/engine.log"
 URL=http://127.0.0.1:$HTTP_PORT
 ready() { python3 -c "import urllib.request as u, sys; sys.exit(0 if u.urlopen('$URL/v2/health/ready', timeout=3).status == 200 else 1)" 2>/dev/null; }
 wait_ready() {
@@ -115,8 +118,8 @@ log "   robot smoke-arm: version and state $before"
 
 # ---------------------------------------------------------------------------------------------- 4. restart
 log "4. the adapted version survives stop + start (the state volume)"
-$ENGINE stop -t 20 "$NAME" >/dev/null
-$ENGINE start "$NAME" >/dev/null
+$ENGINE stop -t 20 "$NAME" >/dev/null 2>>"$OUT/engine.log"
+$ENGINE start "$NAME" >/dev/null 2>>"$OUT/engine.log"
 wait_ready
 after=$(robot)
 [ "$after" = "$before" ] || { log "after the restart: $after (before: $before)"; exit 1; }
