@@ -152,19 +152,27 @@ def low_loss(model: Hierarchy, skills: Params, batch: Batch, assignment: torch.T
 # The four steps.
 
 
-def sgd_update(
-    params: Params, loss: torch.Tensor, lr: float, create_graph: bool, track: bool, max_norm: float | None = None
-) -> Params:
-    """lambda = theta - lr * grad. `create_graph`: second-order; `track=False`: cut from theta (test time).
-    `max_norm` (test time): a gradient whose global norm exceeds it is scaled down to it; one that does not is
-    left exactly as it is."""
+@dataclass(frozen=True)
+class Step:
+    """How one inner-loop SGD step is taken: `create_graph` for second-order meta-gradients; `track=False` cuts
+    the result from theta (test time); `max_norm` (test time) scales a gradient whose global norm exceeds it down
+    to it, and leaves one that does not exactly as it is."""
+
+    lr: float
+    create_graph: bool
+    track: bool
+    max_norm: float | None = None
+
+
+def sgd_update(params: Params, loss: torch.Tensor, step: Step) -> Params:
+    """lambda = theta - lr * grad."""
     if not loss.requires_grad:
         return params
-    grads = torch.autograd.grad(loss, tuple(params.values()), create_graph=create_graph, allow_unused=True)
-    if max_norm is not None:
-        grads = clip_grads(grads, max_norm)
-    new = {n: p if g is None else p - lr * g for (n, p), g in zip(params.items(), grads, strict=True)}
-    if not track:
+    grads = torch.autograd.grad(loss, tuple(params.values()), create_graph=step.create_graph, allow_unused=True)
+    if step.max_norm is not None:
+        grads = clip_grads(grads, step.max_norm)
+    new = {n: p if g is None else p - step.lr * g for (n, p), g in zip(params.items(), grads, strict=True)}
+    if not step.track:
         new = {n: p.detach().requires_grad_(True) for n, p in new.items()}
     return new
 
@@ -177,36 +185,18 @@ def clip_grads(grads: tuple[torch.Tensor | None, ...], max_norm: float) -> tuple
     return tuple(None if g is None else g * scale for g in grads)
 
 
-def hi_step(
-    model: Hierarchy,
-    params: LevelParams,
-    tau1: Batch,
-    cfg: TrainConfig,
-    lr: float,
-    create_graph: bool,
-    track: bool,
-    max_norm: float | None = None,
-) -> Params:
+def hi_step(model: Hierarchy, params: LevelParams, tau1: Batch, cfg: TrainConfig, step: Step) -> Params:
     """HI: label tau1 with the (frozen) sub-skills, take one SGD step of L_h on the high level."""
     targets = high_targets(model, params.skills, tau1, cfg)
     loss = high_loss(model, params.high, tau1, targets, cfg.continuity)
-    return sgd_update(params.high, loss, lr, create_graph, track, max_norm)
+    return sgd_update(params.high, loss, step)
 
 
-def li_step(
-    model: Hierarchy,
-    params: LevelParams,
-    tau2: Batch,
-    cfg: TrainConfig,
-    lr: float,
-    create_graph: bool,
-    track: bool,
-    max_norm: float | None = None,
-) -> Params:
+def li_step(model: Hierarchy, params: LevelParams, tau2: Batch, cfg: TrainConfig, step: Step) -> Params:
     """LI: the (frozen, adapted) high level splits tau2 into D_2k; one SGD step of L_BC on every sub-skill."""
     assignment = skill_assignment(model, params.high, tau2, cfg)
     loss = low_loss(model, params.skills, tau2, assignment, cfg.em == "soft")
-    return sgd_update(params.skills, loss, lr, create_graph, track, max_norm)
+    return sgd_update(params.skills, loss, step)
 
 
 def inner_loop(
@@ -225,12 +215,12 @@ def inner_loop(
     max_norm: float | None = None,
 ) -> LevelParams:
     """HI then LI, `steps` times. A level that is not adapted keeps theta (DMIL-High / DMIL-Low)."""
-    lam = LevelParams(theta.high, theta.skills)
+    lam, step = LevelParams(theta.high, theta.skills), Step(lr, create_graph, track, max_norm)
     for _ in range(steps):
         if adapt_high:
-            lam = LevelParams(hi_step(model, lam, tau1, cfg, lr, create_graph, track, max_norm), lam.skills)
+            lam = LevelParams(hi_step(model, lam, tau1, cfg, step), lam.skills)
         if adapt_low:
-            lam = LevelParams(lam.high, li_step(model, lam, tau2, cfg, lr, create_graph, track, max_norm))
+            lam = LevelParams(lam.high, li_step(model, lam, tau2, cfg, step))
     return lam
 
 

@@ -15,6 +15,12 @@ def env_list(name: str) -> list[str]:
     return [v for v in os.environ.get(name, "").split(",") if v.strip()]
 
 
+def option(p: argparse.ArgumentParser, flag: str, env: str, default, help: str, kind=str) -> None:
+    """An option whose default comes from an environment variable when that is set."""
+    raw = os.environ.get(env)
+    p.add_argument(flag, type=kind, default=default if raw is None else kind(raw), help=f"{help} (env {env})")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="dmil-server",
@@ -28,33 +34,15 @@ def build_parser() -> argparse.ArgumentParser:
         default=env_list("DMIL_BUNDLES"),
         help="bundle to load, PATH or NAME=PATH; repeatable (env DMIL_BUNDLES, comma-separated)",
     )
-    p.add_argument("--host", default=os.environ.get("DMIL_HOST", "127.0.0.1"), help="HTTP host (env DMIL_HOST)")
-    p.add_argument(
-        "--port", type=int, default=int(os.environ.get("DMIL_PORT", "8000")), help="HTTP port (env DMIL_PORT)"
-    )
-    p.add_argument(
-        "--state-dir",
-        default=os.environ.get("DMIL_STATE_DIR", "dmil-state"),
-        help="where robots and their adapted versions persist (env DMIL_STATE_DIR)",
-    )
-    p.add_argument(
-        "--keep-versions",
-        type=int,
-        default=int(os.environ.get("DMIL_KEEP_VERSIONS", "5")),
-        help="adapted versions kept per robot (env DMIL_KEEP_VERSIONS)",
-    )
-    p.add_argument(
-        "--max-body-mb",
-        type=float,
-        default=float(os.environ.get("DMIL_MAX_BODY_MB", "64")),
-        help="largest accepted request body in MiB (env DMIL_MAX_BODY_MB)",
-    )
-    p.add_argument(
-        "--body-timeout-s",
-        type=float,
-        default=float(os.environ.get("DMIL_BODY_TIMEOUT_S", "10")),
-        help="longest wait for the next chunk of a request body before answering 408 (env DMIL_BODY_TIMEOUT_S)",
-    )
+    option(p, "--host", "DMIL_HOST", "127.0.0.1", "HTTP host")
+    option(p, "--port", "DMIL_PORT", 8000, "HTTP port", int)
+    option(p, "--state-dir", "DMIL_STATE_DIR", "dmil-state", "where robots and their adapted versions persist")
+    option(p, "--keep-versions", "DMIL_KEEP_VERSIONS", 5, "adapted versions kept per robot", int)
+    option(p, "--max-body-mb", "DMIL_MAX_BODY_MB", 64.0, "largest accepted request body in MiB", float)
+    option(
+        p, "--body-timeout-s", "DMIL_BODY_TIMEOUT_S", 10.0,
+        "longest wait for the next chunk of a request body before answering 408", float,
+    )  # fmt: skip
     p.add_argument(
         "--zenoh-mode",
         default=os.environ.get("DMIL_ZENOH_MODE", "peer"),
@@ -73,24 +61,18 @@ def build_parser() -> argparse.ArgumentParser:
         default=env_list("DMIL_ZENOH_CONNECT"),
         help="Zenoh endpoint to connect to, repeatable (env DMIL_ZENOH_CONNECT)",
     )
-    p.add_argument(
-        "--zenoh-config",
-        default=os.environ.get("DMIL_ZENOH_CONFIG"),
-        help="a Zenoh JSON5 config file (TLS, authentication); replaces the three options above "
-        "(env DMIL_ZENOH_CONFIG)",
-    )
-    p.add_argument(
-        "--token-file",
-        default=os.environ.get("DMIL_TOKEN_FILE"),
-        help="file holding the API bearer token (or set DMIL_TOKEN)",
-    )
+    option(
+        p, "--zenoh-config", "DMIL_ZENOH_CONFIG", None,
+        "a Zenoh JSON5 config file (TLS, authentication); replaces the three options above",
+    )  # fmt: skip
+    option(p, "--token-file", "DMIL_TOKEN_FILE", None, "file holding the API bearer token (or set DMIL_TOKEN)")
     p.add_argument(
         "--insecure",
         action="store_true",
         default=os.environ.get("DMIL_INSECURE", "").lower() in ("1", "true", "yes"),
         help="run WITHOUT a token: anyone who reaches the port can adapt, stop or delete robots (env DMIL_INSECURE=1)",
     )
-    p.add_argument("--log-level", default=os.environ.get("DMIL_LOG_LEVEL", "info"))
+    option(p, "--log-level", "DMIL_LOG_LEVEL", "info", "log level: debug, info, warning, error")
     return p
 
 

@@ -21,23 +21,13 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+import server_harness  # raw_http, request_head: requests written by hand (limits)
 import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from safetensors.torch import load_file, save_file
-from server_harness import (
-    ServerProcess,
-    act_err,
-    act_ok,
-    http,
-    multipart,
-    npz_bytes,
-    post,
-    raw_act,
-    raw_http,
-    request_head,
-)
+from server_harness import ServerProcess, act_err, act_ok, http, multipart, npz_bytes, post, raw_act
 
 from dmil_deploy.bundle import initialised_bundle, load_bundle
 from dmil_deploy.client import open_session
@@ -603,15 +593,17 @@ def test_f_limits_hold(tiny_server, mw_server) -> None:
     session = open_session([tiny_server.zenoh_endpoint])
     before = snapshot(session, "bystander", np.zeros(3, np.float32))
     # a body shorter than its Content-Length: answered once the idle timeout (1 s here) passes
-    status, got, waited = raw_http(port, request_head(str(len(body) + 500)), [body])
+    status, got, waited = server_harness.raw_http(port, server_harness.request_head(str(len(body) + 500)), [body])
     assert (status, got["error"]) == (408, "body_timeout") and waited < 5 and "of the" in got["detail"]
     # a huge declared length: answered at once, before any of the body is sent
-    status, got, waited = raw_http(port, request_head("100000000000"), [])
+    status, got, waited = server_harness.raw_http(port, server_harness.request_head("100000000000"), [])
     assert (status, got["error"]) == (413, "too_large") and waited < 2
     # chunked bodies count against the limit too (1 MiB here)
     chunk = b"x" * 65536
     chunks = [f"{len(chunk):x}\r\n".encode() + chunk + b"\r\n"] * 20  # 1.25 MiB
-    status, got, _ = raw_http(port, request_head(None, "multipart/form-data; boundary=b", chunked=True), chunks)
+    status, got, _ = server_harness.raw_http(
+        port, server_harness.request_head(None, "multipart/form-data; boundary=b", chunked=True), chunks
+    )
     assert (status, got["error"]) == (413, "too_large")
     # an id with a final newline is not an id
     status, got = post(tiny_server, "/robots/x%0A", b"", None, method="PUT")
