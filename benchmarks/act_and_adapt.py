@@ -5,9 +5,10 @@ actions): a bundle is exported and loaded through the real code path (weights as
 adaptation time do not depend on the values). Observations are real Meta-world states from data/ML10 when it
 exists (`dmil collect metaworld --suite ML10 --out data/ML10`), else Gaussian. Reported:
 
-  raw forward p50/p99 of each backend (numpy: high level + the chosen skill only; onnxruntime and torch: the
-  whole graph) and `act()` p50/p99 (validation, the chosen backend, clipping): the goal is act within 10% of
-  the fastest raw backend; adaptation wall time (HI+LI at the bundle's default settings) for a 150-step and a
+  raw forward p50/p99 of each backend (numpy: observation clamp, high level + the chosen skill only;
+  onnxruntime and torch: the whole graph), and `act()` p50/p99 (validation, the chosen backend, the output
+  check) called in turn with the chosen backend's raw forward on each state: the goal is act within 10% of
+  it; adaptation wall time (HI+LI at the bundle's default settings) for a 150-step and a
   500-step demonstration: the goal is under 1 s for 150 steps.
 
     python benchmarks/act_and_adapt.py [--calls 5000]
@@ -61,16 +62,19 @@ def make_bundle(preset: str, norm: Normalizer, root: Path):
     return load_bundle(initialised_bundle(root / preset, make_config(preset), SAWYER_METAWORLD, norm))
 
 
-def percentiles(fn, states: np.ndarray, calls: int) -> tuple[float, float]:
+def interleaved(fns: dict, states: np.ndarray, calls: int) -> dict[str, tuple[float, float]]:
+    """p50/p99 (us) of each function, called in turn on the same state, so drift hits them all alike."""
     for s in states[:50]:
-        fn(s)
-    times = np.empty(calls)
+        for fn in fns.values():
+            fn(s)
+    times = {name: np.empty(calls) for name in fns}
     for i in range(calls):
         s = states[i % len(states)]
-        t = time.perf_counter()
-        fn(s)
-        times[i] = time.perf_counter() - t
-    return float(np.percentile(times, 50) * 1e6), float(np.percentile(times, 99) * 1e6)
+        for name, fn in fns.items():
+            t = time.perf_counter()
+            fn(s)
+            times[name][i] = time.perf_counter() - t
+    return {n: (float(np.percentile(t, 50) * 1e6), float(np.percentile(t, 99) * 1e6)) for n, t in times.items()}
 
 
 def measure(preset: str, norm: Normalizer, demos, states, calls: int, root: Path) -> dict:
@@ -79,16 +83,18 @@ def measure(preset: str, norm: Normalizer, demos, states, calls: int, root: Path
     out: dict = {"backend": policy.backend}
     cfg = make_config(preset)
     print(f"{preset} size: {cfg.depth}x{cfg.hidden}, K={cfg.num_skills}; backend chosen: {policy.backend}")
-    for name in ("numpy", "onnxruntime", "torch"):
-        p50, p99 = percentiles(policy.raw_forward(name), states, calls)
+    names = ("numpy", "onnxruntime", "torch")
+    for name in names:  # one at a time: torch's and onnxruntime's threads would slow whatever runs next
+        p50, p99 = interleaved({name: policy.raw_forward(name)}, states, calls)[name]
         out[f"raw_{name}_p50_us"], out[f"raw_{name}_p99_us"] = p50, p99
         print(f"  raw {name:<12} p50 {p50:8.1f} us   p99 {p99:8.1f} us")
-    out["act_p50_us"], out["act_p99_us"] = percentiles(policy.act, states, calls)
-    out["fastest_backend_p50_us"] = min(out[f"raw_{n}_p50_us"] for n in ("numpy", "onnxruntime", "torch"))
-    ratio = out["act_p50_us"] / out["fastest_backend_p50_us"]
+    out["fastest_backend_p50_us"] = min(out[f"raw_{n}_p50_us"] for n in names)
+    pair = interleaved({"raw": policy.raw_forward(policy.backend), "act": policy.act}, states, calls)
+    out["act_p50_us"], out["act_p99_us"] = pair["act"]
+    out["act_over_raw"] = pair["act"][0] / pair["raw"][0]
     print(
         f"  act()            p50 {out['act_p50_us']:8.1f} us   p99 {out['act_p99_us']:8.1f} us   "
-        f"({ratio:.2f}x the fastest raw backend)"
+        f"({out['act_over_raw']:.2f}x its raw {policy.backend} forward, called in turn with it)"
     )
     rng = np.random.default_rng(0)
     defaults = bundle.spec["adaptation"]
@@ -132,6 +138,7 @@ def main() -> None:
         "adapt_150_s": cpu["adapt_150_s"],
         "adapt_500_s": cpu["adapt_500_s"],
         "act_over_fastest": cpu["act_p50_us"] / cpu["fastest_backend_p50_us"],
+        "act_over_raw": cpu["act_over_raw"],
         "paper": {
             k: paper[k]
             for k in ("act_p50_us", "act_p99_us", "fastest_backend_p50_us", "backend", "adapt_150_s", "adapt_500_s")
