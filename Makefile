@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed-dev
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[dev,sim,server]'
+	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[dev,train,server,client,sim]'
 	touch $(STAMP)
 
 demo: $(STAMP)

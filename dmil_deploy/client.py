@@ -19,7 +19,23 @@ from typing import Any
 
 import numpy as np
 
-PREFIX = "dmil/@v1"
+from .protocol import (
+    DEFAULT_ENDPOINT,
+    PREFIX,
+    act_key,
+    decode_floats,
+    encode_floats,
+    error_reason,
+    hold_action,
+    query_attachment,
+    spec_key,
+    zenoh_config,
+)
+
+__all__ = [
+    "PREFIX", "ActClient", "ActResult", "HTTPError", "NoServer", "ServerClient", "error_reply_reason", "open_session",
+]  # fmt: skip
+error_reply_reason = error_reason  # the name this module has always exported
 
 
 @dataclass
@@ -46,27 +62,15 @@ class ActStats:
 
 
 def open_session(endpoints: list[str] | None = None, mode: str = "client", config_file: str | None = None):
+    """A Zenoh session for a robot: connects to `endpoints` (the server's, by default on loopback), or follows
+    `config_file` (TLS, authentication)."""
     import zenoh
 
-    if config_file:
-        return zenoh.open(zenoh.Config.from_file(config_file))
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", json.dumps(mode))
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    cfg.insert_json5("connect/endpoints", json.dumps(endpoints or ["tcp/127.0.0.1:7447"]))
-    return zenoh.open(cfg)
+    return zenoh.open(zenoh_config(mode, connect=endpoints or [DEFAULT_ENDPOINT], config_file=config_file))
 
 
 class NoServer(RuntimeError):
     pass
-
-
-def error_reply_reason(payload: bytes) -> str:
-    """The server's error replies are JSON with a code; Zenoh's own (a query that timed out) are plain text."""
-    try:
-        return f"error:{json.loads(payload).get('error')}"
-    except (ValueError, AttributeError):
-        return "timeout" if b"timeout" in payload.lower() else "error:transport"
 
 
 class ActClient:
@@ -79,8 +83,7 @@ class ActClient:
         self.spec = spec or self.fetch_spec(spec_timeout)
         self.obs_dim, self.act_dim = int(self.spec["obs_dim"]), int(self.spec["act_dim"])
         self.timeout = timeout if timeout is not None else 1.0 / float(self.spec["control_rate_hz"])
-        self.querier = session.declare_querier(f"{PREFIX}/robots/{robot_id}/act", timeout=self.timeout)
-        self.grippers = list(self.spec["channels"]["gripper"])
+        self.querier = session.declare_querier(act_key(robot_id), timeout=self.timeout)
         self.last_action = np.asarray(self.spec["hold_action"], dtype=np.float32)
         self.seq = 0
         self.stats = ActStats()
@@ -88,7 +91,7 @@ class ActClient:
     def fetch_spec(self, timeout: float) -> dict:
         deadline = time.monotonic() + timeout
         while True:
-            replies = list(self.session.get(f"{PREFIX}/robots/{self.robot_id}/spec", timeout=min(timeout, 1.0)))
+            replies = list(self.session.get(spec_key(self.robot_id), timeout=min(timeout, 1.0)))
             for r in replies:
                 if r.ok is not None:
                     return json.loads(r.ok.payload.to_bytes())
@@ -97,10 +100,7 @@ class ActClient:
             time.sleep(0.05)
 
     def hold_action(self) -> np.ndarray:
-        hold = np.asarray(self.spec["hold_action"], dtype=np.float32).copy()
-        if self.grippers:
-            hold[self.grippers] = self.last_action[self.grippers]
-        return hold
+        return hold_action(self.spec, self.last_action)
 
     def act(self, obs) -> ActResult:
         obs = np.ascontiguousarray(obs, dtype="<f4")
@@ -112,16 +112,16 @@ class ActClient:
         start = time.perf_counter()
         reason = "no_server"
         try:
-            replies = self.querier.get(payload=obs.tobytes(), attachment=json.dumps({"seq": seq}).encode())
+            replies = self.querier.get(payload=encode_floats(obs), attachment=query_attachment(seq))
             for reply in replies:
                 if reply.ok is None:
-                    reason = error_reply_reason(reply.err.payload.to_bytes())
+                    reason = error_reason(reply.err.payload.to_bytes())
                     continue
                 meta = json.loads(reply.ok.attachment.to_bytes()) if reply.ok.attachment is not None else {}
                 if meta.get("seq") != seq:  # a late reply to an earlier query
                     continue
-                action = np.frombuffer(reply.ok.payload.to_bytes(), dtype="<f4")
-                if action.shape != (self.act_dim,):
+                action = decode_floats(reply.ok.payload.to_bytes(), self.act_dim)
+                if action is None:
                     reason = "error:bad_reply"
                     continue
                 latency = (time.perf_counter() - start) * 1e6

@@ -25,7 +25,6 @@ from importlib import metadata
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from .data import Demo, Normalizer
 from .dataset import read_task_file, write_task_file
@@ -149,6 +148,8 @@ def plan_chunks(cfg: CollectConfig, tasks: list[str]) -> list[Chunk]:
 
 def collect(cfg: CollectConfig, progress: bool = True) -> dict:
     """Collect (or finish collecting) a suite; returns the manifest, also written to <out>/manifest.json."""
+    from tqdm import tqdm  # here, not at the top: the simulated arms import this module on a robot computer
+
     root = Path(cfg.out)
     split = suite_split(cfg.env, cfg.suite)
     tasks = split["train"] + split["test"]

@@ -32,6 +32,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.formparsers import MultiPartException, MultiPartParser
 
 from dmil_deploy.bundle import Bundle
+from dmil_deploy.protocol import zenoh_config
 from dmil_deploy.runtime import InputError, adapt, validate_demos
 
 from .metrics import Metrics
@@ -48,7 +49,7 @@ from .uploads import (
     parse_json,
     validated,
 )
-from .zenoh_io import ZenohServer, obs_limits_dict, robot_spec, zenoh_config
+from .zenoh_io import ZenohServer, obs_limits_dict, robot_spec
 
 log = logging.getLogger("dmil.server")
 

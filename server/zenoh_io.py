@@ -14,58 +14,28 @@ import threading
 import time
 from typing import TYPE_CHECKING
 
-import numpy as np
 import zenoh
 
+from dmil_deploy.protocol import (
+    PROTOCOL,
+    act_key,
+    decode_floats,
+    encode_floats,
+    error_payload,
+    hold_action,
+    reply_attachment,
+    server_key,
+    spec_key,
+)
 from dmil_deploy.runtime import InputError
+
+__all__ = ["ZenohServer", "obs_limits_dict", "robot_spec"]
 
 if TYPE_CHECKING:
     from dmil_deploy.bundle import Bundle
 
     from .metrics import Metrics
     from .models import Registry, Robot
-
-PREFIX = "dmil/@v1"
-
-
-def act_key(robot_id: str) -> str:
-    return f"{PREFIX}/robots/{robot_id}/act"
-
-
-def spec_key(robot_id: str) -> str:
-    return f"{PREFIX}/robots/{robot_id}/spec"
-
-
-def server_key(server_id: str) -> str:
-    return f"{PREFIX}/servers/{server_id}"
-
-
-def zenoh_config(
-    mode: str = "peer",
-    listen: list[str] | None = None,
-    connect: list[str] | None = None,
-    config_file: str | None = None,
-) -> zenoh.Config:
-    """A Zenoh config from a file (TLS, authentication, ...) or from the mode and endpoints. Multicast
-    scouting is off: peers are found through the given endpoints only."""
-    cfg = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
-    if not config_file:
-        cfg.insert_json5("mode", json.dumps(mode))
-        cfg.insert_json5("scouting/multicast/enabled", "false")
-        if listen:
-            cfg.insert_json5("listen/endpoints", json.dumps(listen))
-        if connect:
-            cfg.insert_json5("connect/endpoints", json.dumps(connect))
-    return cfg
-
-
-def hold_action(robot: Robot, spec: dict) -> np.ndarray:
-    """Zero motion; each gripper channel keeps the last command sent (the spec's value before any)."""
-    hold = np.asarray(spec["hold_action"], dtype=np.float32).copy()
-    grippers = spec["channels"]["gripper"]
-    if robot.last_action is not None and grippers:
-        hold[grippers] = robot.last_action[grippers]
-    return hold
 
 
 class ZenohServer:
@@ -119,29 +89,22 @@ class ZenohServer:
             spec = self.registry.models[robot.model].spec
             raw = query.payload.to_bytes() if query.payload is not None else b""
             obs_dim = spec["obs_dim"]
-            if len(raw) != 4 * obs_dim:
+            obs = decode_floats(raw, obs_dim)
+            if obs is None:
                 raise InputError(
                     "bad_size",
                     f"observation must be {obs_dim} little-endian float32 ({4 * obs_dim} bytes); got {len(raw)} bytes",
                 )
-            obs = np.frombuffer(raw, dtype="<f4")
             active = robot.active  # one read: an adaptation installing a new version swaps this reference
-            if robot.stopped:
-                action, skill = hold_action(robot, spec), -1
+            stopped = robot.stopped
+            if stopped:
+                action, skill = hold_action(spec, robot.last_action), -1
             else:
                 action, skill = active.policy.act(obs)
             robot.last_action = action
             compute_us = (time.perf_counter() - start) * 1e6
-            attachment = {
-                "seq": seq,
-                "version": active.version,
-                "skill": int(skill),
-                "compute_us": compute_us,
-                "stopped": robot.stopped,
-            }
-            query.reply(
-                query.key_expr, np.asarray(action, dtype="<f4").tobytes(), attachment=json.dumps(attachment).encode()
-            )
+            attachment = reply_attachment(seq, active.version, int(skill), compute_us, stopped)
+            query.reply(query.key_expr, encode_floats(action), attachment=attachment)
             self.metrics.act(robot.robot_id, compute_us)
         except InputError as err:
             self._error(query, err.code, err.detail)
@@ -153,7 +116,7 @@ class ZenohServer:
     def _error(self, query: zenoh.Query, code: str, detail: str) -> None:
         self.metrics.error(code)
         with contextlib.suppress(Exception):  # the querier may be gone
-            query.reply_err(json.dumps({"error": code, "detail": detail}).encode())
+            query.reply_err(error_payload(code, detail))
 
     def _on_spec(self, query: zenoh.Query, robot: Robot) -> None:
         try:
@@ -186,7 +149,7 @@ def robot_spec(registry: Registry, robot: Robot) -> dict:
         "num_skills",
     )
     return {
-        "protocol": 1,
+        "protocol": PROTOCOL,
         "robot_id": robot.robot_id,
         "model": robot.model,
         "version": robot.active.version,
