@@ -120,6 +120,7 @@ def adaptation_defaults(cfg: TrainConfig) -> dict[str, Any]:
         "seed": cfg.adapt.seed,
         "continuity": cfg.continuity,
         "em": cfg.em,
+        "soft_temperature": cfg.soft_temperature,
         "adapt_high": cfg.adapt_high,
         "adapt_low": cfg.adapt_low,
         "min_length": 2,
@@ -313,7 +314,7 @@ def load_bundle(path: str | Path) -> Bundle:
 def bundle_from_parts(spec: dict[str, Any], tensors: dict[str, torch.Tensor], path: Path | None = None) -> Bundle:
     where = path / "weights.safetensors" if path else "weights"
     try:
-        cfg = TrainConfig.from_dict(spec["training_config"])
+        cfg = TrainConfig.from_dict(spec["training_config"], ignore_unknown=True)
         obs_dim, act_dim, k = int(spec["obs_dim"]), int(spec["act_dim"]), int(spec["num_skills"])
         norm = Normalizer.from_dict(spec["normalization"])
         low = np.asarray(spec["act_bounds"]["low"], np.float32)

@@ -100,12 +100,15 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+    def from_dict(cls, data: dict[str, Any], ignore_unknown: bool = False) -> TrainConfig:
+        """The config from `to_dict()`'s output. Unknown keys raise (a checkpoint resumes exactly what it says)
+        unless `ignore_unknown` (a bundle's training config is provenance: one written by a newer version, with
+        options this one does not know, still loads)."""
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = set(data) - known
-        if unknown:
+        if unknown and not ignore_unknown:
             raise ValueError(f"unknown config keys: {sorted(unknown)}")
-        return cls(**data)
+        return cls(**{k: v for k, v in data.items() if k in known})
 
 
 PRESETS: dict[str, dict[str, Any]] = {

@@ -248,8 +248,14 @@ def adapt(bundle: Bundle, demonstrations: list, settings: AdaptSettings | None =
     seed = int(defaults["seed"] if settings.seed is None else settings.seed)
     max_norm = float(defaults.get("max_grad_norm", MAX_GRAD_NORM))
     adapt_high, adapt_low = ADAPT_LEVELS[settings.levels]
+    if settings.levels is None:  # the variant's levels, as the spec records them
+        adapt_high = bool(defaults.get("adapt_high", bundle.config.adapt_high))
+        adapt_low = bool(defaults.get("adapt_low", bundle.config.adapt_low))
     demos, clipped = validate_demos(bundle, as_demos(demonstrations), settings.clip_actions)
-    cfg = replace(bundle.config, continuity=defaults["continuity"], em=defaults["em"])
+    # Everything adaptation reads comes from the spec's adaptation section; the training config (provenance) is
+    # the fallback for bundles written before a value was recorded there.
+    temperature = defaults.get("soft_temperature", bundle.config.soft_temperature)
+    cfg = replace(bundle.config, continuity=defaults["continuity"], em=defaults["em"], soft_temperature=temperature)
     start = time.perf_counter()
     torch.manual_seed(seed)
     batch = demos_to_batch(demos, bundle.normalizer)

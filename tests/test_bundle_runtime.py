@@ -3,6 +3,7 @@
 import json
 import pickle
 import shutil
+from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
@@ -278,3 +279,21 @@ def test_real_demo_states_batch_helper_matches(bundle) -> None:
     single = np.array([policy.act(o)[0] for o in demo.observations])
     np.testing.assert_allclose(single, policy.act_batch(demo.observations)[0], atol=1e-5)
     assert demos_to_batch([demo], bundle.normalizer).obs.shape == (1, len(demo), 2)
+
+
+def test_a_spec_with_keys_this_version_does_not_know_still_loads(bundle_dir, tmp_path) -> None:
+    """A bundle written by a newer version: unknown keys at the top level, in training_config and in
+    adaptation are ignored. The shipped bundles (written before soft_temperature was recorded in adaptation) load."""
+    newer = tmp_path / "newer"
+    shutil.copytree(bundle_dir, newer)
+    spec = json.loads((newer / "spec.json").read_text())
+    spec["a_future_field"] = {"x": 1}
+    spec["training_config"]["a_future_option"] = 3
+    spec["adaptation"]["a_future_setting"] = "on"
+    (newer / "spec.json").write_text(json.dumps(spec))
+    demo = held_out_demos(1)[0]
+    expected = adapt(load_bundle(bundle_dir), [demo]).act_batch(demo.observations)[0]
+    np.testing.assert_array_equal(adapt(load_bundle(newer), [demo]).act_batch(demo.observations)[0], expected)
+    for name in ("metaworld-ml10", "metaworld-ml45", "panda"):
+        shipped = load_bundle(Path(__file__).resolve().parents[1] / "bundles" / name)
+        assert shipped.obs_dim in (39, 66) and shipped.limits.obs_low.shape == (shipped.obs_dim,)
