@@ -10,7 +10,6 @@ No pickle anywhere: tensors in safetensors, everything else JSON.
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,6 +20,7 @@ from safetensors.torch import load_file, save_file
 
 from .config import TrainConfig
 from .data import Normalizer
+from .files import atomic_write
 from .networks import Hierarchy
 
 FORMAT = "dmil-checkpoint/1"
@@ -52,20 +52,12 @@ def make_model(cfg: TrainConfig, obs_dim: int, act_dim: int) -> Hierarchy:
     return Hierarchy(obs_dim, act_dim, cfg.num_skills, cfg.hidden_sizes, cfg.hidden_sizes)
 
 
-def _atomic_write(path: Path, write) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    write(tmp)
-    with open(tmp, "rb") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def save_checkpoint(ckpt: Checkpoint, directory: str | Path, optimizer: torch.optim.Optimizer | None = None) -> Path:
     """Write atomically (temp file, fsync, rename), weights before the JSON that refers to them."""
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().cpu().contiguous() for k, v in ckpt.state_dict.items()}
-    _atomic_write(d / "weights.safetensors", lambda p: save_file(tensors, str(p)))
+    atomic_write(d / "weights.safetensors", lambda p: save_file(tensors, str(p)))
     meta = {
         "format": FORMAT,
         "config": ckpt.config.to_dict(),
@@ -81,9 +73,9 @@ def save_checkpoint(ckpt: Checkpoint, directory: str | Path, optimizer: torch.op
     }
     if optimizer is not None:
         opt_tensors, opt_meta = _optimizer_to_flat(optimizer)
-        _atomic_write(d / "optimizer.safetensors", lambda p: save_file(opt_tensors, str(p)))
+        atomic_write(d / "optimizer.safetensors", lambda p: save_file(opt_tensors, str(p)))
         meta["optimizer"] = opt_meta
-    _atomic_write(d / "checkpoint.json", lambda p: p.write_text(json.dumps(meta, indent=1)))
+    atomic_write(d / "checkpoint.json", lambda p: p.write_text(json.dumps(meta, indent=1)))
     return d
 
 

@@ -15,12 +15,12 @@ with `dmil train --data <root>`. Files are read with `allow_pickle=False`.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 
 from .data import Demo
+from .files import atomic_write
 
 SPLITS = ("train", "fewshot")
 
@@ -36,11 +36,7 @@ def write_task_file(path: str | Path, demos: list[Demo]) -> None:
         "seeds": np.array([d.info.get("seed", -1) for d in demos], dtype=np.int64),
         "success_steps": np.array([d.info.get("success_step", -1) for d in demos], dtype=np.int64),
     }
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, **arrays)
-    with open(tmp, "rb") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    atomic_write(path, lambda tmp: np.savez(tmp, **arrays), suffix=".tmp.npz")
 
 
 def read_task_file(path: str | Path) -> list[Demo]:

@@ -205,7 +205,9 @@ def lo_loss(model: Hierarchy, lam: LevelParams, tau4: Batch, cfg: TrainConfig) -
     return low_loss(model, lam.skills, tau4, assignment, cfg.em == "soft")
 
 
-def task_meta_loss(model: Hierarchy, theta: LevelParams, tb: TaskBatches, cfg: TrainConfig) -> tuple[torch.Tensor, ...]:
+def task_meta_loss(
+    model: Hierarchy, theta: LevelParams, tb: TaskBatches, cfg: TrainConfig
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Inner loop on tau1/tau2, then the outer losses (HO, LO) of one task."""
     lam = inner_loop(
         model,
@@ -219,7 +221,7 @@ def task_meta_loss(model: Hierarchy, theta: LevelParams, tb: TaskBatches, cfg: T
         adapt_low=cfg.meta_low,
         create_graph=not cfg.first_order,
     )
-    return ho_loss(model, lam, tb.tau3, cfg), lo_loss(model, lam, tb.tau4, cfg), lam
+    return ho_loss(model, lam, tb.tau3, cfg), lo_loss(model, lam, tb.tau4, cfg)
 
 
 def meta_gradients(model: Hierarchy, tasks: list[TaskBatches], cfg: TrainConfig) -> dict[str, float]:
@@ -227,7 +229,7 @@ def meta_gradients(model: Hierarchy, tasks: list[TaskBatches], cfg: TrainConfig)
     theta = LevelParams(*model.split_params())
     ho_sum = lo_sum = 0.0
     for tb in tasks:
-        ho, lo, _ = task_meta_loss(model, theta, tb, cfg)
+        ho, lo = task_meta_loss(model, theta, tb, cfg)
         loss = (ho + lo) / len(tasks)
         if loss.requires_grad:  # backward per task frees that task's graph before the next one
             loss.backward()

@@ -2,7 +2,7 @@
 
 The K sub-skills are ONE module with stacked weights ([K, in, out] per layer), so every skill runs in one
 batched matmul (`torch.baddbmm`). No BatchNorm anywhere: its running statistics break `vmap` and leak
-information across tasks (DESIGN 4.3).
+information across tasks.
 """
 
 from __future__ import annotations
@@ -42,7 +42,6 @@ class SkillBank(nn.Module):
     """K sub-skill MLPs pi_k(s) -> a with stacked weights.
 
     `forward(obs)` runs every skill on every state: [N, obs] -> [K, N, act].
-    `forward(obs, skill=k)` runs skill k only: [N, obs] -> [N, act].
     `forward(obs, counts=[n_0, .., n_K-1])` runs each skill on its own states, `obs` sorted by skill (the first n_0
     rows are skill 0's, ...): [N, obs] -> [N, act]. Used in LI and LO: no state is run through a skill it is not
     assigned to.
@@ -59,7 +58,7 @@ class SkillBank(nn.Module):
             self.weights.append(nn.Parameter(torch.empty(num_skills, n_in, n_out).uniform_(-bound, bound)))
             self.biases.append(nn.Parameter(torch.empty(num_skills, 1, n_out).uniform_(-bound, bound)))
 
-    def forward(self, obs: torch.Tensor, skill: int | None = None, counts: list[int] | None = None) -> torch.Tensor:
+    def forward(self, obs: torch.Tensor, counts: list[int] | None = None) -> torch.Tensor:
         last = len(self.weights) - 1
         if counts is not None:
             # unbind once per layer: its backward stacks the K gradients instead of zero-filling K full tensors.
@@ -73,12 +72,6 @@ class SkillBank(nn.Module):
                     h = h if i == last else torch.relu(h)
                 outs.append(h)
             return torch.cat(outs)
-        if skill is not None:
-            h = obs
-            for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-                h = torch.addmm(b[skill], h, w[skill])
-                h = h if i == last else torch.relu(h)
-            return h
         h = obs.expand(self.num_skills, *obs.shape)
         for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
             h = torch.baddbmm(b, h, w)
@@ -113,7 +106,5 @@ def high_logits(model: Hierarchy, params: Params, obs: torch.Tensor) -> torch.Te
     return functional_call(model.high, params, (obs,))
 
 
-def skill_actions(
-    model: Hierarchy, params: Params, obs: torch.Tensor, skill: int | None = None, counts: list[int] | None = None
-) -> torch.Tensor:
-    return functional_call(model.skills, params, (obs,), {"skill": skill, "counts": counts})
+def skill_actions(model: Hierarchy, params: Params, obs: torch.Tensor, counts: list[int] | None = None) -> torch.Tensor:
+    return functional_call(model.skills, params, (obs,), {"counts": counts})

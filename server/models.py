@@ -15,7 +15,6 @@ they never interleave; an operation on a robot that was deleted meanwhile is ref
 from __future__ import annotations
 
 import json
-import os
 import re
 import shutil
 import threading
@@ -29,6 +28,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from dmil_deploy.bundle import Bundle, bundle_from_parts
+from dmil_deploy.files import atomic_write
 from dmil_deploy.runtime import AdaptedPolicy, base_policy
 
 ROBOT_ID = re.compile(r"[A-Za-z0-9_-]{1,64}")  # matched with fullmatch (`$` would let a final newline through)
@@ -87,20 +87,6 @@ class Robot:
         if self.failure is not None:
             out["reason"] = self.failure
         return out
-
-
-def atomic_write(path: Path, write) -> None:
-    """`write(tmp_path)`, fsync, rename over `path`, fsync the directory: a crash leaves the old or the new file."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    write(tmp)
-    with open(tmp, "rb") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 class Registry:

@@ -5,7 +5,7 @@ import torch
 
 from dmil_deploy.config import VARIANTS, TrainConfig
 from dmil_deploy.data import Normalizer, TaskSampler, demos_to_batch
-from dmil_deploy.dmil import LevelParams, adapt_params, meta_step, task_meta_loss
+from dmil_deploy.dmil import LevelParams, adapt_params, inner_loop, meta_step
 from dmil_deploy.envs import synthetic
 from dmil_deploy.networks import Hierarchy
 
@@ -43,7 +43,9 @@ def test_variant_trains_and_adapts(variant: str, data) -> None:
 
     theta = LevelParams(*model.split_params())
     # Inner loop of meta-training.
-    _, _, lam = task_meta_loss(model, theta, batch[0], cfg)
+    tb = batch[0]
+    lam = inner_loop(model, theta, tb.tau1, tb.tau2, cfg, steps=cfg.inner_steps, lr=cfg.inner_lr,
+                     adapt_high=cfg.meta_high, adapt_low=cfg.meta_low, create_graph=not cfg.first_order)  # fmt: skip
     assert changed(theta.high, lam.high) == (cfg.is_meta and cfg.meta_high)
     assert changed(theta.skills, lam.skills) == (cfg.is_meta and cfg.meta_low)
     # Test-time adaptation.

@@ -2,7 +2,7 @@
 
 Observations are Meta-world's 39-d vector with the goal visible (obs[36:39]); the ML benchmarks hide it, but the
 scripted experts read it, so demonstrations and evaluation both use the goal-observable environments (the
-authors' choice too). Every reset draws a fresh goal/object variation from the episode's seed (DESIGN 4.2).
+authors' choice too). Every reset draws a fresh goal/object variation from the episode's seed.
 """
 
 from __future__ import annotations

@@ -10,9 +10,9 @@ are shared by every task, each a constant-speed motion with a little state-depen
 A task is an ordered pair of distinct skills (first, second) and a threshold d: the expert runs `first` while
 that skill's progress coordinate (x, y or (x + y) / sqrt(2)) is below d, then `second`. Every skill moves
 every progress coordinate forwards, so the switch happens once and depends on the state only, as DMIL's high
-level assumes; where it happens and which skill comes first differ per task. (cx, cy) is a fixed per-task
-context (like the layout of a Meta-world scene): a multi-task high level can tell training tasks apart by it,
-while on a held-out task it is new. Every demonstration carries its true skill labels in `info["skills"]`.
+level assumes; where it happens and which skill comes first differ per task. A task also has a context
+(cx, cy) that the observation (the 2-D position) does not include, so nothing but the demonstration tells a
+policy which task it is in. Every demonstration carries its true skill labels in `info["skills"]`.
 """
 
 from __future__ import annotations
@@ -30,7 +30,6 @@ if TYPE_CHECKING:
 
 SKILL_NAMES = ("east", "north", "north-east")
 SPEED, LENGTH = 0.08, 30
-USE_CONTEXT = False
 _DIRECTIONS = np.array([[1.0, 0.0], [0.0, 1.0], [np.sqrt(0.5), np.sqrt(0.5)]])
 
 
@@ -69,7 +68,7 @@ def rollout_expert(task: PointTask, rng: np.random.Generator, noise: float = 0.0
     for _ in range(LENGTH):
         k = expert_skill(task, pos)
         a = skill_action(k, pos)
-        obs.append(np.concatenate([pos, task.context]) if USE_CONTEXT else pos.copy())
+        obs.append(pos.copy())
         act.append(a + noise * rng.standard_normal(2) if noise else a)
         skills.append(k)
         pos = pos + a
