@@ -19,6 +19,11 @@ VARIANTS: dict[str, dict[str, Any]] = {
 }
 
 
+# Fields a variant may fix, with their default otherwise. Left out (None), the variant sets them; given
+# explicitly (a flag or a keyword) and contradicting the variant, they raise.
+FIXED_BY_VARIANT = {"num_skills": 3, "inner_steps": 1}
+
+
 def _f(default: Any, help: str) -> Any:
     """A dataclass field with its --help text next to its default."""
     return field(default=default, metadata={"help": help})
@@ -38,13 +43,15 @@ class TrainConfig:
     """Meta-training of a DMIL hierarchy (Algorithm 1 of the paper)."""
 
     variant: str = _f("dmil", f"one of {', '.join(VARIANTS)}")
-    num_skills: int = _f(3, "K, the number of sub-skills (forced to 1 by maml-bc and bc)")
+    num_skills: int | None = _f(None, "K, the number of sub-skills (3; the variants maml-bc and bc fix it at 1)")
     hidden: int = _f(256, "width of every hidden layer of both levels")
     depth: int = _f(3, "hidden layers per network (the paper's '4-layer' MLP has 3)")
     tasks_per_step: int = _f(10, "tasks per meta-batch (m)")
     trajs_per_batch: int = _f(4, "trajectory segments in each of tau1..tau4")
     window: int = _f(100, "steps per trajectory segment")
-    inner_steps: int = _f(1, "HI+LI repetitions in the inner loop (0 = no meta-learning, as in bc and em)")
+    inner_steps: int | None = _f(
+        None, "HI+LI repetitions in the inner loop (1; bc and em fix it at 0: no meta-learning)"
+    )
     inner_lr: float = _f(5e-4, "alpha, the inner-loop SGD learning rate")
     outer_lr: float = _f(1e-4, "beta, the meta (Adam) learning rate")
     first_order: bool = _f(False, "first-order meta-gradients instead of second-order")
@@ -65,9 +72,15 @@ class TrainConfig:
             raise ValueError(f"unknown variant {self.variant!r}; choose one of {sorted(VARIANTS)}")
         if self.em not in ("hard", "soft"):
             raise ValueError(f"em must be 'hard' or 'soft', not {self.em!r}")
-        for key, value in VARIANTS[self.variant].items():
-            if key in ("num_skills", "inner_steps") and getattr(self, key) != value:
-                setattr(self, key, value)  # these variants are defined by K=1 or no inner loop
+        for key, default in FIXED_BY_VARIANT.items():  # some variants are defined by K=1 or no inner loop
+            fixed, given = VARIANTS[self.variant].get(key), getattr(self, key)
+            if fixed is not None and given is not None and given != fixed:
+                raise ValueError(
+                    f"variant {self.variant!r} fixes {key}={fixed}, but {key}={given} was given: leave {key} out, "
+                    "or choose another variant"
+                )
+            if given is None:
+                setattr(self, key, default if fixed is None else fixed)
         if self.num_skills < 1 or self.depth < 1 or self.hidden < 1:
             raise ValueError("num_skills, depth and hidden must be positive")
 
@@ -149,7 +162,10 @@ def make_config(preset: str = "cpu", **overrides: Any) -> TrainConfig:
     """A preset with some fields overridden; `adapt` overrides merge into the preset's adaptation settings."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
-    values = {**PRESETS[preset], **overrides}
+    variant = overrides.get("variant", PRESETS[preset].get("variant", "dmil"))
+    # a preset's value of a field the variant fixes is not an explicit choice: the variant decides
+    preset_values = {k: v for k, v in PRESETS[preset].items() if k not in VARIANTS.get(variant, {})}
+    values = {**preset_values, **overrides}
     if isinstance(overrides.get("adapt"), dict):
         values["adapt"] = {**PRESETS[preset].get("adapt", {}), **overrides["adapt"]}
     return TrainConfig(**values)

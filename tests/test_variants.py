@@ -11,7 +11,8 @@ from dmil_deploy.networks import Hierarchy
 
 
 def small(variant: str) -> TrainConfig:
-    return synthetic.synthetic_config(variant=variant, hidden=16, depth=1, tasks_per_step=2, inner_steps=2)
+    inner = {} if "inner_steps" in VARIANTS[variant] else {"inner_steps": 2}  # bc and em fix it at 0
+    return synthetic.synthetic_config(variant=variant, hidden=16, depth=1, tasks_per_step=2, **inner)
 
 
 @pytest.fixture(scope="module")
@@ -62,6 +63,12 @@ def test_variant_levels() -> None:
     assert (small("dmil").adapt_high, small("dmil").adapt_low) == (True, True)
     assert small("maml-bc").num_skills == 1 and small("bc").num_skills == 1 and small("bc").inner_steps == 0
     assert small("em").num_skills == 3 and small("em").inner_steps == 0
+    # a value given explicitly that contradicts the variant raises, naming both (it used to be rewritten)
+    with pytest.raises(ValueError, match=r"variant 'bc' fixes num_skills=1, but num_skills=3 was given"):
+        TrainConfig(variant="bc", num_skills=3)
+    with pytest.raises(ValueError, match=r"variant 'em' fixes inner_steps=0, but inner_steps=2 was given"):
+        synthetic.synthetic_config(variant="em", inner_steps=2)
+    assert TrainConfig(variant="bc", num_skills=1).num_skills == 1  # agreeing with the variant is fine
     assert (small("em").adapt_high, small("em").adapt_low) == (True, True)  # fine-tuned at test time
 
 
