@@ -13,6 +13,7 @@ from typing import Any
 from .analysis import HeldoutConfig
 from .collect import CollectConfig
 from .config import PRESETS, VARIANTS, AdaptConfig, TrainConfig, make_config
+from .envs.registry import SIMULATORS
 from .evaluation import EvalConfig
 
 
@@ -110,7 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Record success-filtered scripted-expert demonstrations in the documented on-disk format "
         "(docs/data-format.md). An interrupted run continues where it stopped.",
     )
-    collect.add_argument("env", choices=["metaworld", "robosuite"], help="simulator")
+    collect.add_argument("env", choices=list(SIMULATORS), help="simulator")
     add_config_args(collect, CollectConfig, skip=("env",))
 
     export = sub.add_parser(

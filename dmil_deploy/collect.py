@@ -28,6 +28,7 @@ import numpy as np
 
 from .data import Demo, Normalizer
 from .dataset import read_task_file, write_task_file
+from .envs.registry import simulator
 
 SEED_BASE = {"train": 0, "fewshot": 1_000_000, "eval": 2_000_000}
 SEED_RANGE = 1_000_000
@@ -68,31 +69,12 @@ class Chunk:
         return root / ".chunks" / self.split / self.task / f"{self.index:04d}.npz"
 
 
-SIMULATORS = ("metaworld", "robosuite")
-
-
 def make_adapter(env: str, task: str):
-    if env == "metaworld":
-        from .envs.metaworld_env import MetaworldAdapter
-
-        return MetaworldAdapter(task)
-    if env == "robosuite":
-        from .envs.robosuite_env import RobosuiteAdapter
-
-        return RobosuiteAdapter(task)
-    raise ValueError(f"unknown simulator {env!r}; choose one of {SIMULATORS}")
+    return simulator(env).make_adapter(task)
 
 
 def suite_split(env: str, suite: str) -> dict[str, list[str]]:
-    if env == "metaworld":
-        from .envs.metaworld_env import suite_tasks
-
-        return suite_tasks(suite)
-    if env == "robosuite":
-        from .envs.robosuite_env import suite_tasks
-
-        return suite_tasks(suite)
-    raise ValueError(f"unknown simulator {env!r}; choose one of {SIMULATORS}")
+    return simulator(env).suite_tasks(suite)
 
 
 def record_episode(adapter, seed: int, noise: float, trim: int) -> tuple[Demo | None, int]:

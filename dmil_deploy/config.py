@@ -6,16 +6,28 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
-# Variants of the paper and its baselines, all run by the same code (dmil_deploy/dmil.py).
-#   meta_high / meta_low: which level is adapted in the inner loop (and therefore meta-learned).
-#   A variant with inner_steps = 0 is not meta-learned at all: it is trained multi-task and fine-tuned at test time.
-VARIANTS: dict[str, dict[str, Any]] = {
-    "dmil": {"meta_high": True, "meta_low": True},
-    "dmil-high": {"meta_high": True, "meta_low": False},  # sub-skills trained without inner-loop adaptation
-    "dmil-low": {"meta_high": False, "meta_low": True},  # high level trained without inner-loop adaptation
-    "maml-bc": {"meta_high": False, "meta_low": True, "num_skills": 1},  # monolithic MAML behaviour cloning
-    "bc": {"meta_high": False, "meta_low": False, "num_skills": 1, "inner_steps": 0},  # multi-task BC
-    "em": {"meta_high": False, "meta_low": False, "inner_steps": 0},  # multi-task EM over K skills
+
+@dataclass(frozen=True)
+class Variant:
+    """A variant of the paper or one of its baselines, all run by the same code (dmil_deploy/dmil.py).
+
+    meta_high / meta_low: which level is adapted in the inner loop (and therefore meta-learned). A variant that
+    fixes inner_steps = 0 is not meta-learned at all: it is trained multi-task and fine-tuned at test time."""
+
+    label: str  # its row label in the result tables
+    meta_high: bool
+    meta_low: bool
+    fixes: dict[str, int] = field(default_factory=dict)  # config fields it sets: K = 1, or no inner loop
+
+
+# The registry, in the order of the result tables: DMIL, the baselines, then the ablations.
+VARIANTS: dict[str, Variant] = {
+    "dmil": Variant("DMIL", True, True),
+    "maml-bc": Variant("MAML-BC", False, True, {"num_skills": 1}),  # monolithic MAML behaviour cloning
+    "bc": Variant("multi-task BC + fine-tune", False, False, {"num_skills": 1, "inner_steps": 0}),
+    "em": Variant("multi-task EM + fine-tune", False, False, {"inner_steps": 0}),  # multi-task EM over K skills
+    "dmil-high": Variant("DMIL-High", True, False),  # sub-skills trained without inner-loop adaptation
+    "dmil-low": Variant("DMIL-Low", False, True),  # high level trained without inner-loop adaptation
 }
 
 
@@ -73,7 +85,7 @@ class TrainConfig:
         if self.em not in ("hard", "soft"):
             raise ValueError(f"em must be 'hard' or 'soft', not {self.em!r}")
         for key, default in FIXED_BY_VARIANT.items():  # some variants are defined by K=1 or no inner loop
-            fixed, given = VARIANTS[self.variant].get(key), getattr(self, key)
+            fixed, given = VARIANTS[self.variant].fixes.get(key), getattr(self, key)
             if fixed is not None and given is not None and given != fixed:
                 raise ValueError(
                     f"variant {self.variant!r} fixes {key}={fixed}, but {key}={given} was given: leave {key} out, "
@@ -90,11 +102,11 @@ class TrainConfig:
 
     @property
     def meta_high(self) -> bool:
-        return bool(VARIANTS[self.variant]["meta_high"]) and self.num_skills > 1
+        return VARIANTS[self.variant].meta_high and self.num_skills > 1
 
     @property
     def meta_low(self) -> bool:
-        return bool(VARIANTS[self.variant]["meta_low"])
+        return VARIANTS[self.variant].meta_low
 
     @property
     def is_meta(self) -> bool:
@@ -164,7 +176,8 @@ def make_config(preset: str = "cpu", **overrides: Any) -> TrainConfig:
         raise ValueError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
     variant = overrides.get("variant", PRESETS[preset].get("variant", "dmil"))
     # a preset's value of a field the variant fixes is not an explicit choice: the variant decides
-    preset_values = {k: v for k, v in PRESETS[preset].items() if k not in VARIANTS.get(variant, {})}
+    fixed = VARIANTS[variant].fixes if variant in VARIANTS else {}
+    preset_values = {k: v for k, v in PRESETS[preset].items() if k not in fixed}
     values = {**preset_values, **overrides}
     if isinstance(overrides.get("adapt"), dict):
         values["adapt"] = {**PRESETS[preset].get("adapt", {}), **overrides["adapt"]}

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .config import VARIANTS
+
 PAPER = {  # Table 1 of the paper (K=3): 1-shot / 3-shot success
     "DMIL (paper)": {
         "ML10/train": (0.775, 0.949),
@@ -34,18 +36,13 @@ def method_name(result: dict, schedule: bool = False) -> str:
     """The row label: the variant, its non-default settings, and (always with `schedule`, otherwise only when the
     evaluation overrode it) the test-time adaptation schedule."""
     cfg = result["train_config"]
-    name = {
-        "dmil": "DMIL",
-        "dmil-high": "DMIL-High",
-        "dmil-low": "DMIL-Low",
-        "maml-bc": "MAML-BC",
-        "bc": "multi-task BC + fine-tune",
-        "em": "multi-task EM + fine-tune",
-    }[cfg["variant"]]
+    variant = VARIANTS[cfg["variant"]]
+    name = variant.label
     extras = []
-    if cfg["variant"] not in ("bc", "maml-bc") and cfg["num_skills"] != 3:
+    one_skill = "num_skills" in variant.fixes  # K = 1: no K to report, and no skills to keep continuous
+    if not one_skill and cfg["num_skills"] != 3:
         extras.append(f"K={cfg['num_skills']}")
-    if cfg["continuity"] == 0 and cfg["variant"] not in ("bc", "maml-bc"):
+    if cfg["continuity"] == 0 and not one_skill:
         extras.append("no continuity")
     if cfg.get("seed", 0) != 0:
         extras.append(f"training seed {cfg['seed']}")
@@ -87,7 +84,7 @@ def split_rows(result: dict, split: str, k: int) -> list[dict]:
     return [r for r in result["per_task"] if r["task"] in names and r["k"] == k]
 
 
-ORDER = ["dmil", "maml-bc", "bc", "em", "dmil-high", "dmil-low"]
+ORDER = list(VARIANTS)  # the registry's order: DMIL, the baselines, the ablations
 
 
 def row_order(result: dict) -> tuple:

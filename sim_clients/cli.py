@@ -7,6 +7,8 @@ import os
 import sys
 from pathlib import Path
 
+from dmil_deploy.envs.registry import SIMULATORS, simulator
+
 from .runner import SimConfig, run
 
 
@@ -17,7 +19,9 @@ def build_parser() -> argparse.ArgumentParser:
         "episodes in which every action comes from an act query to dmil-server.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("env", choices=["metaworld", "robosuite"], help="simulated arm: Sawyer (Meta-world) or Panda")
+    p.add_argument(
+        "env", choices=list(SIMULATORS), help="; ".join(f"{s.name}: {s.description}" for s in SIMULATORS.values())
+    )
     p.add_argument("--task", required=True, help="e.g. drawer-open-v3")
     p.add_argument("--robot-id", required=True)
     p.add_argument("--episodes", type=int, default=3)
@@ -51,9 +55,7 @@ def main(argv: list[str] | None = None) -> int:
         args.out,
         args.seed,
     )
-    from dmil_deploy.collect import make_adapter
-
-    report = run(cfg, lambda task: make_adapter(args.env, task))
+    report = run(cfg, simulator(args.env).make_adapter)
     print(report.summary())
     return 0
 

@@ -11,7 +11,7 @@ from dmil_deploy.networks import Hierarchy
 
 
 def small(variant: str) -> TrainConfig:
-    inner = {} if "inner_steps" in VARIANTS[variant] else {"inner_steps": 2}  # bc and em fix it at 0
+    inner = {} if "inner_steps" in VARIANTS[variant].fixes else {"inner_steps": 2}  # bc and em fix it at 0
     return synthetic.synthetic_config(variant=variant, hidden=16, depth=1, tasks_per_step=2, **inner)
 
 

@@ -1,0 +1,38 @@
+"""The simulators, by name: the one place that maps `metaworld` / `robosuite` to their code. A simulator's module
+(and its packages: metaworld, robosuite, mujoco) is imported only when it is used."""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Simulator:
+    name: str
+    description: str
+    module: str  # holds `suite_tasks(suite)` and the adapter class
+    adapter: str
+
+    def _module(self):
+        return importlib.import_module(self.module)
+
+    def make_adapter(self, task: str):
+        """The adapter of one task: seeded reset, step, success, scripted expert (dmil_deploy/envs/base.py)."""
+        return getattr(self._module(), self.adapter)(task)
+
+    def suite_tasks(self, suite: str) -> dict[str, list[str]]:
+        """A suite's split: {"train": [...], "test": [...]}."""
+        return self._module().suite_tasks(suite)
+
+
+SIMULATORS: dict[str, Simulator] = {
+    "metaworld": Simulator("metaworld", "Meta-world Sawyer arm", "dmil_deploy.envs.metaworld_env", "MetaworldAdapter"),
+    "robosuite": Simulator("robosuite", "robosuite's Panda arm", "dmil_deploy.envs.robosuite_env", "RobosuiteAdapter"),
+}
+
+
+def simulator(name: str) -> Simulator:
+    if name not in SIMULATORS:
+        raise ValueError(f"unknown simulator {name!r}; choose one of {sorted(SIMULATORS)}")
+    return SIMULATORS[name]
