@@ -120,17 +120,35 @@ class AdaptationReport:
 # Validation.
 
 
+def as_demo(obs: Any, act: Any, where: str) -> Demo:
+    """Arrays or nested lists -> a Demo: the one structural check of a demonstration (the server's uploads use
+    it too). What the model needs (sizes, finiteness, range, bounds) is `validate_demos`."""
+    try:
+        o = np.asarray(obs, dtype=np.float32)
+        a = np.asarray(act, dtype=np.float32)
+    except (ValueError, TypeError, OverflowError) as err:
+        detail = f"{where}: observations and actions must be rectangular number arrays ({err})"
+        raise InputError("bad_shape", detail) from err
+    if o.ndim != 2 or a.ndim != 2:
+        if o.size == 0 or a.size == 0:
+            raise InputError("empty", f"{where} has no steps")
+        raise InputError(
+            "bad_shape", f"{where}: observations and actions must be 2-D (T, dim); got {o.shape} and {a.shape}"
+        )
+    if len(o) != len(a):
+        raise InputError("bad_shape", f"{where}: {len(o)} observations but {len(a)} actions")
+    return Demo(o, a)
+
+
 def as_demos(demonstrations: list) -> list[Demo]:
+    """Demos, {"observations", "actions"} dicts or (observations, actions) pairs -> Demos."""
     out = []
     for i, d in enumerate(demonstrations):
         if isinstance(d, Demo):
             out.append(d)
             continue
         obs, act = (d["observations"], d["actions"]) if isinstance(d, dict) else d
-        try:
-            out.append(Demo(np.asarray(obs, dtype=np.float32), np.asarray(act, dtype=np.float32)))
-        except (ValueError, TypeError) as err:
-            raise InputError("bad_shape", f"demonstration {i}: {err}") from err
+        out.append(as_demo(obs, act, f"demonstration {i}"))
     return out
 
 

@@ -18,7 +18,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, ValidationError
 
 from dmil_deploy.data import Demo
-from dmil_deploy.runtime import AdaptSettings, InputError
+from dmil_deploy.runtime import AdaptSettings, InputError, as_demo
 
 from .models import ServerError
 
@@ -143,17 +143,9 @@ def demos_from_json(items: list[DemoBody] | None) -> list[Demo]:
 
 def _demo(obs: Any, act: Any, where: str) -> Demo:
     try:
-        o = np.asarray(obs, dtype=np.float32)
-        a = np.asarray(act, dtype=np.float32)
-    except (ValueError, TypeError, OverflowError) as err:
-        raise bad("bad_shape", f"{where}: observations and actions must be rectangular number arrays ({err})") from err
-    if o.ndim != 2 or a.ndim != 2:
-        if o.size == 0 or a.size == 0:
-            raise bad("empty", f"{where} has no steps")
-        raise bad("bad_shape", f"{where}: observations and actions must be 2-D (T, dim); got {o.shape} and {a.shape}")
-    if len(o) != len(a):
-        raise bad("bad_shape", f"{where}: {len(o)} observations but {len(a)} actions")
-    return Demo(o, a)
+        return as_demo(obs, act, where)
+    except InputError as err:
+        raise bad(err.code, err.detail) from err
 
 
 def demos_from_npz(data: bytes, max_unpacked: int) -> list[Demo]:
