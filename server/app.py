@@ -27,28 +27,25 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse, PlainTextResponse
-from starlette.datastructures import Headers
 from starlette.exceptions import HTTPException as StarletteHTTPException
-from starlette.formparsers import MultiPartException, MultiPartParser
 
 from dmil_deploy.bundle import Bundle
 from dmil_deploy.protocol import zenoh_config
 from dmil_deploy.runtime import InputError, adapt, validate_demos
 
-from .metrics import Metrics
-from .models import Registry, Robot, ServerError
-from .uploads import (
+from .bodies import (
     ADAPT_MULTIPART_SCHEMA,
     AdaptBody,
     RegisterBody,
     RollbackBody,
-    adapt_settings,
-    demos_from_hdf5,
-    demos_from_json,
-    demos_from_npz,
+    body_schema,
     parse_json,
+    read_body,
     validated,
 )
+from .metrics import Metrics
+from .models import Registry, Robot, ServerError
+from .uploads import parse_adapt_request
 from .zenoh_io import ZenohServer, obs_limits_dict, robot_spec
 
 log = logging.getLogger("dmil.server")
@@ -75,14 +72,6 @@ HTTP_CODES = {404: "not_found", 405: "method_not_allowed"}
 
 def error_response(status: int, code: str, detail: str) -> JSONResponse:
     return JSONResponse({"error": code, "detail": detail}, status_code=status)
-
-
-def body_schema(schema: type, multipart: dict | None = None) -> dict:
-    """`openapi_extra` documenting a body that the handler reads itself (size- and time-limited)."""
-    content: dict[str, Any] = {"application/json": {"schema": {"$ref": f"#/components/schemas/{schema.__name__}"}}}
-    if multipart:
-        content["multipart/form-data"] = {"schema": multipart}
-    return {"requestBody": {"required": True, "content": content}}
 
 
 def create_app(settings: ServerSettings) -> FastAPI:
@@ -269,7 +258,9 @@ def create_app(settings: ServerSettings) -> FastAPI:
     async def post_adapt(request: Request):
         authorize(request)
         reg = registry(request)
-        robot_id, model_name, demos, opts = await parse_adapt_request(request, reg, settings)
+        robot_id, model_name, demos, opts = await parse_adapt_request(
+            request, reg, settings.max_body_bytes, settings.body_timeout_s
+        )
         existing = reg.robots.get(robot_id)
         if existing is not None:
             reg.serving(robot_id)  # a robot set aside at start-up must be deleted first
@@ -318,102 +309,6 @@ def claim(robot: Robot) -> None:
         if robot.adapting:
             raise ServerError(409, "adapting", f"robot {robot.robot_id!r} is already adapting; one at a time")
         robot.adapting = True
-
-
-def declared_length(request: Request) -> int | None:
-    declared = request.headers.get("content-length")
-    if declared is None:
-        return None
-    if not declared.isascii() or not declared.isdigit() or len(declared) > 18:
-        raise ServerError(400, "bad_request", f"Content-Length {declared!r:.40} is not a byte count")
-    return int(declared)
-
-
-def too_large(limit: int, size: str) -> ServerError:
-    return ServerError(413, "too_large", f"{size} exceeds the limit of {limit} bytes (--max-body-mb)")
-
-
-async def read_body(request: Request, limit: int, idle_timeout: float) -> bytes:
-    """The request body, at most `limit` bytes whether its length is declared or it is chunked, with at most
-    `idle_timeout` seconds between chunks. An over-long declared length is refused before any of it is read
-    (the connection then closes)."""
-    declared = declared_length(request)
-    if declared is not None and declared > limit:
-        raise too_large(limit, f"the declared body of {declared} bytes")
-    chunks, size = [], 0
-    stream = request.stream().__aiter__()
-    while True:
-        try:
-            chunk = await asyncio.wait_for(stream.__anext__(), idle_timeout)
-        except StopAsyncIteration:
-            break
-        except TimeoutError:
-            expected = f" of the {declared} declared" if declared is not None else ""
-            raise ServerError(
-                408, "body_timeout", f"received {size} bytes{expected}, then nothing for {idle_timeout:g} s"
-            ) from None
-        size += len(chunk)
-        if size > limit:
-            raise too_large(limit, "the request body")
-        chunks.append(chunk)
-    body = b"".join(chunks)
-    if declared is not None and len(body) != declared:
-        raise ServerError(400, "truncated", f"body has {len(body)} of the {declared} bytes declared")
-    return body
-
-
-async def parse_multipart(request: Request, body: bytes, limit: int):
-    async def stream():
-        yield body
-
-    try:
-        return await MultiPartParser(Headers(scope=request.scope), stream(), max_part_size=limit).parse()
-    except (MultiPartException, ValueError, KeyError) as err:
-        raise ServerError(422, "bad_multipart", f"the multipart body cannot be parsed ({err})") from err
-
-
-async def parse_adapt_request(request: Request, reg: Registry, settings: ServerSettings):
-    """(robot_id, model or None, demos, AdaptSettings) from a JSON body or a multipart upload."""
-    ctype = request.headers.get("content-type", "")
-    limit = settings.max_body_bytes
-    if not ctype.startswith(("application/json", "multipart/form-data")):
-        raise ServerError(
-            415,
-            "unsupported_media_type",
-            f"POST /adapt takes application/json or multipart/form-data, not {ctype or 'nothing'!r}",
-        )
-    body = await read_body(request, limit, settings.body_timeout_s)
-    if ctype.startswith("application/json"):
-        data = parse_json(body)
-        if not isinstance(data, dict):
-            raise ServerError(422, "bad_json", "the body must be a JSON object")
-        if not isinstance(data.get("robot_id"), str):
-            raise ServerError(422, "bad_request", "'robot_id' (a string) is required")
-        parsed = validated(AdaptBody, data)
-        return parsed.robot_id, parsed.model, demos_from_json(parsed.demonstrations), adapt_settings(parsed.settings)
-    form = await parse_multipart(request, body, limit)
-    robot_id, upload, model = form.get("robot_id"), form.get("file"), form.get("model")
-    if not isinstance(robot_id, str):
-        raise ServerError(422, "bad_request", "form field 'robot_id' is required")
-    if model is not None and not isinstance(model, str):
-        raise ServerError(422, "bad_request", "form field 'model' must be text")
-    if upload is None or isinstance(upload, str):
-        raise ServerError(422, "empty", "form field 'file' (an .npz or .hdf5 upload) is required")
-    settings_field = form.get("settings")
-    if settings_field is not None and not isinstance(settings_field, str):
-        raise ServerError(422, "bad_settings", "form field 'settings' must be JSON text")
-    opts = adapt_settings(settings_field)
-    data = await upload.read()
-    filename = (upload.filename or "").lower()
-    if filename.endswith((".hdf5", ".h5")):
-        existing = reg.robots.get(robot_id)
-        name = existing.model if existing is not None and existing.model and model is None else reg.model(model)
-        demos = demos_from_hdf5(data, reg.models[name].spec["obs_keys"], limit)
-    elif filename.endswith(".npz"):
-        demos = demos_from_npz(data, limit)
-    else:
-        raise ServerError(415, "unsupported_media_type", f"upload an .npz or .hdf5 file, not {filename!r:.80}")
-    return robot_id, model, demos, opts
 
 
 def model_metadata(bundle: Bundle) -> dict[str, Any]:

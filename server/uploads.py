@@ -1,5 +1,5 @@
-"""Request bodies: their schemas (pydantic, also what the OpenAPI document shows), a bounded JSON parser, and
-demonstrations from JSON or an uploaded file (.npz read member by member without pickle, robomimic-style .hdf5).
+"""Demonstrations from a request: JSON, or an uploaded file (.npz read member by member without pickle,
+robomimic-style .hdf5); and POST /adapt's two body forms, parsed into (robot, model, demos, settings).
 
 Every failure is a ServerError with a 4xx status and a specific code; nothing here allocates more than the
 body limit allows (an .npz header or an HDF5 dataset shape that claims more is refused before it is read).
@@ -8,126 +8,21 @@ body limit allows (an .npz header or an HDF5 dataset shape that claims more is r
 from __future__ import annotations
 
 import io
-import json
 import re
 import zipfile
 import zlib
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, ValidationError
+from fastapi import Request
 
 from dmil_deploy.data import Demo
-from dmil_deploy.runtime import AdaptSettings, InputError, as_demo
+from dmil_deploy.runtime import InputError, as_demo
 
-from .models import ServerError
+from .bodies import AdaptBody, DemoBody, adapt_settings, bad, parse_json, parse_multipart, read_body, validated
+from .models import Registry, ServerError
 
-MAX_NUMBER_CHARS = 100  # a JSON number literal longer than this is refused (no robot sends one)
 NPZ_KEY = re.compile(r"(observations|actions)(?:_([0-9]{1,4}))?\.npy", re.ASCII)
-
-
-def bad(code: str, detail: str) -> ServerError:
-    return ServerError(422, code, detail)
-
-
-# ---------------------------------------------------------------------------------------------- body schemas
-
-
-class Body(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
-
-
-class RegisterBody(Body):
-    """PUT /robots/{id} (the body is optional when one model is loaded)."""
-
-    model: str | None = None
-
-
-class RollbackBody(Body):
-    """POST /robots/{id}/rollback: the version to serve (0 = the base hierarchy)."""
-
-    version: int
-
-
-class SettingsBody(Body):
-    """Adaptation settings, all optional (the bundle's defaults otherwise); bounds as in AdaptSettings."""
-
-    steps: int | None = None
-    lr: float | None = None
-    seed: int | None = None
-    levels: Literal["both", "high", "low"] | None = None
-    clip_actions: bool = False
-
-
-class DemoBody(Body):
-    observations: list[list[float]]
-    actions: list[list[float]]
-
-
-class AdaptBody(Body):
-    """POST /adapt as application/json."""
-
-    robot_id: str
-    model: str | None = None
-    demonstrations: list[DemoBody] | None = None
-    settings: SettingsBody | None = None
-
-
-ADAPT_MULTIPART_SCHEMA = {
-    "type": "object",
-    "required": ["robot_id", "file"],
-    "properties": {
-        "robot_id": {"type": "string"},
-        "model": {"type": "string"},
-        "settings": {"type": "string", "description": "JSON object: SettingsBody"},
-        "file": {"type": "string", "format": "binary", "description": ".npz or robomimic-style .hdf5/.h5"},
-    },
-}
-
-
-def parse_json(body: bytes) -> Any:
-    """json.loads with bounds: number literals of at most MAX_NUMBER_CHARS characters, nesting within Python's
-    recursion limit. NaN and Infinity literals parse (as in Python), so demos holding them get `non_finite`."""
-
-    def number(text: str, kind: type) -> Any:
-        if len(text) > MAX_NUMBER_CHARS:
-            raise ValueError(f"a number literal of {len(text)} characters (at most {MAX_NUMBER_CHARS})")
-        return kind(text)
-
-    try:
-        return json.loads(body, parse_int=lambda t: number(t, int), parse_float=lambda t: number(t, float))
-    except RecursionError:
-        raise bad("bad_json", "the JSON is nested too deeply") from None
-    except (ValueError, UnicodeDecodeError) as err:  # JSONDecodeError is a ValueError
-        raise bad("bad_json", f"the body is not valid JSON ({err})") from None
-
-
-def validated(schema: type[BaseModel], data: Any, code: str = "bad_request") -> BaseModel:
-    """`schema` validated from parsed JSON; the first error becomes a 422 {code, detail}."""
-    try:
-        return schema.model_validate(data)
-    except ValidationError as err:
-        first = err.errors(include_url=False, include_input=False)[0]
-        where = ".".join(str(p) for p in first["loc"]) or "the body"
-        loc0 = first["loc"][0] if first["loc"] else None
-        code = {"settings": "bad_settings", "demonstrations": "bad_shape"}.get(loc0, code)
-        more = f" ({err.error_count()} errors)" if err.error_count() > 1 else ""
-        raise bad(code, f"{where}: {first['msg']}{more}") from None
-
-
-def adapt_settings(raw: Any) -> AdaptSettings:
-    """Adaptation settings from a JSON object (or, in a multipart form, its text), with the one validation."""
-    if raw is None:
-        return AdaptSettings()
-    if isinstance(raw, str):
-        raw = parse_json(raw.encode())
-    if not isinstance(raw, dict | SettingsBody):
-        raise bad("bad_settings", "settings must be an object with optional steps, lr, seed, levels, clip_actions")
-    body = raw if isinstance(raw, SettingsBody) else validated(SettingsBody, raw, "bad_settings")
-    try:
-        return AdaptSettings(**body.model_dump()).check()
-    except InputError as err:
-        raise bad(err.code, err.detail) from err
 
 
 # ---------------------------------------------------------------------------------------------- demonstrations
@@ -289,3 +184,49 @@ def _hdf5_array(group, key: str, where: str, h5py, budget: list[int]) -> np.ndar
         return np.asarray(ds[()], dtype=np.float32)
     except (OSError, ValueError) as err:
         raise bad("malformed_hdf5", f"{where} cannot be read ({err})") from err
+
+
+# ---------------------------------------------------------------------------------------------- POST /adapt
+
+
+async def parse_adapt_request(request: Request, reg: Registry, limit: int, idle_timeout: float):
+    """(robot_id, model or None, demos, AdaptSettings) from a JSON body or a multipart upload."""
+    ctype = request.headers.get("content-type", "")
+    if not ctype.startswith(("application/json", "multipart/form-data")):
+        raise ServerError(
+            415,
+            "unsupported_media_type",
+            f"POST /adapt takes application/json or multipart/form-data, not {ctype or 'nothing'!r}",
+        )
+    body = await read_body(request, limit, idle_timeout)
+    if ctype.startswith("application/json"):
+        data = parse_json(body)
+        if not isinstance(data, dict):
+            raise ServerError(422, "bad_json", "the body must be a JSON object")
+        if not isinstance(data.get("robot_id"), str):
+            raise ServerError(422, "bad_request", "'robot_id' (a string) is required")
+        parsed = validated(AdaptBody, data)
+        return parsed.robot_id, parsed.model, demos_from_json(parsed.demonstrations), adapt_settings(parsed.settings)
+    form = await parse_multipart(request, body, limit)
+    robot_id, upload, model = form.get("robot_id"), form.get("file"), form.get("model")
+    if not isinstance(robot_id, str):
+        raise ServerError(422, "bad_request", "form field 'robot_id' is required")
+    if model is not None and not isinstance(model, str):
+        raise ServerError(422, "bad_request", "form field 'model' must be text")
+    if upload is None or isinstance(upload, str):
+        raise ServerError(422, "empty", "form field 'file' (an .npz or .hdf5 upload) is required")
+    settings_field = form.get("settings")
+    if settings_field is not None and not isinstance(settings_field, str):
+        raise ServerError(422, "bad_settings", "form field 'settings' must be JSON text")
+    opts = adapt_settings(settings_field)
+    data = await upload.read()
+    filename = (upload.filename or "").lower()
+    if filename.endswith((".hdf5", ".h5")):
+        existing = reg.robots.get(robot_id)
+        name = existing.model if existing is not None and existing.model and model is None else reg.model(model)
+        demos = demos_from_hdf5(data, reg.models[name].spec["obs_keys"], limit)
+    elif filename.endswith(".npz"):
+        demos = demos_from_npz(data, limit)
+    else:
+        raise ServerError(415, "unsupported_media_type", f"upload an .npz or .hdf5 file, not {filename!r:.80}")
+    return robot_id, model, demos, opts

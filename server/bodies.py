@@ -1,0 +1,188 @@
+"""Request bodies: one reader (a size limit, declared or counted, and an idle timeout between chunks), a bounded
+JSON parser, the schemas that validate each body (they are also what the OpenAPI document shows), and the
+multipart parser. Every failure is a ServerError with a 4xx status and a specific code.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from typing import Any, Literal
+
+from fastapi import Request
+from pydantic import BaseModel, ConfigDict, ValidationError
+from starlette.datastructures import Headers
+from starlette.formparsers import MultiPartException, MultiPartParser
+
+from dmil_deploy.runtime import AdaptSettings, InputError
+
+from .models import ServerError
+
+MAX_NUMBER_CHARS = 100  # a JSON number literal longer than this is refused (no robot sends one)
+
+
+def bad(code: str, detail: str) -> ServerError:
+    return ServerError(422, code, detail)
+
+
+# ---------------------------------------------------------------------------------------------- reading
+
+
+def declared_length(request: Request) -> int | None:
+    declared = request.headers.get("content-length")
+    if declared is None:
+        return None
+    if not declared.isascii() or not declared.isdigit() or len(declared) > 18:
+        raise ServerError(400, "bad_request", f"Content-Length {declared!r:.40} is not a byte count")
+    return int(declared)
+
+
+def too_large(limit: int, size: str) -> ServerError:
+    return ServerError(413, "too_large", f"{size} exceeds the limit of {limit} bytes (--max-body-mb)")
+
+
+async def read_body(request: Request, limit: int, idle_timeout: float) -> bytes:
+    """The request body, at most `limit` bytes whether its length is declared or it is chunked, with at most
+    `idle_timeout` seconds between chunks. An over-long declared length is refused before any of it is read
+    (the connection then closes)."""
+    declared = declared_length(request)
+    if declared is not None and declared > limit:
+        raise too_large(limit, f"the declared body of {declared} bytes")
+    chunks, size = [], 0
+    stream = request.stream().__aiter__()
+    while True:
+        try:
+            chunk = await asyncio.wait_for(stream.__anext__(), idle_timeout)
+        except StopAsyncIteration:
+            break
+        except TimeoutError:
+            expected = f" of the {declared} declared" if declared is not None else ""
+            raise ServerError(
+                408, "body_timeout", f"received {size} bytes{expected}, then nothing for {idle_timeout:g} s"
+            ) from None
+        size += len(chunk)
+        if size > limit:
+            raise too_large(limit, "the request body")
+        chunks.append(chunk)
+    body = b"".join(chunks)
+    if declared is not None and len(body) != declared:
+        raise ServerError(400, "truncated", f"body has {len(body)} of the {declared} bytes declared")
+    return body
+
+
+async def parse_multipart(request: Request, body: bytes, limit: int):
+    async def stream():
+        yield body
+
+    try:
+        return await MultiPartParser(Headers(scope=request.scope), stream(), max_part_size=limit).parse()
+    except (MultiPartException, ValueError, KeyError) as err:
+        raise ServerError(422, "bad_multipart", f"the multipart body cannot be parsed ({err})") from err
+
+
+# ---------------------------------------------------------------------------------------------- schemas
+
+
+class Body(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+
+class RegisterBody(Body):
+    """PUT /robots/{id} (the body is optional when one model is loaded)."""
+
+    model: str | None = None
+
+
+class RollbackBody(Body):
+    """POST /robots/{id}/rollback: the version to serve (0 = the base hierarchy)."""
+
+    version: int
+
+
+class SettingsBody(Body):
+    """Adaptation settings, all optional (the bundle's defaults otherwise); bounds as in AdaptSettings."""
+
+    steps: int | None = None
+    lr: float | None = None
+    seed: int | None = None
+    levels: Literal["both", "high", "low"] | None = None
+    clip_actions: bool = False
+
+
+class DemoBody(Body):
+    observations: list[list[float]]
+    actions: list[list[float]]
+
+
+class AdaptBody(Body):
+    """POST /adapt as application/json."""
+
+    robot_id: str
+    model: str | None = None
+    demonstrations: list[DemoBody] | None = None
+    settings: SettingsBody | None = None
+
+
+ADAPT_MULTIPART_SCHEMA = {
+    "type": "object",
+    "required": ["robot_id", "file"],
+    "properties": {
+        "robot_id": {"type": "string"},
+        "model": {"type": "string"},
+        "settings": {"type": "string", "description": "JSON object: SettingsBody"},
+        "file": {"type": "string", "format": "binary", "description": ".npz or robomimic-style .hdf5/.h5"},
+    },
+}
+
+
+def parse_json(body: bytes) -> Any:
+    """json.loads with bounds: number literals of at most MAX_NUMBER_CHARS characters, nesting within Python's
+    recursion limit. NaN and Infinity literals parse (as in Python), so demos holding them get `non_finite`."""
+
+    def number(text: str, kind: type) -> Any:
+        if len(text) > MAX_NUMBER_CHARS:
+            raise ValueError(f"a number literal of {len(text)} characters (at most {MAX_NUMBER_CHARS})")
+        return kind(text)
+
+    try:
+        return json.loads(body, parse_int=lambda t: number(t, int), parse_float=lambda t: number(t, float))
+    except RecursionError:
+        raise bad("bad_json", "the JSON is nested too deeply") from None
+    except (ValueError, UnicodeDecodeError) as err:  # JSONDecodeError is a ValueError
+        raise bad("bad_json", f"the body is not valid JSON ({err})") from None
+
+
+def validated(schema: type[BaseModel], data: Any, code: str = "bad_request") -> BaseModel:
+    """`schema` validated from parsed JSON; the first error becomes a 422 {code, detail}."""
+    try:
+        return schema.model_validate(data)
+    except ValidationError as err:
+        first = err.errors(include_url=False, include_input=False)[0]
+        where = ".".join(str(p) for p in first["loc"]) or "the body"
+        loc0 = first["loc"][0] if first["loc"] else None
+        code = {"settings": "bad_settings", "demonstrations": "bad_shape"}.get(loc0, code)
+        more = f" ({err.error_count()} errors)" if err.error_count() > 1 else ""
+        raise bad(code, f"{where}: {first['msg']}{more}") from None
+
+
+def adapt_settings(raw: Any) -> AdaptSettings:
+    """Adaptation settings from a JSON object (or, in a multipart form, its text), with the one validation."""
+    if raw is None:
+        return AdaptSettings()
+    if isinstance(raw, str):
+        raw = parse_json(raw.encode())
+    if not isinstance(raw, dict | SettingsBody):
+        raise bad("bad_settings", "settings must be an object with optional steps, lr, seed, levels, clip_actions")
+    body = raw if isinstance(raw, SettingsBody) else validated(SettingsBody, raw, "bad_settings")
+    try:
+        return AdaptSettings(**body.model_dump()).check()
+    except InputError as err:
+        raise bad(err.code, err.detail) from err
+
+
+def body_schema(schema: type, multipart: dict | None = None) -> dict:
+    """`openapi_extra` documenting a body that the handler reads itself (size- and time-limited)."""
+    content: dict[str, Any] = {"application/json": {"schema": {"$ref": f"#/components/schemas/{schema.__name__}"}}}
+    if multipart:
+        content["multipart/form-data"] = {"schema": multipart}
+    return {"requestBody": {"required": True, "content": content}}
