@@ -29,7 +29,7 @@ from safetensors.torch import load_file, save_file
 
 from dmil_deploy.bundle import Bundle, bundle_from_parts
 from dmil_deploy.files import atomic_write
-from dmil_deploy.runtime import AdaptedPolicy, base_policy
+from dmil_deploy.runtime import BACKENDS, AdaptedPolicy, base_policy
 
 ROBOT_ID = re.compile(r"[A-Za-z0-9_-]{1,64}")  # matched with fullmatch (`$` would let a final newline through)
 
@@ -155,7 +155,8 @@ class Registry:
             tensors = {f"high.{k}": v.contiguous() for k, v in policy.params.high.items()}
             tensors |= {f"skills.{k}": v.contiguous() for k, v in policy.params.skills.items()}
             atomic_write(self._dir(robot.robot_id) / f"v{version}.safetensors", lambda p: save_file(tensors, str(p)))
-            entry = {"version": version, "created": time.time(), "report": report}
+            # the backend is kept, so that a restart serves this version bit for bit as it was served
+            entry = {"version": version, "created": time.time(), "backend": policy.backend, "report": report}
             previous = robot.active, list(robot.history)
             robot.history.append(entry)
             robot.active = Active(version, policy)
@@ -178,7 +179,7 @@ class Registry:
                     f"robot {robot.robot_id!r} has no version {version} (kept: {[0, *sorted(kept)]})",
                 )
             try:
-                policy = self._policy(robot.robot_id, robot.model, version)
+                policy = self._policy(robot.robot_id, robot.model, version, robot.history)
             except StateError as err:
                 raise ServerError(409, "version_unreadable", f"version {version} cannot be served: {err}") from err
             previous = robot.active
@@ -243,17 +244,20 @@ class Registry:
         for v in drop:
             (self._dir(robot.robot_id) / f"v{v}.safetensors").unlink(missing_ok=True)
 
-    def _policy(self, robot_id: str, model: str, version: int) -> AdaptedPolicy:
-        """The policy of a robot's version, checked (raises StateError saying why it cannot be served)."""
+    def _policy(self, robot_id: str, model: str, version: int, history: list[dict] | None = None) -> AdaptedPolicy:
+        """The policy of a robot's version, checked (raises StateError saying why it cannot be served), on the
+        backend it was installed with when the history says which."""
         if version == 0:
             return self.base[model]
+        entry = next((h for h in history or [] if h.get("version") == version), {})
+        backend = entry.get("backend") if entry.get("backend") in BACKENDS else self.base[model].backend
         path = self._inside(self._dir(robot_id) / f"v{version}.safetensors")
         if not path.is_file():
             raise StateError(f"the weights of version {version} ({path.name}) are missing")
         bundle = self.models[model]
         try:
             adapted = bundle_from_parts(bundle.spec, load_file(str(path)))
-            return AdaptedPolicy(bundle, adapted.params, backend=self.base[model].backend)
+            return AdaptedPolicy(bundle, adapted.params, backend=backend)
         except (SafetensorError, OSError, ValueError) as err:  # BundleError and InputError are ValueErrors
             raise StateError(f"{path.name} cannot be served with model {model!r}: {err}") from err
 
@@ -291,7 +295,7 @@ class Registry:
         meta = read_robot_json(self._inside(robot_dir / "robot.json"), robot_id)
         if meta["model"] not in self.models:
             raise StateError(f"its model {meta['model']!r} is not loaded (loaded: {sorted(self.models)})")
-        policy = self._policy(robot_id, meta["model"], meta["version"])
+        policy = self._policy(robot_id, meta["model"], meta["version"], meta["history"])
         return Robot(
             robot_id,
             meta["model"],

@@ -56,10 +56,17 @@ def snapshot(session, robot_id: str, obs: np.ndarray) -> tuple[np.ndarray, int]:
     return action, meta["version"]
 
 
-def assert_unchanged(session, robot_id: str, obs: np.ndarray, before: tuple[np.ndarray, int]) -> None:
+# A restart measures again which act backend is fastest (numpy, onnxruntime or torch); they agree to ~1e-7.
+ACROSS_RESTART = 1e-5
+
+
+def assert_unchanged(
+    session, robot_id: str, obs: np.ndarray, before: tuple[np.ndarray, int], atol: float = 0.0
+) -> None:
+    """The robot serves the same version and action (bit for bit within one server process)."""
     action, version = snapshot(session, robot_id, obs)
     assert version == before[1]
-    np.testing.assert_array_equal(action, before[0])
+    np.testing.assert_allclose(action, before[0], rtol=0, atol=atol)
 
 
 # ---------------------------------------------------------------------------------------------------- A: demos
@@ -151,7 +158,7 @@ def test_a_unusual_demos_are_refused_or_adapt_finitely_and_nothing_bad_is_instal
     session.close()
     srv.restart()  # serves both robots as they were
     session = open_session([srv.zenoh_endpoint])
-    np.testing.assert_array_equal(snapshot(session, "arm-a", probe)[0], action)
+    np.testing.assert_allclose(snapshot(session, "arm-a", probe)[0], action, rtol=0, atol=ACROSS_RESTART)
     assert snapshot(session, "arm-a-bystander", probe)[1] == 0
     session.close()
 
@@ -337,7 +344,7 @@ def test_c_a_robot_with_bad_state_is_set_aside_and_every_other_robot_is_served(m
         robots = {r["robot_id"]: r for r in srv.client.robots()}
         assert robots["good"]["state"] == "serving" and robots["good"]["version"] == 1
         s = open_session([srv.zenoh_endpoint])
-        assert_unchanged(s, "good", probe, good)
+        assert_unchanged(s, "good", probe, good, ACROSS_RESTART)
         for robot_id, reason in broken.items():
             assert robots[robot_id]["state"] == "failed" and reason in robots[robot_id]["reason"], robots[robot_id]
             assert srv.client.robot(robot_id)["state"] == "failed"
@@ -356,7 +363,7 @@ def test_c_a_robot_with_bad_state_is_set_aside_and_every_other_robot_is_served(m
         robots = {r["robot_id"]: r for r in srv.client.robots()}
         assert set(robots) == {"good"} | set(broken) - {"truncated", "escape", "linked"}
         s = open_session([srv.zenoh_endpoint])
-        assert_unchanged(s, "good", probe, good)
+        assert_unchanged(s, "good", probe, good, ACROSS_RESTART)
         s.close()
     finally:
         srv.stop()
@@ -619,7 +626,7 @@ def test_f_limits_hold(tiny_server, mw_server) -> None:
     # and both servers restart serving their robots as they were
     tiny_server.restart()
     session = open_session([tiny_server.zenoh_endpoint])
-    assert_unchanged(session, "bystander", np.zeros(3, np.float32), before)
+    assert_unchanged(session, "bystander", np.zeros(3, np.float32), before, ACROSS_RESTART)
     session.close()
     mw_server.restart()
     assert mw_server.client.robots() and all(r["state"] != "failed" for r in mw_server.client.robots())
