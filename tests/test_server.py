@@ -461,3 +461,17 @@ def test_zenoh_config_file_is_honoured(bundle_path, tmp_path) -> None:
         s.close()
     finally:
         srv.stop()
+
+
+def test_environment_variables_set_every_option(monkeypatch) -> None:
+    """The container starts dmil-server with no arguments: its options come from the environment."""
+    from server.cli import build_parser
+
+    monkeypatch.setenv("DMIL_INSECURE", "1")
+    monkeypatch.setenv("DMIL_PORT", "9001")
+    monkeypatch.setenv("DMIL_BODY_TIMEOUT_S", "2.5")
+    monkeypatch.setenv("DMIL_BUNDLES", "a=/x,/y")
+    args = build_parser().parse_args([])
+    assert args.insecure is True and args.port == 9001 and args.body_timeout_s == 2.5 and args.bundle == ["a=/x", "/y"]
+    monkeypatch.setenv("DMIL_INSECURE", "0")
+    assert build_parser().parse_args([]).insecure is False
