@@ -1,26 +1,24 @@
 """The on-device adaptation runtime: `adapt(bundle, demonstrations, settings) -> AdaptedPolicy`.
 
-Adaptation is the library's test-time inner loop (`dmil.adapt_params`: HI then LI on the demonstrations, the
-same code meta-training's inner loop runs). The adapted policy acts on a fast path chosen by a quick
-measurement (numpy, onnxruntime or torch), validates every observation, and clips actions to the bounds.
+Here: the settings (`AdaptSettings`, with the one validation of them), the checks of a demonstration
+(`as_demo`, `validate_demos`), and `adapt` itself, the library's test-time inner loop (`dmil.adapt_params`: HI
+then LI on the demonstrations, the same code meta-training's inner loop runs), whose result is checked before it
+is returned. The policy that acts is `dmil_deploy.policy.AdaptedPolicy` (re-exported here).
 """
 
 from __future__ import annotations
 
-import copy
-import datetime as dt
 import hashlib
 import math
 import time
 import warnings
 from dataclasses import asdict, dataclass, field, replace
-from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
 import torch
 
-from .bundle import OBS_MARGIN_STD, Bundle, code_version, write_bundle
+from .bundle import OBS_MARGIN_STD, Bundle
 from .data import Demo, demos_to_batch
 from .dmil import (
     LevelParams,
@@ -31,9 +29,13 @@ from .dmil import (
     skill_assignment,
     switch_rate,
 )
-from .export import InferenceHierarchy, folded_layers
+from .policy import BACKENDS, AdaptedPolicy, InputError, base_policy
 
-BACKENDS = ("numpy", "onnxruntime", "torch")
+__all__ = [
+    "BACKENDS", "AdaptSettings", "AdaptationReport", "AdaptedPolicy", "InputError", "adapt", "as_demo", "as_demos",
+    "base_policy", "validate_demos",
+]  # fmt: skip
+
 # The bound on each test-time step's gradient norm (per level). Ordinary adaptations stay below it, so they are
 # bit-identical to unbounded ones; demonstrations at the edge of the observation limits diverge without it
 # (docs/bundle.md has the measurements and how it was set).
@@ -42,14 +44,6 @@ MAX_GRAD_NORM = 500.0
 # diverged. On the training tasks' held-out demonstrations after/before is at most 1.9 (a re-assignment of states
 # between skills can raise it); an adaptation that blows up multiplies it by 1e4 or more (docs/bundle.md).
 DIVERGED_LOSS_RATIO = 10.0
-
-
-class InputError(ValueError):
-    """Bad input (an observation or a demonstration). `code` is machine-readable (bad_size, non_finite, ...)."""
-
-    def __init__(self, code: str, detail: str) -> None:
-        super().__init__(detail)
-        self.code, self.detail = code, detail
 
 
 # AdaptSettings.levels -> (adapt the high level, adapt the sub-skills); None leaves it to the variant.
@@ -318,159 +312,3 @@ def check_finite_params(params: LevelParams, what: str) -> None:
            if not bool(torch.isfinite(t).all())]  # fmt: skip
     if bad:
         raise InputError("diverged", f"{what} hold NaN or inf ({', '.join(bad[:4])}); nothing installed")
-
-
-# --------------------------------------------------------------------------------------------------------------
-# Acting.
-
-
-class AdaptedPolicy:
-    """The adapted hierarchy (or the bundle's base hierarchy when `report` is None), ready to act."""
-
-    def __init__(
-        self, bundle: Bundle, params: LevelParams, report: AdaptationReport | None = None, backend: str = "auto"
-    ) -> None:
-        self.bundle, self.params, self.report = bundle, params, report
-        self.obs_dim, self.act_dim = bundle.obs_dim, bundle.act_dim
-        self.limits = bundle.limits
-        self._obs_low, self._obs_high = self.limits.obs_low, self.limits.obs_high
-        self._low, self._high = self.limits.act_low, self.limits.act_high
-        high, skills = folded_layers(params, bundle.normalizer)
-        if not all(np.isfinite(w).all() and np.isfinite(b).all() for w, b in (*high, *skills)):
-            raise InputError("diverged", "the weights overflow float32 once the normalisation is folded in")
-        self._np_high = high[:-1]
-        self._np_logits = high[-1]
-        self._np_skills = skills
-        self._torch = InferenceHierarchy(params, bundle.normalizer, self.limits).eval()
-        self._ort = None
-        self.backend_timings_us: dict[str, float] = {}
-        self.backend = self._choose_backend(backend)
-        self._forward = self.raw_forward(self.backend)  # bound once: act() is on the control loop's hot path
-        self._shape = (self.obs_dim,)
-
-    # -- validation
-    def _check(self, obs: np.ndarray) -> np.ndarray:
-        if type(obs) is not np.ndarray or obs.dtype != np.float32:
-            obs = np.asarray(obs, dtype=np.float32)
-        if obs.shape != self._shape:
-            raise InputError("bad_size", f"observation has shape {obs.shape}; expected ({self.obs_dim},)")
-        # One reduction instead of an elementwise mask: NaN or inf anywhere makes the sum non-finite. In float64,
-        # finite float32 values cannot overflow it.
-        if not math.isfinite(obs.sum(dtype=np.float64)):
-            raise InputError("non_finite", "observation contains NaN or inf")
-        return obs
-
-    def check_on(self, observations: np.ndarray) -> None:
-        """The actions on these observations are finite, by the serving backend and the batched graph (an
-        adaptation's last check)."""
-        for obs in (observations[0], observations[len(observations) // 2], observations[-1]):
-            if not np.isfinite(self._forward(np.ascontiguousarray(obs, np.float32))[0]).all():
-                raise InputError("diverged", f"the adapted policy's actions ({self.backend}) are not finite")
-        actions, _ = self.act_batch(observations)
-        if not np.isfinite(actions).all():
-            raise InputError("diverged", "the adapted policy's actions on the demonstration states are not finite")
-
-    # -- backends (raw forward passes, no validation)
-    def _numpy(self, obs: np.ndarray) -> tuple[np.ndarray, int]:
-        obs = np.minimum(np.maximum(obs, self._obs_low), self._obs_high)  # the identity inside the limits
-        h = obs
-        for w, b in self._np_high:
-            h = np.maximum(h @ w + b, 0.0)
-        w, b = self._np_logits
-        z = int(np.argmax(h @ w + b))
-        a = obs
-        last = len(self._np_skills) - 1
-        for i, (w, b) in enumerate(self._np_skills):  # only the chosen skill runs
-            a = a @ w[z] + b[z]
-            if i < last:
-                a = np.maximum(a, 0.0)
-        return np.minimum(np.maximum(a, self._low), self._high), z
-
-    def _onnx(self, obs: np.ndarray) -> tuple[np.ndarray, int]:
-        action, skill, _ = self._ort_session().run(None, {"observation": obs[None]})
-        return action[0], int(skill[0])
-
-    def _torch_forward(self, obs: np.ndarray) -> tuple[np.ndarray, int]:
-        with torch.inference_mode():
-            action, skill, _ = self._torch(torch.from_numpy(obs[None]))
-        return action[0].numpy(), int(skill[0])
-
-    def _ort_session(self):
-        if self._ort is None:
-            import onnxruntime as ort
-
-            opts = ort.SessionOptions()
-            opts.intra_op_num_threads = 1
-            self._ort = ort.InferenceSession(self._onnx_bytes(), opts, providers=["CPUExecutionProvider"])
-        return self._ort
-
-    def _onnx_bytes(self) -> bytes:
-        from .export import onnx_model
-
-        return onnx_model(self.params, self.bundle.normalizer, self.limits).SerializeToString()
-
-    def _available(self) -> list[str]:
-        try:
-            import onnxruntime  # noqa: F401
-
-            return list(BACKENDS)
-        except ImportError:
-            return ["numpy", "torch"]
-
-    def raw_forward(self, backend: str):
-        return {"numpy": self._numpy, "onnxruntime": self._onnx, "torch": self._torch_forward}[backend]
-
-    def _choose_backend(self, backend: str) -> str:
-        if backend != "auto":
-            if backend not in BACKENDS:
-                raise ValueError(f"unknown backend {backend!r}; choose auto or one of {BACKENDS}")
-            return backend
-        obs = np.asarray(self.bundle.normalizer.obs_mean, np.float32)
-        for name in self._available():
-            fn = self.raw_forward(name)
-            fn(obs)  # warm-up (builds the onnxruntime session)
-            times = []
-            for _ in range(30):
-                t = time.perf_counter()
-                fn(obs)
-                times.append(time.perf_counter() - t)
-            self.backend_timings_us[name] = float(np.median(times) * 1e6)
-        return min(self.backend_timings_us, key=self.backend_timings_us.get)
-
-    # -- the policy interface
-    def act(self, obs) -> tuple[np.ndarray, int]:
-        """One observation -> (action clipped to the bounds, chosen skill). The observation is clamped to the
-        bundle's limits first; an action that is not finite is never returned (InputError "bad_action")."""
-        action, skill = self._forward(self._check(obs))
-        if not math.isfinite(action.sum(dtype=np.float64)):
-            raise InputError("bad_action", "the policy produced a non-finite action; hold")
-        return action, skill
-
-    def act_batch(self, obs) -> tuple[np.ndarray, np.ndarray]:
-        """Many observations [N, obs_dim] -> (actions [N, act_dim], skills [N])."""
-        obs = np.asarray(obs, dtype=np.float32)
-        if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
-            raise InputError("bad_size", f"observations have shape {obs.shape}; expected (N, {self.obs_dim})")
-        if not np.isfinite(obs).all():
-            raise InputError("non_finite", "observations contain NaN or inf")
-        with torch.inference_mode():
-            action, skill, _ = self._torch(torch.from_numpy(obs))
-        return action.numpy(), skill.numpy()  # check_on() checks these at adaptation time
-
-    def save(self, out: str | Path, name: str | None = None) -> Path:
-        """This policy as a bundle of its own (runs with onnxruntime alone), with its parent's provenance."""
-        spec = copy.deepcopy(self.bundle.spec)
-        spec["name"] = name or Path(out).name
-        spec["provenance"] = {
-            "adapted_from": {"name": self.bundle.name, "provenance": self.bundle.spec["provenance"]},
-            "adaptation": self.report.to_dict() if self.report else None,
-            "demonstration_digest": self.report.demo_digest if self.report else None,
-            "code_version": code_version(),
-            "date": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
-        }
-        return write_bundle(out, spec, self.bundle.model, self.params)
-
-
-def base_policy(bundle: Bundle, backend: str = "auto") -> AdaptedPolicy:
-    """The bundle's meta-trained hierarchy, unadapted (what a robot gets before its first /adapt)."""
-    return AdaptedPolicy(bundle, bundle.params, None, backend)
