@@ -20,15 +20,7 @@ import torch
 
 from .bundle import OBS_MARGIN_STD, Bundle
 from .data import Demo, demos_to_batch
-from .dmil import (
-    LevelParams,
-    adapt_params,
-    high_loss,
-    high_targets,
-    low_loss,
-    skill_assignment,
-    switch_rate,
-)
+from .dmil import LevelParams, adapt_params, high_loss, high_targets, low_loss, skill_assignment, switch_rate
 from .policy import BACKENDS, AdaptedPolicy, InputError, base_policy
 
 __all__ = [
