@@ -18,19 +18,11 @@ from dmil_deploy.dmil import hierarchy_actions
 from dmil_deploy.embodiments import PANDA_ROBOSUITE
 from dmil_deploy.envs import synthetic
 from dmil_deploy.runtime import AdaptSettings, InputError, adapt, base_policy
-from dmil_deploy.training import Trainer
 
 
 @pytest.fixture(scope="module")
-def bundle_dir(tmp_path_factory):
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    root = tmp_path_factory.mktemp("bundle")
-    cfg = synthetic.synthetic_config(steps=250, seed=0)
-    data = synthetic.make_dataset(synthetic.train_tasks(), 20, seed=0)
-    Trainer(cfg, data, out_dir=root / "ckpt", extra={"env": "synthetic", "suite": "synthetic"}, progress=False).train()
-    torch.set_num_threads(threads)
-    return export_checkpoint(root / "ckpt", root / "syn-model")
+def bundle_dir(synthetic_bundle):
+    return synthetic_bundle("syn-model", steps=250, demos=20)
 
 
 @pytest.fixture

@@ -11,7 +11,6 @@ import urllib.request
 
 import numpy as np
 import pytest
-import torch
 import zenoh
 from server_harness import (
     ServerProcess,
@@ -26,30 +25,17 @@ from server_harness import (
     request_head,
 )
 
-from dmil_deploy.bundle import export_checkpoint, load_bundle
+from dmil_deploy.bundle import load_bundle
 from dmil_deploy.client import PREFIX, ActClient, HTTPError, NoServer, ServerClient, error_reply_reason, open_session
 from dmil_deploy.envs import synthetic
 from dmil_deploy.runtime import AdaptSettings, adapt
-from dmil_deploy.training import Trainer
 
 OBS = np.array([[-0.9, -0.8], [-0.5, -0.7], [-0.2, 0.1], [0.3, -0.4]], np.float32)
 
 
 @pytest.fixture(scope="module")
-def bundle_path(tmp_path_factory):
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    root = tmp_path_factory.mktemp("srv")
-    cfg = synthetic.synthetic_config(steps=60, hidden=32, seed=0)
-    Trainer(
-        cfg,
-        synthetic.make_dataset(synthetic.train_tasks(), 10, seed=0),
-        out_dir=root / "ckpt",
-        extra={"env": "synthetic", "suite": "synthetic"},
-        progress=False,
-    ).train()
-    torch.set_num_threads(threads)
-    return str(export_checkpoint(root / "ckpt", root / "point"))
+def bundle_path(synthetic_bundle):
+    return str(synthetic_bundle("point", steps=60, demos=10, hidden=32))
 
 
 def demo_of(task_index: int, seed: int = 3):
