@@ -61,6 +61,7 @@ class Bundle:
     normalizer: Normalizer
     act_low: np.ndarray
     act_high: np.ndarray
+    limits: Limits  # what acting clamps observations and actions to (`spec_limits`)
 
     @property
     def name(self) -> str:
@@ -79,9 +80,8 @@ class Bundle:
         return np.asarray(self.spec["hold_action"], dtype=np.float32)
 
     @property
-    def limits(self) -> Limits:
-        low, high = obs_limits(self.spec)
-        return Limits.of(low, high, self.act_low, self.act_high)
+    def obs_names(self) -> list[str]:
+        return self.spec.get("obs_names") or [f"obs[{j}]" for j in range(self.obs_dim)]
 
 
 def obs_limits_of(obs_bounds: dict, norm: Normalizer, margin: float = OBS_MARGIN_STD) -> dict[str, Any]:
@@ -92,10 +92,11 @@ def obs_limits_of(obs_bounds: dict, norm: Normalizer, margin: float = OBS_MARGIN
     return {"low": low.astype(np.float32).tolist(), "high": high.astype(np.float32).tolist(), "margin_std": margin}
 
 
-def obs_limits(spec: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
-    """(low, high) float32 observation limits of a spec; bundles written before they existed get the default."""
+def spec_limits(spec: dict[str, Any]) -> Limits:
+    """What a spec's serving graph clamps to; bundles written before observation limits existed get the default
+    margin."""
     lim = spec.get("obs_limits") or obs_limits_of(spec["obs_bounds"], Normalizer.from_dict(spec["normalization"]))
-    return np.asarray(lim["low"], np.float32), np.asarray(lim["high"], np.float32)
+    return Limits.of(lim["low"], lim["high"], spec["act_bounds"]["low"], spec["act_bounds"]["high"])
 
 
 def code_version() -> str:
@@ -169,7 +170,7 @@ def write_bundle(out: str | Path, spec: dict[str, Any], model: Hierarchy, params
     if out.exists() and any(out.iterdir()):
         raise BundleError(f"{out} exists and is not empty; choose another --out or remove it")
     norm = Normalizer.from_dict(spec["normalization"])
-    limits = Limits.of(*obs_limits(spec), spec["act_bounds"]["low"], spec["act_bounds"]["high"])
+    limits = spec_limits(spec)
     tensors = {f"high.{k}": v.detach().cpu().contiguous() for k, v in params.high.items()}
     tensors |= {f"skills.{k}": v.detach().cpu().contiguous() for k, v in params.skills.items()}
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -319,10 +320,17 @@ def bundle_from_parts(spec: dict[str, Any], tensors: dict[str, torch.Tensor], pa
         norm = Normalizer.from_dict(spec["normalization"])
         low = np.asarray(spec["act_bounds"]["low"], np.float32)
         high = np.asarray(spec["act_bounds"]["high"], np.float32)
+        limits = spec_limits(spec)
     except (KeyError, TypeError, ValueError) as err:
         raise BundleError(f"spec.json: missing or malformed field ({err})") from err
     if cfg.num_skills != k or len(low) != act_dim or len(high) != act_dim or len(norm.obs_mean) != obs_dim:
         raise BundleError("spec.json: num_skills, bounds or normalisation disagree with obs_dim/act_dim")
+    if (
+        limits.obs_low.shape != (obs_dim,)
+        or limits.obs_high.shape != (obs_dim,)
+        or (limits.obs_low > limits.obs_high).any()
+    ):
+        raise BundleError(f"spec.json: obs_limits must be {obs_dim} values low <= high on each side")
     if len(spec.get("hold_action", [])) != act_dim:
         raise BundleError(f"spec.json: hold_action must have act_dim={act_dim} values")
     model = Hierarchy(
@@ -348,4 +356,4 @@ def bundle_from_parts(spec: dict[str, Any], tensors: dict[str, torch.Tensor], pa
         {n[len("skills.") :]: t.float() for n, t in tensors.items() if n.startswith("skills.")},
     )
     model.load_split_params(params.high, params.skills)
-    return Bundle(path, spec, cfg, model, LevelParams(*model.split_params()), norm, low, high)
+    return Bundle(path, spec, cfg, model, LevelParams(*model.split_params()), norm, low, high, limits)

@@ -1,7 +1,7 @@
 """The whole hierarchy as one inference graph: raw observation in; action, skill and skill probabilities out.
 
 `InferenceHierarchy` first clamps the raw observation to the bundle's observation limits (the training range
-widened by a margin, `bundle.obs_limits`), so the normalised input of every layer is bounded whatever finite
+widened by a margin, `Bundle.limits`), so the normalised input of every layer is bounded whatever finite
 value a robot sends; inside the limits the clamp is the identity. It then folds the normalisation into the first
 and last layers (so a forward pass is exactly the networks' matmuls), runs the high level, picks
 `z = argmax p(z|s)`, runs every skill in one batched matmul, gathers skill z's action and clips it to the action

@@ -193,7 +193,7 @@ def check_obs_range(bundle: Bundle, obs: np.ndarray, where: str) -> None:
     outside = (obs < limits.obs_low) | (obs > limits.obs_high)
     if not outside.any():
         return
-    names = bundle.spec.get("obs_names") or [f"obs[{j}]" for j in range(bundle.obs_dim)]
+    names = bundle.obs_names
     dims = np.flatnonzero(outside.any(0))
     parts = []
     for j in dims[:5]:
@@ -216,7 +216,7 @@ def outside_training_range(bundle: Bundle, demos: list[Demo]) -> list[str]:
     low = np.asarray(bundle.spec["obs_bounds"]["low"], np.float32)
     high = np.asarray(bundle.spec["obs_bounds"]["high"], np.float32)
     obs = np.concatenate([d.observations for d in demos])
-    names = bundle.spec.get("obs_names") or [f"obs[{j}]" for j in range(bundle.obs_dim)]
+    names = bundle.obs_names
     return [names[j] for j in np.flatnonzero(((obs < low) | (obs > high)).any(0))]
 
 

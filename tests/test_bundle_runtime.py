@@ -97,6 +97,8 @@ def test_actions_are_clipped_to_the_bounds(bundle) -> None:
         (lambda d: _edit_weights(d, drop=True), "tensor names do not match"),
         (lambda d: (d / "weights.safetensors").write_bytes(pickle.dumps({"w": np.zeros(3)})), "not a safetensors file"),
         (lambda d: (d / "spec.json").write_text("{not json"), "not valid JSON"),
+        (lambda d: _edit_spec(d, obs_limits={"low": [0.0], "high": [1.0]}), "obs_limits must be 2 values"),
+        (lambda d: _edit_spec(d, obs_limits={"low": [1.0, 0.0], "high": [0.0, 1.0]}), "low <= high"),
     ],
 )
 def test_bundle_refusals(bundle_dir, tmp_path, damage, message) -> None:
