@@ -12,7 +12,6 @@ import numpy as np
 
 PROTOCOL = 1
 PREFIX = "dmil/@v1"  # the verbatim chunk @v1 pins the protocol version
-SERVERS = f"{PREFIX}/servers/**"
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import asyncio
 import hmac
-import json
 import logging
 import time
 import uuid
@@ -39,7 +38,7 @@ from .bodies import (
     RegisterBody,
     RollbackBody,
     body_schema,
-    parse_json,
+    parse_object,
     read_body,
     validated,
 )
@@ -174,10 +173,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
         ctype = request.headers.get("content-type", "")
         if not ctype.startswith("application/json"):
             raise ServerError(415, "unsupported_media_type", f"send application/json, not {ctype or 'nothing'!r}")
-        data = parse_json(body)
-        if not isinstance(data, dict):
-            raise ServerError(422, "bad_json", "the body must be a JSON object")
-        return validated(schema, data)
+        return validated(schema, parse_object(body))
 
     # ------------------------------------------------------------------------------------------ health, models
     @app.get("/v2/health/live")
@@ -264,7 +260,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
         existing = reg.robots.get(robot_id)
         if existing is not None:
             reg.serving(robot_id)  # a robot set aside at start-up must be deleted first
-        name = existing.model if existing is not None and model_name is None else reg.model(model_name)
+        name = reg.model_for(robot_id, model_name)
         if existing is not None and existing.model != name:
             raise ServerError(
                 409, "bound_to_other_model", f"robot {robot_id!r} is bound to model {existing.model!r}, not {name!r}"
@@ -281,8 +277,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
         try:
             loop = asyncio.get_running_loop()
             policy = await loop.run_in_executor(request.app.state.executor, adapt, bundle, demos, opts)
-            report = policy.report.to_dict()
-            json.dumps(report, allow_nan=False)  # what is answered and persisted must be plain JSON
+            report = policy.report.to_dict()  # install persists it as strict JSON (no NaN), or installs nothing
             version = await loop.run_in_executor(request.app.state.executor, reg.install, robot, policy, report)
         except InputError as err:
             metrics.adaptation("refused" if err.code == "diverged" else "rejected")

@@ -152,6 +152,14 @@ def parse_json(body: bytes) -> Any:
         raise bad("bad_json", f"the body is not valid JSON ({err})") from None
 
 
+def parse_object(body: bytes) -> dict[str, Any]:
+    """`parse_json`, refusing anything but a JSON object."""
+    data = parse_json(body)
+    if not isinstance(data, dict):
+        raise bad("bad_json", "the body must be a JSON object")
+    return data
+
+
 def validated(schema: type[BaseModel], data: Any, code: str = "bad_request") -> BaseModel:
     """`schema` validated from parsed JSON; the first error becomes a 422 {code, detail}."""
     try:

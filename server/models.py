@@ -114,6 +114,13 @@ class Registry:
             raise ServerError(404, "unknown_model", f"no model {name!r} is loaded (loaded: {sorted(self.models)})")
         return name
 
+    def model_for(self, robot_id: str, name: Any) -> str:
+        """The model a request about this robot means: the one named, else the robot's own, else the only one."""
+        robot = self.robots.get(robot_id)
+        if name is None and robot is not None and robot.model is not None:
+            return robot.model
+        return self.model(name)
+
     def robot(self, robot_id: str) -> Robot:
         check_robot_id(robot_id)
         robot = self.robots.get(robot_id)
@@ -157,14 +164,7 @@ class Registry:
             atomic_write(self._dir(robot.robot_id) / f"v{version}.safetensors", lambda p: save_file(tensors, str(p)))
             # the backend is kept, so that a restart serves this version bit for bit as it was served
             entry = {"version": version, "created": time.time(), "backend": policy.backend, "report": report}
-            previous = robot.active, list(robot.history)
-            robot.history.append(entry)
-            robot.active = Active(version, policy)
-            try:
-                self._persist(robot)
-            except Exception:
-                robot.active, robot.history = previous
-                raise
+            self._commit(robot, history=[*robot.history, entry], active=Active(version, policy))
             self._prune(robot)
         return version
 
@@ -182,23 +182,12 @@ class Registry:
                 policy = self._policy(robot.robot_id, robot.model, version, robot.history)
             except StateError as err:
                 raise ServerError(409, "version_unreadable", f"version {version} cannot be served: {err}") from err
-            previous = robot.active
-            robot.active = Active(version, policy)
-            try:
-                self._persist(robot)
-            except Exception:
-                robot.active = previous
-                raise
+            self._commit(robot, active=Active(version, policy))
 
     def set_stopped(self, robot: Robot, stopped: bool) -> None:
         with robot.ops:
             self._alive(robot)
-            previous, robot.stopped = robot.stopped, stopped
-            try:
-                self._persist(robot)
-            except Exception:
-                robot.stopped = previous
-                raise
+            self._commit(robot, stopped=stopped)
 
     def delete(self, robot: Robot) -> None:
         with robot.ops:
@@ -220,6 +209,18 @@ class Registry:
             raise ServerError(404, "unknown_robot", f"robot {robot.robot_id!r} was deleted meanwhile")
 
     # -- persistence
+    def _commit(self, robot: Robot, **changes: Any) -> None:
+        """Apply `changes` to the robot and persist them; if the write fails, the robot is left as it was."""
+        previous = {k: getattr(robot, k) for k in changes}
+        for k, v in changes.items():
+            setattr(robot, k, v)
+        try:
+            self._persist(robot)
+        except Exception:
+            for k, v in previous.items():
+                setattr(robot, k, v)
+            raise
+
     def _dir(self, robot_id: str) -> Path:
         return self.state_dir / "robots" / robot_id
 

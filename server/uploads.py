@@ -19,7 +19,7 @@ from fastapi import Request
 from dmil_deploy.data import Demo
 from dmil_deploy.runtime import InputError, as_demo
 
-from .bodies import AdaptBody, DemoBody, adapt_settings, bad, parse_json, parse_multipart, read_body, validated
+from .bodies import AdaptBody, DemoBody, adapt_settings, bad, parse_multipart, parse_object, read_body, validated
 from .models import Registry, ServerError
 
 NPZ_KEY = re.compile(r"(observations|actions)(?:_([0-9]{1,4}))?\.npy", re.ASCII)
@@ -200,9 +200,7 @@ async def parse_adapt_request(request: Request, reg: Registry, limit: int, idle_
         )
     body = await read_body(request, limit, idle_timeout)
     if ctype.startswith("application/json"):
-        data = parse_json(body)
-        if not isinstance(data, dict):
-            raise ServerError(422, "bad_json", "the body must be a JSON object")
+        data = parse_object(body)
         if not isinstance(data.get("robot_id"), str):
             raise ServerError(422, "bad_request", "'robot_id' (a string) is required")
         parsed = validated(AdaptBody, data)
@@ -222,9 +220,7 @@ async def parse_adapt_request(request: Request, reg: Registry, limit: int, idle_
     data = await upload.read()
     filename = (upload.filename or "").lower()
     if filename.endswith((".hdf5", ".h5")):
-        existing = reg.robots.get(robot_id)
-        name = existing.model if existing is not None and existing.model and model is None else reg.model(model)
-        demos = demos_from_hdf5(data, reg.models[name].spec["obs_keys"], limit)
+        demos = demos_from_hdf5(data, reg.models[reg.model_for(robot_id, model)].spec["obs_keys"], limit)
     elif filename.endswith(".npz"):
         demos = demos_from_npz(data, limit)
     else:
