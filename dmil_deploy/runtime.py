@@ -38,8 +38,8 @@ MAX_GRAD_NORM = 500.0
 DIVERGED_LOSS_RATIO = 10.0
 
 
-# AdaptSettings.levels -> (adapt the high level, adapt the sub-skills); None leaves it to the variant.
-ADAPT_LEVELS = {None: (None, None), "both": (True, True), "high": (True, False), "low": (False, True)}
+# AdaptSettings.levels -> (adapt the high level, adapt the sub-skills); None: the variant's, as the spec records.
+ADAPT_LEVELS = {"both": (True, True), "high": (True, False), "low": (False, True)}
 
 
 @dataclass
@@ -69,7 +69,7 @@ class AdaptSettings:
             raise InputError("bad_settings", f"lr must be a number in (0, {self.MAX_LR:g}] (got {self.lr!r})")
         if self.seed is not None and not (is_int(self.seed) and 0 <= self.seed < self.SEED_LIMIT):
             raise InputError("bad_settings", f"seed must be an integer in [0, 2^31) (got {self.seed!r})")
-        if self.levels not in ADAPT_LEVELS:
+        if self.levels is not None and self.levels not in ADAPT_LEVELS:
             raise InputError("bad_settings", f"levels must be 'both', 'high' or 'low' (got {self.levels!r})")
         if not isinstance(self.clip_actions, bool):
             raise InputError("bad_settings", f"clip_actions must be true or false (got {self.clip_actions!r})")
@@ -251,10 +251,11 @@ def adapt(bundle: Bundle, demonstrations: list, settings: AdaptSettings | None =
     lr = float(defaults["lr"] if settings.lr is None else settings.lr)
     seed = int(defaults["seed"] if settings.seed is None else settings.seed)
     max_norm = float(defaults.get("max_grad_norm", MAX_GRAD_NORM))
-    adapt_high, adapt_low = ADAPT_LEVELS[settings.levels]
     if settings.levels is None:  # the variant's levels, as the spec records them
         adapt_high = bool(defaults.get("adapt_high", bundle.config.adapt_high))
         adapt_low = bool(defaults.get("adapt_low", bundle.config.adapt_low))
+    else:
+        adapt_high, adapt_low = ADAPT_LEVELS[settings.levels]
     demos, clipped = validate_demos(bundle, as_demos(demonstrations), settings.clip_actions)
     # Everything adaptation reads comes from the spec's adaptation section; the training config (provenance) is
     # the fallback for bundles written before a value was recorded there.
