@@ -33,8 +33,8 @@ __all__ = [
 # (docs/bundle.md has the measurements and how it was set).
 MAX_GRAD_NORM = 500.0
 # An adaptation whose sub-skill loss on its own demonstrations ends above this multiple of where it started has
-# diverged. On the training tasks' held-out demonstrations after/before is at most 1.9 (a re-assignment of states
-# between skills can raise it); an adaptation that blows up multiplies it by 1e4 or more (docs/bundle.md).
+# diverged. Over the evaluation draws after/before is at most 0.79 on the training tasks and 1.32 on the others (a
+# re-assignment of states between skills can raise it); an adaptation that blows up exceeds it (docs/bundle.md).
 DIVERGED_LOSS_RATIO = 10.0
 
 
