@@ -28,12 +28,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dmil_deploy.bundle import initialised_bundle, load_bundle
-from dmil_deploy.config import make_config
-from dmil_deploy.data import Demo, Normalizer
-from dmil_deploy.dataset import load_split
-from dmil_deploy.embodiments import SAWYER_METAWORLD
-from dmil_deploy.runtime import adapt, base_policy
+from dmil_deploy.algo.config import make_config
+from dmil_deploy.data.demos import Demo, Normalizer
+from dmil_deploy.data.format import load_split
+from dmil_deploy.deploy.bundle import initialised_bundle, load_bundle
+from dmil_deploy.deploy.embodiments import SAWYER_METAWORLD
+from dmil_deploy.deploy.runtime import adapt, base_policy
 
 DATA = Path("data/ML10")
 

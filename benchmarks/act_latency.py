@@ -106,9 +106,9 @@ def drive(session, keys: list[str], seconds: float, states: np.ndarray) -> dict:
 
 
 def make_bundles(root: Path) -> list[str]:
-    from dmil_deploy.bundle import initialised_bundle
-    from dmil_deploy.config import make_config
-    from dmil_deploy.embodiments import SAWYER_METAWORLD
+    from dmil_deploy.algo.config import make_config
+    from dmil_deploy.deploy.bundle import initialised_bundle
+    from dmil_deploy.deploy.embodiments import SAWYER_METAWORLD
 
     return [
         f"{preset}={initialised_bundle(root / preset, make_config(preset), SAWYER_METAWORLD)}"

@@ -21,10 +21,11 @@ import time
 
 import torch
 
-from dmil_deploy import reference
-from dmil_deploy.config import TrainConfig, make_config
-from dmil_deploy.dmil import Batch, TaskBatches, meta_gradients
-from dmil_deploy.networks import Hierarchy
+from dmil_deploy.algo import reference
+from dmil_deploy.algo.batch import Batch, TaskBatches
+from dmil_deploy.algo.config import TrainConfig, make_config
+from dmil_deploy.algo.dmil import meta_gradients
+from dmil_deploy.algo.networks import Hierarchy
 
 OBS_DIM, ACT_DIM = 39, 4  # Meta-world's Sawyer
 

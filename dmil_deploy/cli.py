@@ -10,11 +10,11 @@ import typing
 from pathlib import Path
 from typing import Any
 
-from .analysis import HeldoutConfig
-from .collect import CollectConfig
-from .config import PRESETS, VARIANTS, AdaptConfig, TrainConfig, make_config
-from .envs.registry import SIMULATORS
-from .evaluation import EvalConfig
+from dmil_deploy.algo.config import PRESETS, VARIANTS, AdaptConfig, TrainConfig, make_config
+from dmil_deploy.data.collect import CollectConfig
+from dmil_deploy.envs.registry import SIMULATORS
+from dmil_deploy.eval.fewshot import EvalConfig
+from dmil_deploy.eval.heldout import HeldoutConfig
 
 
 def add_config_args(
@@ -180,10 +180,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from .training import Trainer
+    from dmil_deploy.train.trainer import Trainer
 
     if args.data:
-        from .dataset import load_split, read_manifest
+        from dmil_deploy.data.format import load_split, read_manifest
 
         cfg = config_from_args(args, args.preset or "cpu")
         manifest = read_manifest(args.data)
@@ -200,7 +200,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             extra=extra,
         )
     else:
-        from .envs import synthetic
+        from dmil_deploy.envs import synthetic
 
         cfg = config_from_args(args, args.preset or "synthetic")
         tasks = synthetic.make_dataset(synthetic.train_tasks(), args.demos_per_task, seed=cfg.seed)
@@ -213,7 +213,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
-    from .collect import collect
+    from dmil_deploy.data.collect import collect
 
     cfg = CollectConfig(**{**given_fields(CollectConfig, args), "env": args.env})
     manifest = collect(cfg)
@@ -223,7 +223,8 @@ def cmd_collect(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from .bundle import export_checkpoint, load_bundle, reexport_bundle
+    from dmil_deploy.deploy.bundle import load_bundle, reexport_bundle
+    from dmil_deploy.train.export import export_checkpoint
 
     grippers = tuple(int(c) for c in args.gripper_channels.split(",") if c.strip())
     if (Path(args.checkpoint) / "spec.json").is_file():
@@ -239,7 +240,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from .evaluation import evaluate, write_results
+    from dmil_deploy.eval.fewshot import evaluate, write_results
 
     result = evaluate(args.checkpoint, args.data, EvalConfig(**given_fields(EvalConfig, args)))
     path = write_results(result, args.out)
@@ -251,7 +252,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from .report import first_episodes, load_results, per_task_table, runs_table, tables
+    from dmil_deploy.eval.report import first_episodes, load_results, per_task_table, runs_table, tables
 
     key = "success_300" if args.within_300 else "success"
     results = [first_episodes(r, args.episodes) for r in load_results(args.results)]
@@ -265,10 +266,10 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    from . import plots
+    from dmil_deploy.eval import plots
 
     if args.skills:
-        from .dataset import read_manifest
+        from dmil_deploy.data.format import read_manifest
 
         tasks = args.tasks.split(",") if args.tasks else read_manifest(args.data)["split"]["test"]
         path = plots.plot_skill_probabilities(args.skills, args.data, tasks, args.out)
@@ -281,7 +282,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 
 def cmd_info(args: argparse.Namespace) -> int:
-    from .checkpoint import load_checkpoint
+    from dmil_deploy.train.checkpoint import load_checkpoint
 
     ckpt = load_checkpoint(args.checkpoint)
     summary = {
@@ -298,7 +299,7 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 
 def cmd_heldout(args: argparse.Namespace) -> int:
-    from .analysis import heldout
+    from dmil_deploy.eval.heldout import heldout
 
     result = heldout(args.checkpoint, args.data, HeldoutConfig(**given_fields(HeldoutConfig, args)))
     out = Path(args.out)
@@ -311,7 +312,7 @@ def cmd_heldout(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from .envs.synthetic import run_demo
+    from dmil_deploy.envs.synthetic import run_demo
 
     run_demo(steps=args.steps, seed=args.seed)
     return 0

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from .protocol import (
+from dmil_deploy.protocol import (
     DEFAULT_ENDPOINT,
     PREFIX,
     act_key,

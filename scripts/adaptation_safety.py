@@ -19,11 +19,11 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np
 import torch
 
-import dmil_deploy.dmil as dmil
-from dmil_deploy.bundle import load_bundle
-from dmil_deploy.dataset import load_split
-from dmil_deploy.evaluation import choose_demos
-from dmil_deploy.runtime import MAX_GRAD_NORM, AdaptSettings, InputError, adapt
+import dmil_deploy.algo.dmil as dmil
+from dmil_deploy.data.format import load_split
+from dmil_deploy.deploy.bundle import load_bundle
+from dmil_deploy.deploy.runtime import MAX_GRAD_NORM, AdaptSettings, InputError, adapt
+from dmil_deploy.eval.fewshot import choose_demos
 
 
 def excess_std(bundle, obs: np.ndarray) -> float:

@@ -28,11 +28,10 @@ from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse, PlainTextResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from dmil_deploy.bundle import Bundle
+from dmil_deploy.deploy.bundle import Bundle
+from dmil_deploy.deploy.runtime import InputError, adapt, validate_demos
 from dmil_deploy.protocol import zenoh_config
-from dmil_deploy.runtime import InputError, adapt, validate_demos
-
-from .bodies import (
+from server.bodies import (
     ADAPT_MULTIPART_SCHEMA,
     AdaptBody,
     RegisterBody,
@@ -42,10 +41,10 @@ from .bodies import (
     read_body,
     validated,
 )
-from .metrics import Metrics
-from .models import Registry, Robot, ServerError
-from .uploads import parse_adapt_request
-from .zenoh_io import ZenohServer, obs_limits_dict, robot_spec
+from server.metrics import Metrics
+from server.models import Registry, Robot, ServerError
+from server.uploads import parse_adapt_request
+from server.zenoh_io import ZenohServer, obs_limits_dict, robot_spec
 
 log = logging.getLogger("dmil.server")
 

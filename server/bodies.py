@@ -14,9 +14,8 @@ from pydantic import BaseModel, ConfigDict, ValidationError
 from starlette.datastructures import Headers
 from starlette.formparsers import MultiPartException, MultiPartParser
 
-from dmil_deploy.runtime import AdaptSettings, InputError
-
-from .models import ServerError
+from dmil_deploy.deploy.runtime import AdaptSettings, InputError
+from server.models import ServerError
 
 MAX_NUMBER_CHARS = 100  # a JSON number literal longer than this is refused (no robot sends one)
 

@@ -77,7 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def parse_bundles(items: list[str]):
-    from dmil_deploy.bundle import BundleError, load_bundle
+    from dmil_deploy.deploy.bundle import BundleError, load_bundle
 
     bundles = {}
     for item in items:
@@ -120,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit("dmil-server: no bundle to serve: pass --bundle PATH (or NAME=PATH), or set DMIL_BUNDLES")
     import uvicorn
 
-    from .app import ServerSettings, create_app
+    from server.app import ServerSettings, create_app
 
     settings = ServerSettings(
         bundles=parse_bundles(args.bundle),

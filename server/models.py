@@ -27,9 +27,9 @@ import numpy as np
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from dmil_deploy.bundle import Bundle, bundle_from_parts
+from dmil_deploy.deploy.bundle import Bundle, bundle_from_parts
+from dmil_deploy.deploy.runtime import BACKENDS, AdaptedPolicy, base_policy
 from dmil_deploy.files import atomic_write
-from dmil_deploy.runtime import BACKENDS, AdaptedPolicy, base_policy
 
 ROBOT_ID = re.compile(r"[A-Za-z0-9_-]{1,64}")  # matched with fullmatch (`$` would let a final newline through)
 

@@ -16,11 +16,10 @@ from typing import Any
 import numpy as np
 from fastapi import Request
 
-from dmil_deploy.data import Demo
-from dmil_deploy.runtime import InputError, as_demo
-
-from .bodies import AdaptBody, DemoBody, adapt_settings, bad, parse_multipart, parse_object, read_body, validated
-from .models import Registry, ServerError
+from dmil_deploy.data.demos import Demo
+from dmil_deploy.deploy.runtime import InputError, as_demo
+from server.bodies import AdaptBody, DemoBody, adapt_settings, bad, parse_multipart, parse_object, read_body, validated
+from server.models import Registry, ServerError
 
 NPZ_KEY = re.compile(r"(observations|actions)(?:_([0-9]{1,4}))?\.npy", re.ASCII)
 

@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING
 
 import zenoh
 
+from dmil_deploy.deploy.runtime import InputError
 from dmil_deploy.protocol import (
     PROTOCOL,
     act_key,
@@ -27,15 +28,13 @@ from dmil_deploy.protocol import (
     server_key,
     spec_key,
 )
-from dmil_deploy.runtime import InputError
 
 __all__ = ["ZenohServer", "obs_limits_dict", "robot_spec"]
 
 if TYPE_CHECKING:
-    from dmil_deploy.bundle import Bundle
-
-    from .metrics import Metrics
-    from .models import Registry, Robot
+    from dmil_deploy.deploy.bundle import Bundle
+    from server.metrics import Metrics
+    from server.models import Registry, Robot
 
 
 class ZenohServer:

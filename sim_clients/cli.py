@@ -8,8 +8,7 @@ import sys
 from pathlib import Path
 
 from dmil_deploy.envs.registry import SIMULATORS, simulator
-
-from .runner import SimConfig, run
+from sim_clients.runner import SimConfig, run
 
 
 def build_parser() -> argparse.ArgumentParser:

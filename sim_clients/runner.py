@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from dmil_deploy.client import ActClient, ServerClient, open_session
-from dmil_deploy.collect import SEED_BASE, record_episode
+from dmil_deploy.data.collect import SEED_BASE, record_episode
 
 
 @dataclass

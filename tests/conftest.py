@@ -4,9 +4,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from dmil_deploy.bundle import export_checkpoint
 from dmil_deploy.envs import synthetic
-from dmil_deploy.training import Trainer
+from dmil_deploy.train.export import export_checkpoint
+from dmil_deploy.train.trainer import Trainer
 
 sys.path.insert(0, str(Path(__file__).parent))  # the test harness module
 

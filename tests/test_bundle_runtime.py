@@ -11,13 +11,14 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from dmil_deploy.bundle import BundleError, export_checkpoint, initialised_bundle, load_bundle
-from dmil_deploy.config import make_config
-from dmil_deploy.data import Demo, demos_to_batch
-from dmil_deploy.dmil import hierarchy_actions
-from dmil_deploy.embodiments import PANDA_ROBOSUITE
+from dmil_deploy.algo.config import make_config
+from dmil_deploy.algo.dmil import hierarchy_actions
+from dmil_deploy.data.demos import Demo, demos_to_batch
+from dmil_deploy.deploy.bundle import BundleError, initialised_bundle, load_bundle
+from dmil_deploy.deploy.embodiments import PANDA_ROBOSUITE
+from dmil_deploy.deploy.runtime import AdaptSettings, InputError, adapt, base_policy
 from dmil_deploy.envs import synthetic
-from dmil_deploy.runtime import AdaptSettings, InputError, adapt, base_policy
+from dmil_deploy.train.export import export_checkpoint
 
 
 @pytest.fixture(scope="module")

@@ -8,13 +8,13 @@ import sys
 import pytest
 import torch
 
-from dmil_deploy.checkpoint import load_checkpoint
+from dmil_deploy.algo.config import PRESETS, TrainConfig, make_config
+from dmil_deploy.algo.dmil import LevelParams, hierarchy_actions
 from dmil_deploy.cli import build_parser, config_from_args
-from dmil_deploy.config import PRESETS, TrainConfig, make_config
-from dmil_deploy.data import demos_to_batch
-from dmil_deploy.dmil import LevelParams, hierarchy_actions
+from dmil_deploy.data.demos import demos_to_batch
 from dmil_deploy.envs import synthetic
-from dmil_deploy.training import Trainer
+from dmil_deploy.train.checkpoint import load_checkpoint
+from dmil_deploy.train.trainer import Trainer
 
 
 def test_config_round_trip() -> None:

@@ -10,16 +10,15 @@ import sys
 import pytest
 from server_harness import TOKEN, ServerProcess
 
-from dmil_deploy.bundle import initialised_bundle
-from dmil_deploy.config import make_config
-from dmil_deploy.embodiments import SAWYER_METAWORLD
+from dmil_deploy.algo.config import make_config
+from dmil_deploy.deploy.bundle import initialised_bundle
+from dmil_deploy.deploy.embodiments import SAWYER_METAWORLD
 
 TRAINING_SIDE = (
     "dmil_deploy.envs",
-    "dmil_deploy.training",
-    "dmil_deploy.evaluation",
-    "dmil_deploy.collect",
-    "dmil_deploy.analysis",
+    "dmil_deploy.train",
+    "dmil_deploy.eval",
+    "dmil_deploy.data.collect",
     "metaworld",
     "robosuite",
     "mujoco",

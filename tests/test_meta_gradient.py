@@ -3,10 +3,11 @@
 import pytest
 import torch
 
-from dmil_deploy import reference
-from dmil_deploy.config import TrainConfig
-from dmil_deploy.dmil import Batch, TaskBatches, meta_gradients, skill_assignment
-from dmil_deploy.networks import Hierarchy
+from dmil_deploy.algo import reference
+from dmil_deploy.algo.batch import Batch, TaskBatches
+from dmil_deploy.algo.config import TrainConfig
+from dmil_deploy.algo.dmil import meta_gradients, skill_assignment
+from dmil_deploy.algo.networks import Hierarchy
 
 
 def random_batch(gen: torch.Generator, b: int, length: int, obs_dim: int, act_dim: int) -> Batch:

@@ -7,10 +7,10 @@ import sys
 import numpy as np
 import pytest
 
-from dmil_deploy.collect import SEED_BASE, SEED_RANGE, CollectConfig, collect, record_episode
-from dmil_deploy.data import Demo
-from dmil_deploy.dataset import load_split, read_task_file, write_task_file
-from dmil_deploy.envs.metaworld_env import MetaworldAdapter, suite_tasks
+from dmil_deploy.data.collect import SEED_BASE, SEED_RANGE, CollectConfig, collect, record_episode
+from dmil_deploy.data.demos import Demo
+from dmil_deploy.data.format import load_split, read_task_file, write_task_file
+from dmil_deploy.envs.metaworld.adapter import MetaworldAdapter, suite_tasks
 
 pytest.importorskip("metaworld")
 TASKS = "reach-v3,button-press-topdown-v3"
@@ -192,7 +192,7 @@ def test_report_of_the_committed_results() -> None:
     """docs/results/*.json -> the paper's layout for Meta-world (with its rows) and a table per other suite."""
     from pathlib import Path
 
-    from dmil_deploy.report import load_results, tables
+    from dmil_deploy.eval.report import load_results, tables
 
     out = tables(load_results([str(Path(__file__).parent.parent / "docs" / "results")]))
     assert "| DMIL (paper) | 0.775 / 0.949 |" in out and "ML10 meta-test 1-shot / 3-shot" in out
@@ -203,7 +203,7 @@ def test_report_by_schedule_on_the_first_episodes() -> None:
     """`dmil report --schedule --episodes N`: rows labelled by test-time schedule, cells from the first N episodes."""
     from pathlib import Path
 
-    from dmil_deploy.report import first_episodes, load_results, tables
+    from dmil_deploy.eval.report import first_episodes, load_results, tables
 
     results = load_results([str(Path(__file__).parent.parent / "docs" / "results" / "ml10-dmil.json")])
     out = tables(results, schedule=True, episodes=3)
@@ -219,7 +219,7 @@ def test_report_by_schedule_on_the_first_episodes() -> None:
 def test_per_task_table_of_the_committed_results() -> None:
     from pathlib import Path
 
-    from dmil_deploy.report import load_results, per_task_table
+    from dmil_deploy.eval.report import load_results, per_task_table
 
     results = load_results([str(Path(__file__).parent.parent / "docs" / "results" / "ml10-dmil.json")])
     out = per_task_table(results, "ML10")
@@ -233,7 +233,7 @@ def test_report_averages_training_seeds() -> None:
     import copy
     from pathlib import Path
 
-    from dmil_deploy.report import load_results, tables
+    from dmil_deploy.eval.report import load_results, tables
 
     seed0 = load_results([str(Path(__file__).parent.parent / "docs" / "results" / "ml10-dmil.json")])[0]
     seed1 = copy.deepcopy(seed0)
@@ -254,7 +254,7 @@ def test_report_averages_training_seeds() -> None:
 def test_runs_table_of_the_committed_results() -> None:
     from pathlib import Path
 
-    from dmil_deploy.report import load_results, runs_table
+    from dmil_deploy.eval.report import load_results, runs_table
 
     out = runs_table(load_results([str(Path(__file__).parent.parent / "docs" / "results")]))
     assert "| ml10-dmil.json | DMIL | ML10 | 3000 |" in out and "| ml45-dmil.json | DMIL | ML45 | 5000 |" in out

@@ -7,7 +7,7 @@ import pytest
 
 pytest.importorskip("robosuite")
 
-from dmil_deploy.envs.robosuite_env import OBS_DIM, TASKS, RobosuiteAdapter
+from dmil_deploy.envs.robosuite.adapter import OBS_DIM, TASKS, RobosuiteAdapter
 
 # Seeds every expert solved when measured (seeds 0..49 all succeeded); the bound leaves one failure of slack.
 EXPERT_SEEDS = (0, 1, 2, 3, 4)

@@ -29,11 +29,11 @@ from hypothesis.extra.numpy import arrays
 from safetensors.torch import load_file, save_file
 from server_harness import ServerProcess, act_err, act_ok, http, multipart, npz_bytes, post, raw_act
 
-from dmil_deploy.bundle import initialised_bundle, load_bundle
+from dmil_deploy.algo.config import make_config
 from dmil_deploy.client import open_session
-from dmil_deploy.config import make_config
-from dmil_deploy.embodiments import generic
-from dmil_deploy.runtime import AdaptSettings, InputError, adapt, base_policy
+from dmil_deploy.deploy.bundle import initialised_bundle, load_bundle
+from dmil_deploy.deploy.embodiments import generic
+from dmil_deploy.deploy.runtime import AdaptSettings, InputError, adapt, base_policy
 
 ROOT = Path(__file__).resolve().parents[1]
 ML45, PANDA = str(ROOT / "bundles" / "metaworld-ml45"), str(ROOT / "bundles" / "panda")
@@ -75,7 +75,7 @@ def assert_unchanged(
 @pytest.fixture(scope="module")
 def mw_demo():
     """One real Meta-world demonstration of door-unlock-v3 (an ML45 meta-test task), by the scripted expert."""
-    from dmil_deploy.collect import make_adapter, record_episode
+    from dmil_deploy.data.collect import make_adapter, record_episode
 
     adapter = make_adapter("metaworld", "door-unlock-v3")
     demo, _ = record_episode(adapter, 123, 0.1, 10)

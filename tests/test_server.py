@@ -25,10 +25,10 @@ from server_harness import (
     request_head,
 )
 
-from dmil_deploy.bundle import load_bundle
 from dmil_deploy.client import PREFIX, ActClient, HTTPError, NoServer, ServerClient, error_reply_reason, open_session
+from dmil_deploy.deploy.bundle import load_bundle
+from dmil_deploy.deploy.runtime import AdaptSettings, adapt
 from dmil_deploy.envs import synthetic
-from dmil_deploy.runtime import AdaptSettings, adapt
 
 OBS = np.array([[-0.9, -0.8], [-0.5, -0.7], [-0.2, 0.1], [0.3, -0.4]], np.float32)
 

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 from server_harness import TOKEN, ServerProcess
 
-from dmil_deploy.bundle import initialised_bundle
+from dmil_deploy.algo.config import make_config
 from dmil_deploy.client import ActClient, open_session
-from dmil_deploy.config import make_config
-from dmil_deploy.embodiments import PANDA_ROBOSUITE, SAWYER_METAWORLD
+from dmil_deploy.deploy.bundle import initialised_bundle
+from dmil_deploy.deploy.embodiments import PANDA_ROBOSUITE, SAWYER_METAWORLD
 
 pytest.importorskip("metaworld")
 

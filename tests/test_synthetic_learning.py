@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from dmil_deploy.envs import synthetic
-from dmil_deploy.training import Trainer
+from dmil_deploy.train.trainer import Trainer
 
 
 @pytest.fixture(scope="module")
@@ -83,9 +83,9 @@ def test_continuity_loss_lowers_switch_rate(one_thread) -> None:
 def test_continuity_loss_changes_the_meta_gradient() -> None:
     """The continuity term is differentiable: it changes theta_h's meta-gradient. Without an inner loop (em) it is
     a function of the high level alone, so there the sub-skills' gradient stays exactly as it was."""
-    from dmil_deploy.data import Normalizer, TaskSampler
-    from dmil_deploy.dmil import meta_gradients
-    from dmil_deploy.networks import Hierarchy
+    from dmil_deploy.algo.dmil import meta_gradients
+    from dmil_deploy.algo.networks import Hierarchy
+    from dmil_deploy.data.demos import Normalizer, TaskSampler
 
     data = synthetic.make_dataset(synthetic.train_tasks()[:4], 4, seed=0)
     sampler = TaskSampler(data, Normalizer.fit([d for ds in data.values() for d in ds]), seed=0)

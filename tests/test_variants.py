@@ -3,11 +3,11 @@
 import pytest
 import torch
 
-from dmil_deploy.config import VARIANTS, TrainConfig
-from dmil_deploy.data import Normalizer, TaskSampler, demos_to_batch
-from dmil_deploy.dmil import LevelParams, adapt_params, inner_loop, meta_step
+from dmil_deploy.algo.config import VARIANTS, TrainConfig
+from dmil_deploy.algo.dmil import LevelParams, adapt_params, inner_loop, meta_step
+from dmil_deploy.algo.networks import Hierarchy
+from dmil_deploy.data.demos import Normalizer, TaskSampler, demos_to_batch
 from dmil_deploy.envs import synthetic
-from dmil_deploy.networks import Hierarchy
 
 
 def small(variant: str) -> TrainConfig:

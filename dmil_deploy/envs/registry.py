@@ -27,8 +27,12 @@ class Simulator:
 
 
 SIMULATORS: dict[str, Simulator] = {
-    "metaworld": Simulator("metaworld", "Meta-world Sawyer arm", "dmil_deploy.envs.metaworld_env", "MetaworldAdapter"),
-    "robosuite": Simulator("robosuite", "robosuite's Panda arm", "dmil_deploy.envs.robosuite_env", "RobosuiteAdapter"),
+    "metaworld": Simulator(
+        "metaworld", "Meta-world Sawyer arm", "dmil_deploy.envs.metaworld.adapter", "MetaworldAdapter"
+    ),
+    "robosuite": Simulator(
+        "robosuite", "robosuite's Panda arm", "dmil_deploy.envs.robosuite.adapter", "RobosuiteAdapter"
+    ),
 }
 
 

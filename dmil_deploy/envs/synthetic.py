@@ -23,10 +23,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..data import Demo
+from dmil_deploy.data.demos import Demo
 
 if TYPE_CHECKING:
-    from ..config import TrainConfig
+    from dmil_deploy.algo.config import TrainConfig
 
 SKILL_NAMES = ("east", "north", "north-east")
 SPEED, LENGTH = 0.08, 30
@@ -107,7 +107,7 @@ def segmentation_agreement(predicted: np.ndarray, true: np.ndarray, num_skills: 
 
 def synthetic_config(**overrides) -> TrainConfig:
     """The training configuration this family is meant for (the `synthetic` preset)."""
-    from ..config import make_config
+    from dmil_deploy.algo.config import make_config
 
     return make_config("synthetic", **overrides)
 
@@ -125,8 +125,8 @@ def evaluate_few_shot(
     model, norm, cfg, tasks: list[PointTask], shots: int = 1, queries: int = 5, seed: int = 100, noise: float = 0.0
 ) -> list[FewShotResult]:
     """Adapt on `shots` demonstrations of each task; measure on `queries` fresh ones."""
-    from ..data import demos_to_batch
-    from ..dmil import LevelParams, adapt_params, hierarchy_actions, switch_rate
+    from dmil_deploy.algo.dmil import LevelParams, adapt_params, hierarchy_actions, switch_rate
+    from dmil_deploy.data.demos import demos_to_batch
 
     rng = np.random.default_rng(seed)
     theta = LevelParams(*model.split_params())
@@ -161,7 +161,7 @@ def run_demo(steps: int | None = None, seed: int = 0, demos_per_task: int = 30) 
     """`dmil demo` (until the closed loop exists): DMIL against two baselines on held-out synthetic tasks."""
     import time
 
-    from ..training import Trainer
+    from dmil_deploy.train.trainer import Trainer
 
     data = make_dataset(train_tasks(), demos_per_task, seed=seed)
     print(f"synthetic family: {len(data)} training tasks x {demos_per_task} demos, {len(test_tasks())} held-out tasks")

@@ -26,9 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .data import Demo, Normalizer
-from .dataset import read_task_file, write_task_file
-from .envs.registry import simulator
+from dmil_deploy.data.demos import Demo, Normalizer
+from dmil_deploy.data.format import read_task_file, write_task_file
+from dmil_deploy.envs.registry import simulator
 
 SEED_BASE = {"train": 0, "fewshot": 1_000_000, "eval": 2_000_000}
 SEED_RANGE = 1_000_000

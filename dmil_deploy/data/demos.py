@@ -1,6 +1,5 @@
-"""Demonstrations in memory, normalisation statistics, the batch types of the algorithm, and the batch sampler
-of meta-training. Importing it needs only numpy (a robot-side simulated arm records demos with it); torch is
-loaded when a batch is built."""
+"""Demonstrations in memory, normalisation statistics, and the batch sampler of meta-training (its batches are
+`algo.batch.Batch`). Importing it needs only numpy; torch is loaded when a batch is built."""
 
 from __future__ import annotations
 
@@ -9,42 +8,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from dmil_deploy.algo.batch import Batch, TaskBatches
+
 if TYPE_CHECKING:
-    import torch
-
-
-@dataclass
-class Batch:
-    """Trajectory segments of one task, normalised: obs [B, L, obs], act [B, L, act], mask [B, L] (1 = real step)."""
-
-    obs: torch.Tensor
-    act: torch.Tensor
-    mask: torch.Tensor
-
-    @property
-    def flat_obs(self) -> torch.Tensor:
-        return self.obs.reshape(-1, self.obs.shape[-1])
-
-    @property
-    def flat_act(self) -> torch.Tensor:
-        return self.act.reshape(-1, self.act.shape[-1])
-
-    @property
-    def flat_mask(self) -> torch.Tensor:
-        return self.mask.reshape(-1)
-
-    def to(self, device: torch.device | str, dtype: torch.dtype | None = None) -> Batch:
-        return Batch(*(t.to(device=device, dtype=dtype or t.dtype) for t in (self.obs, self.act, self.mask)))
-
-
-@dataclass
-class TaskBatches:
-    """tau1..tau4 of one task (Algorithm 1 samples four batches per task)."""
-
-    tau1: Batch
-    tau2: Batch
-    tau3: Batch
-    tau4: Batch
+    pass
 
 
 @dataclass

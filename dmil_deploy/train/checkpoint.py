@@ -18,10 +18,10 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from .config import TrainConfig
-from .data import Normalizer
-from .files import atomic_write
-from .networks import Hierarchy
+from dmil_deploy.algo.config import TrainConfig
+from dmil_deploy.algo.networks import Hierarchy
+from dmil_deploy.data.demos import Normalizer
+from dmil_deploy.files import atomic_write
 
 FORMAT = "dmil-checkpoint/1"
 

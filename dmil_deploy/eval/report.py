@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import VARIANTS
+from dmil_deploy.algo.config import VARIANTS
 
 PAPER = {  # Table 1 of the paper (K=3): 1-shot / 3-shot success
     "DMIL (paper)": {

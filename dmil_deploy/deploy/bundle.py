@@ -16,7 +16,6 @@ disagree between spec and weights, NaN weights, anything that would need pickle.
 
 from __future__ import annotations
 
-import datetime as dt
 import json
 import os
 import shutil
@@ -31,13 +30,12 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from .checkpoint import load_checkpoint
-from .config import TrainConfig
-from .data import Normalizer
-from .dmil import LevelParams
-from .embodiments import BY_ENV, EMBODIMENTS, Embodiment, generic
-from .export import Limits
-from .networks import Hierarchy
+from dmil_deploy.algo.config import TrainConfig
+from dmil_deploy.algo.dmil import LevelParams
+from dmil_deploy.algo.networks import Hierarchy
+from dmil_deploy.data.demos import Normalizer
+from dmil_deploy.deploy.embodiments import Embodiment
+from dmil_deploy.deploy.graph import Limits
 
 FORMAT = "dmil-bundle/1"
 FILES = ("spec.json", "weights.safetensors", "hierarchy.onnx")
@@ -164,7 +162,7 @@ def build_spec(
 
 def write_bundle(out: str | Path, spec: dict[str, Any], model: Hierarchy, params: LevelParams) -> Path:
     """Write spec, weights and ONNX into a temp directory, then move it into place (no half-written bundle)."""
-    from .export import export_onnx
+    from dmil_deploy.deploy.graph import export_onnx
 
     out = Path(out)
     if out.exists() and any(out.iterdir()):
@@ -192,45 +190,6 @@ def write_bundle(out: str | Path, spec: dict[str, Any], model: Hierarchy, params
     return out
 
 
-def spec_from_checkpoint(
-    checkpoint: str | Path, name: str, embodiment: str | None = None, gripper_channels: tuple[int, ...] = ()
-) -> tuple[dict[str, Any], Hierarchy]:
-    """The bundle spec for a checkpoint, and its hierarchy."""
-    ckpt = load_checkpoint(checkpoint)
-    if embodiment:
-        if embodiment not in EMBODIMENTS:
-            raise BundleError(f"unknown embodiment {embodiment!r}; known: {sorted(EMBODIMENTS)} (or leave it out)")
-        emb = EMBODIMENTS[embodiment]
-    else:
-        emb = BY_ENV.get(ckpt.extra.get("env") or ckpt.extra.get("suite", ""), None)
-        emb = emb or generic(ckpt.obs_dim, ckpt.act_dim, gripper_channels)
-    if emb.obs_dim != ckpt.obs_dim or len(emb.act_names) != ckpt.act_dim:
-        raise BundleError(
-            f"embodiment {emb.name} has obs/act dims {emb.obs_dim}/{len(emb.act_names)} but the checkpoint "
-            f"{ckpt.obs_dim}/{ckpt.act_dim}"
-        )
-    provenance = {
-        "suite": ckpt.extra.get("suite"),
-        "data": ckpt.extra.get("data"),
-        "checkpoint": str(checkpoint),
-        "checkpoint_step": ckpt.step,
-        "tasks": ckpt.tasks,
-        "code_version": code_version(),
-        "date": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
-    }
-    spec = build_spec(
-        name,
-        ckpt.config,
-        emb,
-        ckpt.normalizer,
-        (ckpt.obs_low, ckpt.obs_high),
-        (ckpt.act_low, ckpt.act_high),
-        ckpt.control_rate_hz,
-        provenance,
-    )
-    return spec, ckpt.build_model()
-
-
 def initialised_bundle(
     out: str | Path,
     cfg: TrainConfig,
@@ -256,26 +215,6 @@ def initialised_bundle(
         Path(out).name, cfg, emb, norm, obs_bounds, act_bounds, control_rate_hz,
         {"initialised_weights": True, "seed": seed, **(provenance or {})},
     )  # fmt: skip
-    return write_bundle(out, spec, model, LevelParams(*model.split_params()))
-
-
-def bundle_from_checkpoint(checkpoint: str | Path, name: str | None = None) -> Bundle:
-    """A checkpoint as an in-memory bundle (what `dmil evaluate` adapts and acts with)."""
-    spec, model = spec_from_checkpoint(checkpoint, name or Path(checkpoint).name)
-    tensors = {f"high.{k}": v for k, v in model.high.state_dict().items()}
-    tensors |= {f"skills.{k}": v for k, v in model.skills.state_dict().items()}
-    return bundle_from_parts(spec, tensors)
-
-
-def export_checkpoint(
-    checkpoint: str | Path,
-    out: str | Path,
-    name: str | None = None,
-    embodiment: str | None = None,
-    gripper_channels: tuple[int, ...] = (),
-) -> Path:
-    """`dmil export`: a checkpoint's meta-trained hierarchy as a bundle."""
-    spec, model = spec_from_checkpoint(checkpoint, name or Path(out).name, embodiment, gripper_channels)
     return write_bundle(out, spec, model, LevelParams(*model.split_params()))
 
 

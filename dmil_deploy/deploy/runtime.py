@@ -3,7 +3,7 @@
 Here: the settings (`AdaptSettings`, with the one validation of them), the checks of a demonstration
 (`as_demo`, `validate_demos`), and `adapt` itself, the library's test-time inner loop (`dmil.adapt_params`: HI
 then LI on the demonstrations, the same code meta-training's inner loop runs), whose result is checked before it
-is returned. The policy that acts is `dmil_deploy.policy.AdaptedPolicy` (re-exported here).
+is returned. The policy that acts is `deploy.policy.AdaptedPolicy` (re-exported here).
 """
 
 from __future__ import annotations
@@ -18,10 +18,18 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
-from .bundle import OBS_MARGIN_STD, Bundle
-from .data import Demo, demos_to_batch
-from .dmil import LevelParams, adapt_params, high_loss, high_targets, low_loss, skill_assignment, switch_rate
-from .policy import BACKENDS, AdaptedPolicy, InputError, base_policy
+from dmil_deploy.algo.dmil import (
+    LevelParams,
+    adapt_params,
+    high_loss,
+    high_targets,
+    low_loss,
+    skill_assignment,
+    switch_rate,
+)
+from dmil_deploy.data.demos import Demo, demos_to_batch
+from dmil_deploy.deploy.bundle import OBS_MARGIN_STD, Bundle
+from dmil_deploy.deploy.policy import BACKENDS, AdaptedPolicy, InputError, base_policy
 
 __all__ = [
     "BACKENDS", "AdaptSettings", "AdaptationReport", "AdaptedPolicy", "InputError", "adapt", "as_demo", "as_demos",

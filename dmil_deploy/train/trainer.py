@@ -11,11 +11,18 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .checkpoint import Checkpoint, bounds_from_data, load_checkpoint, load_optimizer_state, make_model, save_checkpoint
-from .config import TrainConfig
-from .data import Demo, Normalizer, TaskSampler
-from .dmil import meta_step, skill_assignment, switch_rate
-from .networks import Hierarchy
+from dmil_deploy.algo.config import TrainConfig
+from dmil_deploy.algo.dmil import meta_step, skill_assignment, switch_rate
+from dmil_deploy.algo.networks import Hierarchy
+from dmil_deploy.data.demos import Demo, Normalizer, TaskSampler
+from dmil_deploy.train.checkpoint import (
+    Checkpoint,
+    bounds_from_data,
+    load_checkpoint,
+    load_optimizer_state,
+    make_model,
+    save_checkpoint,
+)
 
 LOG_FIELDS = ["step", "ho_loss", "lo_loss", "switch_rate", "skill_usage", "seconds"]  # seconds: total, across resumes
 
@@ -145,6 +152,6 @@ class Trainer:
 
 
 def _to_device(tb, device: torch.device):
-    from .dmil import TaskBatches
+    from dmil_deploy.algo.batch import TaskBatches
 
     return TaskBatches(tb.tau1.to(device), tb.tau2.to(device), tb.tau3.to(device), tb.tau4.to(device))

@@ -17,8 +17,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from .data import Normalizer
-from .dmil import LevelParams
+from dmil_deploy.algo.dmil import LevelParams
+from dmil_deploy.data.demos import Normalizer
 
 
 @dataclass(frozen=True)

@@ -35,10 +35,10 @@ def action_mse(policy, demos: list, normalizer) -> float:
 
 
 def heldout(checkpoint: str | Path, data: str | Path, cfg: HeldoutConfig, progress: bool = True) -> dict:
-    from .bundle import bundle_from_checkpoint
-    from .dataset import read_task_file
-    from .evaluation import choose_demos, few_shot_plan
-    from .runtime import AdaptSettings, adapt, base_policy
+    from dmil_deploy.data.format import read_task_file
+    from dmil_deploy.deploy.runtime import AdaptSettings, adapt, base_policy
+    from dmil_deploy.eval.fewshot import choose_demos, few_shot_plan
+    from dmil_deploy.train.export import bundle_from_checkpoint
 
     manifest, splits, tasks, shots = few_shot_plan(data, cfg.splits, cfg.shots)
     bundle = bundle_from_checkpoint(checkpoint)

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .data import Demo
-from .files import atomic_write
+from dmil_deploy.data.demos import Demo
+from dmil_deploy.files import atomic_write
 
 SPLITS = ("train", "fewshot")
 

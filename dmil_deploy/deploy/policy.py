@@ -16,12 +16,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
-from .bundle import Bundle, code_version, write_bundle
-from .dmil import LevelParams
-from .export import InferenceHierarchy, folded_layers
+from dmil_deploy.algo.dmil import LevelParams
+from dmil_deploy.deploy.bundle import Bundle, code_version, write_bundle
+from dmil_deploy.deploy.graph import InferenceHierarchy, folded_layers
 
 if TYPE_CHECKING:
-    from .runtime import AdaptationReport
+    from dmil_deploy.deploy.runtime import AdaptationReport
 
 BACKENDS = ("numpy", "onnxruntime", "torch")
 
@@ -115,7 +115,7 @@ class AdaptedPolicy:
         return self._ort
 
     def _onnx_bytes(self) -> bytes:
-        from .export import onnx_model
+        from dmil_deploy.deploy.graph import onnx_model
 
         return onnx_model(self.params, self.bundle.normalizer, self.limits).SerializeToString()
 

@@ -39,9 +39,9 @@ def plot_skill_probabilities(checkpoint: str | Path, data: str | Path, tasks: li
     """p(z | s_t) along a held-out few-shot demonstration of each task, before and after 1-shot adaptation."""
     import torch
 
-    from .bundle import bundle_from_checkpoint
-    from .dataset import read_task_file
-    from .runtime import adapt
+    from dmil_deploy.data.format import read_task_file
+    from dmil_deploy.deploy.runtime import adapt
+    from dmil_deploy.train.export import bundle_from_checkpoint
 
     bundle = bundle_from_checkpoint(checkpoint)
     plt = _pyplot()
@@ -53,7 +53,7 @@ def plot_skill_probabilities(checkpoint: str | Path, data: str | Path, tasks: li
         obs = torch.from_numpy(bundle.normalizer.norm_obs(query.observations))
         for col, (title, params) in enumerate((("before adaptation", bundle.params), ("after 1-shot", policy.params))):
             with torch.no_grad():
-                from .networks import high_logits
+                from dmil_deploy.algo.networks import high_logits
 
                 probs = torch.softmax(high_logits(bundle.model, params.high, obs), -1).numpy()
             ax = axes[row][col]

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from .collect import SEED_BASE, make_adapter
+from dmil_deploy.data.collect import SEED_BASE, make_adapter
 
 AUTHORS_LIMIT = 300
 
@@ -78,9 +78,9 @@ def eval_job(args: tuple) -> dict:
     import torch
 
     torch.set_num_threads(1)
-    from .bundle import bundle_from_checkpoint
-    from .dataset import read_task_file
-    from .runtime import AdaptSettings, adapt
+    from dmil_deploy.data.format import read_task_file
+    from dmil_deploy.deploy.runtime import AdaptSettings, adapt
+    from dmil_deploy.train.export import bundle_from_checkpoint
 
     bundle = bundle_from_checkpoint(checkpoint)
     demos = choose_demos(read_task_file(Path(data) / "fewshot" / f"{task}.npz"), k, cfg.draw, task)
@@ -108,7 +108,7 @@ def few_shot_plan(
     data: str | Path, splits: str, shots: str
 ) -> tuple[dict, list[str], list[tuple[str, str]], list[int]]:
     """The collected suite's manifest, the chosen splits, their (split, task) pairs and the k values."""
-    from .dataset import read_manifest
+    from dmil_deploy.data.format import read_manifest
 
     manifest = read_manifest(data)
     if not manifest:
@@ -119,7 +119,7 @@ def few_shot_plan(
 
 
 def evaluate(checkpoint: str | Path, data: str | Path, cfg: EvalConfig, progress: bool = True) -> dict:
-    from .checkpoint import load_checkpoint
+    from dmil_deploy.train.checkpoint import load_checkpoint
 
     manifest, splits, tasks, shots = few_shot_plan(data, cfg.splits, cfg.shots)
     ckpt = load_checkpoint(checkpoint)
@@ -175,7 +175,7 @@ def _logged_seconds(checkpoint: str | Path) -> float | None:
 
 
 def write_results(result: dict, out: str | Path) -> Path:
-    from .bundle import code_version
+    from dmil_deploy.deploy.bundle import code_version
 
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import torch
 
-from .config import TrainConfig
-from .dmil import Batch, TaskBatches
-from .networks import Hierarchy
+from dmil_deploy.algo.batch import Batch, TaskBatches
+from dmil_deploy.algo.config import TrainConfig
+from dmil_deploy.algo.networks import Hierarchy
 
 Layers = list[tuple[torch.Tensor, torch.Tensor]]  # [(W [in, out], b [out]), ...]
 

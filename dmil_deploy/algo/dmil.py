@@ -25,9 +25,9 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from .config import TrainConfig
-from .data import Batch, TaskBatches
-from .networks import Hierarchy, Params, high_logits, skill_actions
+from dmil_deploy.algo.batch import Batch, TaskBatches
+from dmil_deploy.algo.config import TrainConfig
+from dmil_deploy.algo.networks import Hierarchy, Params, high_logits, skill_actions
 
 __all__ = ["Batch", "LevelParams", "TaskBatches", "adapt_params", "inner_loop", "meta_gradients", "meta_step"]
 

@@ -1,0 +1,1 @@
+"""Meta-world: the Sawyer arm with Meta-world's own scripted policies as experts."""

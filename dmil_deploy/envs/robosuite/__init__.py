@@ -1,0 +1,1 @@
+"""robosuite: the Panda arm, its observation layout and its scripted experts."""

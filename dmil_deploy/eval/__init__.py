@@ -1,0 +1,1 @@
+"""Evaluation: the few-shot protocol in simulation, held-out imitation error, result tables and plots."""

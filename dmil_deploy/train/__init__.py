@@ -1,0 +1,1 @@
+"""Meta-training: the trainer, resumable checkpoints, and checkpoint -> bundle."""
