@@ -10,8 +10,9 @@ import typing
 from pathlib import Path
 from typing import Any
 
-from dmil_deploy.algo.config import PRESETS, VARIANTS, AdaptConfig, TrainConfig, make_config
+from dmil_deploy.algo.config import PRESETS, VARIANTS, TrainConfig, make_config
 from dmil_deploy.data.collect import CollectConfig
+from dmil_deploy.deploy.settings import ADAPT_LEVELS
 from dmil_deploy.envs.registry import SIMULATORS
 from dmil_deploy.eval.fewshot import EvalConfig
 from dmil_deploy.eval.heldout import HeldoutConfig
@@ -38,7 +39,7 @@ def add_config_args(
         if kind is bool:
             group.add_argument(flag, dest=dest, action=argparse.BooleanOptionalAction, default=None, help=help_text)
         else:
-            choices = {"variant": sorted(VARIANTS), "em": ["hard", "soft"]}.get(f.name)
+            choices = {"variant": sorted(VARIANTS), "em": ["hard", "soft"], "levels": list(ADAPT_LEVELS)}.get(f.name)
             group.add_argument(flag, dest=dest, type=kind, default=None, choices=choices, help=help_text)
 
 
@@ -50,22 +51,21 @@ def add_few_shot_args(parser: argparse.ArgumentParser, cls: type, out_example: s
     add_config_args(parser, cls)
 
 
-def given_fields(cls: type, args: argparse.Namespace) -> dict[str, Any]:
-    """The flat dataclass fields given on the command line (flags left out keep the dataclass defaults)."""
-    return {f.name: getattr(args, f.name) for f in dataclasses.fields(cls) if getattr(args, f.name, None) is not None}
+def given_fields(cls: type, args: argparse.Namespace, prefix: str = "") -> dict[str, Any]:
+    """The dataclass fields given on the command line, nested dataclasses as dicts of theirs (flags left out keep
+    the defaults, or the preset's values)."""
+    out: dict[str, Any] = {}
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if dataclasses.is_dataclass(hints[f.name]):
+            out[f.name] = given_fields(hints[f.name], args, prefix=f"{prefix}{f.name}_")
+        elif getattr(args, prefix + f.name, None) is not None:
+            out[f.name] = getattr(args, prefix + f.name)
+    return out
 
 
 def config_from_args(args: argparse.Namespace, preset: str) -> TrainConfig:
-    def given(cls: type, prefix: str = "") -> dict[str, Any]:
-        out: dict[str, Any] = {}
-        for f in dataclasses.fields(cls):
-            if dataclasses.is_dataclass(typing.get_type_hints(cls)[f.name]):
-                out[f.name] = given(AdaptConfig, prefix=f"{f.name}_")
-            elif getattr(args, prefix + f.name, None) is not None:
-                out[f.name] = getattr(args, prefix + f.name)
-        return out
-
-    return make_config(preset, **given(TrainConfig))
+    return make_config(preset, **given_fields(TrainConfig, args))
 
 
 def _presets_epilog() -> str:

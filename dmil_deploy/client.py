@@ -33,7 +33,8 @@ from dmil_deploy.protocol import (
 )
 
 __all__ = [
-    "PREFIX", "ActClient", "ActResult", "HTTPError", "NoServer", "ServerClient", "error_reply_reason", "open_session",
+    "PREFIX", "ActClient", "ActResult", "HTTPError", "NoServer", "RemotePolicy", "ServerClient", "error_reply_reason",
+    "open_session",
 ]  # fmt: skip
 error_reply_reason = error_reason  # the name this module has always exported
 
@@ -149,6 +150,26 @@ class ActClient:
 
     def close(self) -> None:
         self.querier.undeclare()
+
+
+class RemotePolicy:
+    """A robot's `ActClient` as a policy (`base_policy.BasePolicy`): `act(obs) -> (action, skill)`, the hold action
+    (skill -1) on a miss. `late` counts fresh replies that took longer than `deadline_us`; `last` is the last
+    `ActResult` (version, latency, why it held)."""
+
+    def __init__(self, client: ActClient, deadline_us: float | None = None) -> None:
+        self.client, self.deadline_us = client, deadline_us
+        self.late = 0
+        self.last: ActResult | None = None
+
+    def act(self, obs) -> tuple[np.ndarray, int]:
+        r = self.last = self.client.act(obs)
+        if r.fresh and self.deadline_us is not None and r.latency_us > self.deadline_us:
+            self.late += 1
+        return r.action, r.skill
+
+    def reset(self) -> None:
+        pass  # the server's policy keeps no state between steps
 
 
 class HTTPError(RuntimeError):

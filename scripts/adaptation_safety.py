@@ -57,7 +57,7 @@ def main() -> None:
         for k in (1, 3):
             for draw in range(args.draws):
                 norms.clear()
-                policy = adapt(bundle, choose_demos(demos, k, draw, task), AdaptSettings(seed=draw, backend="numpy"))
+                policy = adapt(bundle, choose_demos(demos, k, draw, task), AdaptSettings(seed=draw), backend="numpy")
                 if max(norms) > row[1]:
                     row[1], row[3] = max(norms), f"{task} k={k} draw={draw}"
                 row[2] = max(row[2], policy.report.low_loss_after / max(policy.report.low_loss_before, 1e-12))

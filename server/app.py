@@ -29,7 +29,7 @@ from fastapi.responses import JSONResponse, PlainTextResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from dmil_deploy.deploy.bundle import Bundle
-from dmil_deploy.deploy.runtime import InputError, adapt, validate_demos
+from dmil_deploy.deploy.runtime import InputError, adapt, clips_actions, validate_demos
 from dmil_deploy.protocol import zenoh_config
 from server.bodies import (
     ADAPT_MULTIPART_SCHEMA,
@@ -63,6 +63,7 @@ class ServerSettings:
     body_timeout_s: float = 10.0  # the longest wait for the next chunk of a request body
     server_id: str = field(default_factory=lambda: uuid.uuid4().hex[:12])
     adapt_workers: int = 1
+    backend: str = "auto"  # how adapted policies compute actions: auto (the fastest, measured) or one of BACKENDS
 
 
 HTTP_CODES = {404: "not_found", 405: "method_not_allowed"}
@@ -266,7 +267,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
             )
         bundle = reg.models[name]
         try:
-            validate_demos(bundle, demos, clip_actions=opts.clip_actions)  # cheap, before registering anything
+            validate_demos(bundle, demos, clips_actions(bundle, opts))  # cheap, before registering anything
         except InputError as err:
             raise ServerError(422, err.code, err.detail) from err
         robot, _ = await in_thread(reg.register, robot_id, name)
@@ -275,7 +276,9 @@ def create_app(settings: ServerSettings) -> FastAPI:
         start = time.perf_counter()
         try:
             loop = asyncio.get_running_loop()
-            policy = await loop.run_in_executor(request.app.state.executor, adapt, bundle, demos, opts)
+            policy = await loop.run_in_executor(
+                request.app.state.executor, adapt, bundle, demos, opts, settings.backend
+            )
             report = policy.report.to_dict()  # install persists it as strict JSON (no NaN), or installs nothing
             version = await loop.run_in_executor(request.app.state.executor, reg.install, robot, policy, report)
         except InputError as err:

@@ -14,7 +14,7 @@ from pydantic import BaseModel, ConfigDict, ValidationError
 from starlette.datastructures import Headers
 from starlette.formparsers import MultiPartException, MultiPartParser
 
-from dmil_deploy.deploy.runtime import AdaptSettings, InputError
+from dmil_deploy.deploy.settings import AdaptSettings, InputError
 from server.models import ServerError
 
 MAX_NUMBER_CHARS = 100  # a JSON number literal longer than this is refused (no robot sends one)
@@ -105,7 +105,7 @@ class SettingsBody(Body):
     lr: float | None = None
     seed: int | None = None
     levels: Literal["both", "high", "low"] | None = None
-    clip_actions: bool = False
+    clip_actions: bool | None = None
 
 
 class DemoBody(Body):

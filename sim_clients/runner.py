@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from dmil_deploy.client import ActClient, ServerClient, open_session
-from dmil_deploy.data.collect import SEED_BASE, record_episode
+from dmil_deploy.client import ActClient, RemotePolicy, ServerClient, open_session
+from dmil_deploy.envs.rollout import eval_seed, fewshot_demos, run_episode
 
 
 @dataclass
@@ -69,13 +69,7 @@ def run(cfg: SimConfig, make_adapter, progress=print) -> SimReport:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     # 1. The demonstration: the scripted expert stands in for a person teleoperating the robot.
-    demos = []
-    for seed in range(SEED_BASE["fewshot"] + 1000 * cfg.seed, SEED_BASE["fewshot"] + 1000 * (cfg.seed + 1)):
-        demo, _ = record_episode(adapter, seed, noise=0.1, trim=10)
-        if demo is not None:
-            demos.append(demo)
-            if len(demos) == cfg.shots:
-                break
+    demos = fewshot_demos(adapter, cfg.shots, block=cfg.seed)
     http = ServerClient(cfg.server, cfg.token)
     start = time.perf_counter()
     result = http.adapt(cfg.robot_id, demos, model=cfg.model)
@@ -88,25 +82,16 @@ def run(cfg: SimConfig, make_adapter, progress=print) -> SimReport:
     session = open_session([cfg.zenoh])
     client = ActClient(session, cfg.robot_id)
     period = 1.0 / client.spec["control_rate_hz"]
-    successes, steps, files, late = 0, [], [], 0
+    policy = RemotePolicy(client, deadline_us=period * 1e6)
+    successes, steps, files = 0, [], []
     for ep in range(cfg.episodes):
-        obs = adapter.reset(SEED_BASE["eval"] + 1000 * cfg.seed + ep)
-        skills, success, next_t = [], False, time.perf_counter()
-        for _t in range(min(cfg.max_steps, adapter.max_steps)):
-            r = client.act(obs)
-            if r.fresh and r.latency_us > period * 1e6:
-                late += 1
-            skills.append(r.skill)
-            obs, success = adapter.step(r.action)
-            if success:
-                break
-            if cfg.paced:
-                next_t += period
-                time.sleep(max(0.0, next_t - time.perf_counter()))
-        successes += int(success)
-        steps.append(len(skills))
-        files.append(str(write_skills(out / f"{cfg.task}-{cfg.robot_id}-ep{ep}", skills)))
-        progress(f"  episode {ep + 1}/{cfg.episodes}: {'success' if success else 'failure'} in {len(skills)} steps")
+        pacing = period if cfg.paced else None
+        episode = run_episode(adapter, policy, eval_seed(ep, block=cfg.seed), cfg.max_steps, period_s=pacing)
+        successes += int(episode.success)
+        steps.append(episode.steps)
+        files.append(str(write_skills(out / f"{cfg.task}-{cfg.robot_id}-ep{ep}", episode.skills)))
+        verdict = "success" if episode.success else "failure"
+        progress(f"  episode {ep + 1}/{cfg.episodes}: {verdict} in {episode.steps} steps")
     stats = client.stats
     report = SimReport(
         cfg.task,
@@ -117,7 +102,7 @@ def run(cfg: SimConfig, make_adapter, progress=print) -> SimReport:
         cfg.episodes,
         stats.percentile(50),
         stats.percentile(99),
-        late + sum(stats.misses.values()),
+        policy.late + sum(stats.misses.values()),
         dict(stats.misses),
         steps,
         files,

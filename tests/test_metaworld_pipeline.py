@@ -7,10 +7,11 @@ import sys
 import numpy as np
 import pytest
 
-from dmil_deploy.data.collect import SEED_BASE, SEED_RANGE, CollectConfig, collect, record_episode
+from dmil_deploy.data.collect import CollectConfig, collect
 from dmil_deploy.data.demos import Demo
 from dmil_deploy.data.format import load_split, read_task_file, write_task_file
 from dmil_deploy.envs.metaworld.adapter import MetaworldAdapter, suite_tasks
+from dmil_deploy.envs.rollout import SEED_BASE, SEED_RANGE, expert_demos
 
 pytest.importorskip("metaworld")
 TASKS = "reach-v3,button-press-topdown-v3"
@@ -73,11 +74,11 @@ def test_demo_file_round_trip(tmp_path) -> None:
 
 def test_success_filter_drops_failures() -> None:
     adapter = MetaworldAdapter("button-press-topdown-v3")
-    ok, _ = record_episode(adapter, seed=0, noise=0.1, trim=10)
-    assert ok is not None
+    ok, _, _ = expert_demos(adapter, range(1), 1, noise=0.1, trim=10)
+    assert len(ok) == 1
     adapter.max_steps = 5  # far too short to press the button: the episode fails and is dropped
-    failed, steps = record_episode(adapter, seed=0, noise=0.1, trim=10)
-    assert failed is None and steps == 5
+    failed, _, steps = expert_demos(adapter, range(1), 1, noise=0.1, trim=10)
+    assert failed == [] and steps == 5
     adapter.close()
 
 
@@ -167,7 +168,7 @@ def test_train_and_evaluate_commands(suite, tmp_path) -> None:
     )  # fmt: skip
     assert ev.returncode == 0, ev.stderr
     override = json.loads((tmp_path / "override.json").read_text())
-    assert override["eval_config"]["adapt_steps"] == 1 and override["eval_config"]["adapt_lr"] == 0.02
+    assert override["eval_config"]["adapt"]["steps"] == 1 and override["eval_config"]["adapt"]["lr"] == 0.02
     assert {(r["adaptation"]["steps"], r["adaptation"]["lr"]) for r in override["per_task"]} == {(1, 0.02)}
     held = subprocess.run(
         [*dmil, "heldout", str(ckpt), "--data", str(root), "--out", str(tmp_path / "heldout.json"), "--shots", "0,1",

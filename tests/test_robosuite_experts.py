@@ -8,6 +8,7 @@ import pytest
 pytest.importorskip("robosuite")
 
 from dmil_deploy.envs.robosuite.adapter import OBS_DIM, TASKS, RobosuiteAdapter
+from dmil_deploy.envs.rollout import ExpertPolicy, run_episode
 
 # Seeds every expert solved when measured (seeds 0..49 all succeeded); the bound leaves one failure of slack.
 EXPERT_SEEDS = (0, 1, 2, 3, 4)
@@ -22,16 +23,12 @@ def adapter(request):
 
 
 def _rollout(ad: RobosuiteAdapter, seed: int) -> tuple[bool, int]:
-    obs = ad.reset(seed)
-    for t in range(ad.max_steps):
-        act = ad.expert_action(obs)
+    episode = run_episode(ad, ExpertPolicy(ad), seed)
+    for act, obs in zip(episode.actions, episode.observations, strict=True):
         assert act.shape == (7,) and act.dtype == np.float32
         assert np.all(act >= -1.0) and np.all(act <= 1.0)
-        obs, ok = ad.step(act)
         assert obs.shape == (OBS_DIM,) and obs.dtype == np.float32
-        if ok:
-            return True, t + 1
-    return False, ad.max_steps
+    return episode.success, episode.steps
 
 
 def test_interface_and_layout(adapter):

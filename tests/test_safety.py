@@ -75,13 +75,14 @@ def assert_unchanged(
 @pytest.fixture(scope="module")
 def mw_demo():
     """One real Meta-world demonstration of door-unlock-v3 (an ML45 meta-test task), by the scripted expert."""
-    from dmil_deploy.data.collect import make_adapter, record_episode
+    from dmil_deploy.data.collect import make_adapter
+    from dmil_deploy.envs.rollout import expert_demos
 
     adapter = make_adapter("metaworld", "door-unlock-v3")
-    demo, _ = record_episode(adapter, 123, 0.1, 10)
+    demos, _, _ = expert_demos(adapter, range(123, 124), 1, 0.1, 10)
     adapter.close()
-    assert demo is not None and len(demo) >= 50
-    return demo
+    assert len(demos) == 1 and len(demos[0]) >= 50
+    return demos[0]
 
 
 def rotate_obj2_about_z(obs: np.ndarray, degrees: float) -> np.ndarray:

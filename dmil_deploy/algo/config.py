@@ -6,6 +6,8 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
+from dmil_deploy.deploy.settings import AdaptSettings
+
 
 @dataclass(frozen=True)
 class Variant:
@@ -41,13 +43,8 @@ def _f(default: Any, help: str) -> Any:
     return field(default=default, metadata={"help": help})
 
 
-@dataclass
-class AdaptConfig:
-    """Test-time few-shot adaptation: HI then LI on the k demonstrations, repeated `steps` times (plain SGD)."""
-
-    steps: int = _f(50, "HI+LI repetitions on the demonstrations")
-    lr: float = _f(0.01, "SGD learning rate of test-time adaptation")
-    seed: int = _f(0, "seed of test-time adaptation")
+# Test-time adaptation defaults a bundle records when its training config leaves them out.
+ADAPT_DEFAULTS = {"steps": 50, "lr": 0.01, "seed": 0}
 
 
 @dataclass
@@ -75,11 +72,14 @@ class TrainConfig:
     device: str = _f("cpu", "torch device, e.g. cpu or cuda")
     log_every: int = _f(10, "meta-steps between rows of train_log.csv")
     checkpoint_every: int = _f(200, "meta-steps between checkpoints")
-    adapt: AdaptConfig = field(default_factory=AdaptConfig, metadata={"help": "test-time adaptation defaults"})
+    adapt: AdaptSettings = field(
+        default_factory=lambda: AdaptSettings(**ADAPT_DEFAULTS),
+        metadata={"help": "test-time adaptation defaults, recorded in the bundle spec"},
+    )
 
     def __post_init__(self) -> None:
-        if isinstance(self.adapt, dict):
-            self.adapt = AdaptConfig(**self.adapt)
+        given = AdaptSettings.of(self.adapt).check()
+        self.adapt = dataclasses.replace(given, **{k: v for k, v in ADAPT_DEFAULTS.items() if k not in given.given()})
         if self.variant not in VARIANTS:
             raise ValueError(f"unknown variant {self.variant!r}; choose one of {sorted(VARIANTS)}")
         if self.em not in ("hard", "soft"):

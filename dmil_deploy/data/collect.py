@@ -2,11 +2,8 @@
 
 Work is split into chunks (one task, one split, a fixed range of seeds, a number of successes wanted), each
 written to its own file as it finishes, so an interrupted run continues where it stopped and gives the same
-data. Seeds come from fixed, disjoint ranges per role, recorded with every episode:
-
-    train    [0, 1_000_000)           meta-training demonstrations
-    fewshot  [1_000_000, 2_000_000)   the k demonstrations of few-shot adaptation
-    eval     [2_000_000, 3_000_000)   evaluation episodes (no demonstrations stored)
+data. Seeds come from the fixed, disjoint ranges per role of `envs.rollout` (train, fewshot, eval), recorded
+with every episode.
 
 Executed action = expert action + N(0, noise^2) (clipped to the bounds) while the clean expert action is
 recorded; only successful episodes are kept, trimmed `trim` steps after the first success.
@@ -24,16 +21,12 @@ from dataclasses import asdict, dataclass, field
 from importlib import metadata
 from pathlib import Path
 
-import numpy as np
-
 from dmil_deploy.data.demos import Demo, Normalizer
 from dmil_deploy.data.format import read_task_file, write_task_file
 from dmil_deploy.envs.registry import simulator
+from dmil_deploy.envs.rollout import DEMO_NOISE, DEMO_TRIM, SEED_BASE, SEED_BLOCK, SEED_RANGE, expert_demos
 
-SEED_BASE = {"train": 0, "fewshot": 1_000_000, "eval": 2_000_000}
-SEED_RANGE = 1_000_000
-CHUNK = 25  # successes per chunk
-CHUNK_SEEDS = 1_000  # seeds reserved per chunk (a chunk that exhausts them fails loudly)
+CHUNK = 25  # successes per chunk; each chunk has a block of SEED_BLOCK seeds (one that exhausts them fails loudly)
 
 
 @dataclass
@@ -47,8 +40,8 @@ class CollectConfig:
     out: str = field(default="data/ML10", metadata={"help": "output directory"})
     demos_per_task: int = field(default=100, metadata={"help": "successful training demos per task"})
     fewshot_per_task: int = field(default=10, metadata={"help": "successful few-shot demos per task"})
-    noise: float = field(default=0.1, metadata={"help": "std of the Gaussian noise on executed actions"})
-    trim: int = field(default=10, metadata={"help": "steps kept after the first success"})
+    noise: float = field(default=DEMO_NOISE, metadata={"help": "std of the Gaussian noise on executed actions"})
+    trim: int = field(default=DEMO_TRIM, metadata={"help": "steps kept after the first success"})
     workers: int = field(default=os.cpu_count() or 1, metadata={"help": "parallel worker processes"})
 
 
@@ -62,8 +55,8 @@ class Chunk:
 
     @property
     def seeds(self) -> range:
-        start = SEED_BASE[self.split] + self.index * CHUNK_SEEDS
-        return range(start, start + CHUNK_SEEDS)
+        start = SEED_BASE[self.split] + self.index * SEED_BLOCK
+        return range(start, start + SEED_BLOCK)
 
     def path(self, root: Path) -> Path:
         return root / ".chunks" / self.split / self.task / f"{self.index:04d}.npz"
@@ -77,39 +70,11 @@ def suite_split(env: str, suite: str) -> dict[str, list[str]]:
     return simulator(env).suite_tasks(suite)
 
 
-def record_episode(adapter, seed: int, noise: float, trim: int) -> tuple[Demo | None, int]:
-    """One expert episode from `seed`. Returns (the demo if it succeeded, steps taken)."""
-    rng = np.random.default_rng(seed)
-    obs = adapter.reset(seed)
-    observations, actions, first_success = [], [], -1
-    for t in range(adapter.max_steps):
-        clean = adapter.expert_action(obs)
-        executed = np.clip(clean + noise * rng.standard_normal(clean.shape), adapter.act_low, adapter.act_high)
-        observations.append(obs)
-        actions.append(clean)
-        obs, success = adapter.step(executed.astype(np.float32))
-        if success and first_success < 0:
-            first_success = t
-        if first_success >= 0 and t >= first_success + trim:
-            break
-    steps = len(actions)
-    if first_success < 0:
-        return None, steps
-    return Demo(np.array(observations), np.array(actions), {"seed": seed, "success_step": first_success}), steps
-
-
 def run_chunk(args: tuple[Chunk, str, float, int]) -> dict:
     chunk, root, noise, trim = args
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     adapter = make_adapter(chunk.env, chunk.task)
-    demos, attempts, steps = [], 0, 0
-    for seed in chunk.seeds:
-        demo, n = record_episode(adapter, seed, noise, trim)
-        attempts, steps = attempts + 1, steps + n
-        if demo is not None:
-            demos.append(demo)
-            if len(demos) == chunk.count:
-                break
+    demos, attempts, steps = expert_demos(adapter, chunk.seeds, chunk.count, noise, trim)
     adapter.close()
     if len(demos) < chunk.count:
         raise RuntimeError(f"{chunk.task}: only {len(demos)} successes in {attempts} attempts ({chunk.split})")

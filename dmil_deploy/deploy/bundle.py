@@ -36,6 +36,7 @@ from dmil_deploy.algo.networks import Hierarchy
 from dmil_deploy.data.demos import Normalizer
 from dmil_deploy.deploy.embodiments import Embodiment
 from dmil_deploy.deploy.graph import Limits
+from dmil_deploy.deploy.settings import ADAPT_LEVELS
 
 FORMAT = "dmil-bundle/1"
 FILES = ("spec.json", "weights.safetensors", "hierarchy.onnx")
@@ -113,15 +114,19 @@ def code_version() -> str:
 
 
 def adaptation_defaults(cfg: TrainConfig) -> dict[str, Any]:
+    """Every value test-time adaptation reads, recorded in the spec (the training config is only provenance)."""
+    adapt = cfg.adapt
+    high, low = ADAPT_LEVELS[adapt.levels] if adapt.levels else (cfg.adapt_high, cfg.adapt_low)
     return {
-        "steps": cfg.adapt.steps,
-        "lr": cfg.adapt.lr,
-        "seed": cfg.adapt.seed,
+        "steps": adapt.steps,
+        "lr": adapt.lr,
+        "seed": adapt.seed,
         "continuity": cfg.continuity,
         "em": cfg.em,
         "soft_temperature": cfg.soft_temperature,
-        "adapt_high": cfg.adapt_high,
-        "adapt_low": cfg.adapt_low,
+        "adapt_high": high,
+        "adapt_low": low,
+        "clip_actions": bool(adapt.clip_actions),
         "min_length": 2,
         "max_length": 2000,
     }

@@ -19,19 +19,10 @@ import torch
 from dmil_deploy.algo.dmil import LevelParams
 from dmil_deploy.deploy.bundle import Bundle, code_version, write_bundle
 from dmil_deploy.deploy.graph import InferenceHierarchy, folded_layers
+from dmil_deploy.deploy.settings import BACKENDS, InputError, check_backend
 
 if TYPE_CHECKING:
     from dmil_deploy.deploy.runtime import AdaptationReport
-
-BACKENDS = ("numpy", "onnxruntime", "torch")
-
-
-class InputError(ValueError):
-    """Bad input (an observation or a demonstration). `code` is machine-readable (bad_size, non_finite, ...)."""
-
-    def __init__(self, code: str, detail: str) -> None:
-        super().__init__(detail)
-        self.code, self.detail = code, detail
 
 
 class AdaptedPolicy:
@@ -131,9 +122,7 @@ class AdaptedPolicy:
         return {"numpy": self._numpy, "onnxruntime": self._onnx, "torch": self._torch_forward}[backend]
 
     def _choose_backend(self, backend: str) -> str:
-        if backend != "auto":
-            if backend not in BACKENDS:
-                raise ValueError(f"unknown backend {backend!r}; choose auto or one of {BACKENDS}")
+        if check_backend(backend) != "auto":
             return backend
         obs = np.asarray(self.bundle.normalizer.obs_mean, np.float32)
         for name in self._available():
@@ -155,6 +144,9 @@ class AdaptedPolicy:
         if not math.isfinite(action.sum(dtype=np.float64)):
             raise InputError("bad_action", "the policy produced a non-finite action; hold")
         return action, skill
+
+    def reset(self) -> None:
+        pass  # the hierarchy keeps no state between steps
 
     def act_batch(self, obs) -> tuple[np.ndarray, np.ndarray]:
         """Many observations [N, obs_dim] -> (actions [N, act_dim], skills [N])."""

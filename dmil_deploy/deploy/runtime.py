@@ -1,9 +1,9 @@
 """The on-device adaptation runtime: `adapt(bundle, demonstrations, settings) -> AdaptedPolicy`.
 
-Here: the settings (`AdaptSettings`, with the one validation of them), the checks of a demonstration
-(`as_demo`, `validate_demos`), and `adapt` itself, the library's test-time inner loop (`dmil.adapt_params`: HI
-then LI on the demonstrations, the same code meta-training's inner loop runs), whose result is checked before it
-is returned. The policy that acts is `deploy.policy.AdaptedPolicy` (re-exported here).
+Here: the checks of a demonstration (`as_demo`, `validate_demos`), and `adapt` itself, the library's test-time
+inner loop (`dmil.adapt_params`: HI then LI on the demonstrations, the same code meta-training's inner loop runs),
+whose result is checked before it is returned. Its settings are `deploy.settings.AdaptSettings`; the policy that
+acts is `deploy.policy.AdaptedPolicy` (both re-exported here).
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import math
 import time
 import warnings
 from dataclasses import asdict, dataclass, field, replace
-from typing import Any, ClassVar
+from typing import Any
 
 import numpy as np
 import torch
@@ -29,11 +29,12 @@ from dmil_deploy.algo.dmil import (
 )
 from dmil_deploy.data.demos import Demo, demos_to_batch
 from dmil_deploy.deploy.bundle import OBS_MARGIN_STD, Bundle
-from dmil_deploy.deploy.policy import BACKENDS, AdaptedPolicy, InputError, base_policy
+from dmil_deploy.deploy.policy import AdaptedPolicy, base_policy
+from dmil_deploy.deploy.settings import ADAPT_LEVELS, BACKENDS, AdaptSettings, InputError, check_backend
 
 __all__ = [
     "BACKENDS", "AdaptSettings", "AdaptationReport", "AdaptedPolicy", "InputError", "adapt", "as_demo", "as_demos",
-    "base_policy", "validate_demos",
+    "base_policy", "clips_actions", "validate_demos",
 ]  # fmt: skip
 
 # The bound on each test-time step's gradient norm (per level). Ordinary adaptations stay below it, so they are
@@ -44,46 +45,6 @@ MAX_GRAD_NORM = 500.0
 # diverged. Over the evaluation draws after/before is at most 0.79 on the training tasks and 1.32 on the others (a
 # re-assignment of states between skills can raise it); an adaptation that blows up exceeds it (docs/bundle.md).
 DIVERGED_LOSS_RATIO = 10.0
-
-
-# AdaptSettings.levels -> (adapt the high level, adapt the sub-skills); None: the variant's, as the spec records.
-ADAPT_LEVELS = {"both": (True, True), "high": (True, False), "low": (False, True)}
-
-
-@dataclass
-class AdaptSettings:
-    """Per-call adaptation settings; None means the bundle's default. `check()` is the one validation of them
-    (the server's limits are the class constants)."""
-
-    MAX_STEPS: ClassVar[int] = 2000
-    MAX_LR: ClassVar[float] = 1.0
-    SEED_LIMIT: ClassVar[int] = 2**31
-
-    steps: int | None = None
-    lr: float | None = None
-    seed: int | None = None
-    levels: str | None = None  # which levels adaptation changes: "both", "high" or "low" (None: the variant's)
-    clip_actions: bool = False  # out-of-bounds demo actions: clip with a warning (True) or refuse (False)
-    backend: str = "auto"  # act backend: auto (measured), numpy, onnxruntime, torch
-
-    def check(self) -> AdaptSettings:
-        """Raise InputError("bad_settings") on a value outside its bounds; returns self."""
-        is_int = lambda v: isinstance(v, int | np.integer) and not isinstance(v, bool)  # noqa: E731
-        if self.steps is not None and not (is_int(self.steps) and 0 <= self.steps <= self.MAX_STEPS):
-            raise InputError("bad_settings", f"steps must be an integer in [0, {self.MAX_STEPS}] (got {self.steps!r})")
-        if self.lr is not None and not (
-            isinstance(self.lr, int | float) and not isinstance(self.lr, bool) and 0 < self.lr <= self.MAX_LR
-        ):
-            raise InputError("bad_settings", f"lr must be a number in (0, {self.MAX_LR:g}] (got {self.lr!r})")
-        if self.seed is not None and not (is_int(self.seed) and 0 <= self.seed < self.SEED_LIMIT):
-            raise InputError("bad_settings", f"seed must be an integer in [0, 2^31) (got {self.seed!r})")
-        if self.levels is not None and self.levels not in ADAPT_LEVELS:
-            raise InputError("bad_settings", f"levels must be 'both', 'high' or 'low' (got {self.levels!r})")
-        if not isinstance(self.clip_actions, bool):
-            raise InputError("bad_settings", f"clip_actions must be true or false (got {self.clip_actions!r})")
-        if self.backend != "auto" and self.backend not in BACKENDS:
-            raise ValueError(f"unknown backend {self.backend!r}; choose auto or one of {BACKENDS}")
-        return self
 
 
 @dataclass
@@ -194,6 +155,14 @@ def validate_demos(bundle: Bundle, demos: list[Demo], clip_actions: bool) -> tup
     return checked, clipped
 
 
+def clips_actions(bundle: Bundle, settings: AdaptSettings) -> bool:
+    """Whether out-of-bounds demonstration actions are clipped (True) or refused: the request's choice, else the
+    bundle's default (refuse)."""
+    if settings.clip_actions is not None:
+        return settings.clip_actions
+    return bool(bundle.spec["adaptation"].get("clip_actions", False))
+
+
 def check_obs_range(bundle: Bundle, obs: np.ndarray, where: str) -> None:
     """Refuse (out_of_range) observations beyond the bundle's limits, naming the dimensions: adaptation on
     them is not meaningful, and far outside the training range its gradients diverge."""
@@ -249,11 +218,15 @@ def _losses(bundle: Bundle, params: LevelParams, batch, cfg) -> tuple[float, flo
     return float(hl), float(ll)
 
 
-def adapt(bundle: Bundle, demonstrations: list, settings: AdaptSettings | None = None) -> AdaptedPolicy:
+def adapt(
+    bundle: Bundle, demonstrations: list, settings: AdaptSettings | None = None, backend: str = "auto"
+) -> AdaptedPolicy:
     """HI then LI on one (or a few) demonstrations. Deterministic for a given seed. Bad input raises InputError
     before any work, and nothing about the bundle changes. The result is checked before it is returned: an
-    adaptation that diverged (non-finite weights, losses or actions) raises InputError("diverged")."""
+    adaptation that diverged (non-finite weights, losses or actions) raises InputError("diverged"). `backend`:
+    how the adapted policy computes actions (auto: the fastest, measured)."""
     settings = (settings or AdaptSettings()).check()
+    check_backend(backend)
     defaults = bundle.spec["adaptation"]
     steps = int(defaults["steps"] if settings.steps is None else settings.steps)
     lr = float(defaults["lr"] if settings.lr is None else settings.lr)
@@ -264,7 +237,7 @@ def adapt(bundle: Bundle, demonstrations: list, settings: AdaptSettings | None =
         adapt_low = bool(defaults.get("adapt_low", bundle.config.adapt_low))
     else:
         adapt_high, adapt_low = ADAPT_LEVELS[settings.levels]
-    demos, clipped = validate_demos(bundle, as_demos(demonstrations), settings.clip_actions)
+    demos, clipped = validate_demos(bundle, as_demos(demonstrations), clips_actions(bundle, settings))
     # Everything adaptation reads comes from the spec's adaptation section; the training config (provenance) is
     # the fallback for bundles written before a value was recorded there.
     temperature = defaults.get("soft_temperature", bundle.config.soft_temperature)
@@ -303,7 +276,7 @@ def adapt(bundle: Bundle, demonstrations: list, settings: AdaptSettings | None =
             f"adaptation diverged: the sub-skills' imitation loss on the demonstrations rose from {before[1]:.4g} "
             f"to {after[1]:.4g} (lower the lr or the steps); nothing installed",
         )
-    policy = AdaptedPolicy(bundle, lam, report, backend=settings.backend)
+    policy = AdaptedPolicy(bundle, lam, report, backend=backend)
     policy.check_on(np.concatenate([d.observations for d in demos]))
     return policy
 

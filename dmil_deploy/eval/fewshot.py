@@ -13,13 +13,15 @@ import json
 import multiprocessing as mp
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
-from dmil_deploy.data.collect import SEED_BASE, make_adapter
+from dmil_deploy.data.collect import make_adapter
+from dmil_deploy.deploy.settings import AdaptSettings
+from dmil_deploy.envs.rollout import Episode, eval_seed, run_episode
 
 AUTHORS_LIMIT = 300
 
@@ -34,37 +36,25 @@ class EvalConfig:
     draw: int = field(default=0, metadata={"help": "which draw of few-shot demonstrations (seeds the choice)"})
     workers: int = field(default=os.cpu_count() or 1, metadata={"help": "parallel worker processes"})
     splits: str = field(default="train,test", metadata={"help": "which of the suite's task splits to evaluate"})
-    adapt_steps: int | None = field(
-        default=None, metadata={"help": "test-time adaptation steps (None: the run's own setting)"}
-    )
-    adapt_lr: float | None = field(default=None, metadata={"help": "test-time adaptation SGD lr (None: the run's)"})
-    adapt_levels: str | None = field(
-        default=None, metadata={"help": "levels test-time adaptation changes: both, high or low (None: the variant's)"}
+    adapt: AdaptSettings = field(
+        default_factory=AdaptSettings,
+        metadata={"help": "test-time adaptation (left out: the run's own; the seed: the draw)"},
     )
 
-
-@dataclass
-class EpisodeResult:
-    seed: int
-    success: bool  # within max_steps
-    success_300: bool  # within the authors' 300 steps
-    first_success: int  # step of the first success, -1 if none
-    steps: int
-    skills: list[int]
+    def __post_init__(self) -> None:
+        self.adapt = AdaptSettings.of(self.adapt).check()
 
 
-def run_episode(adapter, act, seed: int, max_steps: int) -> EpisodeResult:
-    """One closed-loop episode: `act(obs) -> (action, skill)` drives the arm from a fresh variation."""
-    obs = adapter.reset(seed)
-    first, skills = -1, []
-    for t in range(min(max_steps, adapter.max_steps)):
-        action, skill = act(obs)
-        skills.append(int(skill))
-        obs, success = adapter.step(action)
-        if success and first < 0:
-            first = t
-            break
-    return EpisodeResult(seed, first >= 0, 0 <= first < AUTHORS_LIMIT, first, len(skills), skills)
+def episode_row(episode: Episode) -> dict:
+    """An evaluation episode as its result row: success within the limit and within the authors' 300 steps."""
+    first = episode.first_success
+    return {
+        "seed": episode.seed,
+        "success": first >= 0,
+        "success_300": 0 <= first < AUTHORS_LIMIT,
+        "first_success": first,
+        "steps": episode.steps,
+    }
 
 
 def choose_demos(demos: list, k: int, draw: int, task: str) -> list:
@@ -79,27 +69,25 @@ def eval_job(args: tuple) -> dict:
 
     torch.set_num_threads(1)
     from dmil_deploy.data.format import read_task_file
-    from dmil_deploy.deploy.runtime import AdaptSettings, adapt
+    from dmil_deploy.deploy.runtime import adapt
     from dmil_deploy.train.export import bundle_from_checkpoint
 
     bundle = bundle_from_checkpoint(checkpoint)
     demos = choose_demos(read_task_file(Path(data) / "fewshot" / f"{task}.npz"), k, cfg.draw, task)
-    settings = AdaptSettings(
-        steps=cfg.adapt_steps, lr=cfg.adapt_lr, seed=cfg.draw, levels=cfg.adapt_levels, backend="numpy"
-    )
-    policy = adapt(bundle, demos, settings)
+    settings = replace(cfg.adapt, seed=cfg.draw if cfg.adapt.seed is None else cfg.adapt.seed)
+    policy = adapt(bundle, demos, settings, backend="numpy")
     adapter = make_adapter(env, task)
     start = time.perf_counter()
-    episodes = [run_episode(adapter, policy.act, SEED_BASE["eval"] + i, cfg.max_steps) for i in range(cfg.episodes)]
+    episodes = [episode_row(run_episode(adapter, policy, eval_seed(i), cfg.max_steps)) for i in range(cfg.episodes)]
     adapter.close()
     return {
         "task": task,
         "k": k,
-        "success": float(np.mean([e.success for e in episodes])),
-        "success_300": float(np.mean([e.success_300 for e in episodes])),
+        "success": float(np.mean([e["success"] for e in episodes])),
+        "success_300": float(np.mean([e["success_300"] for e in episodes])),
         "demo_seeds": [d.info.get("seed") for d in demos],
         "adaptation": policy.report.to_dict(),
-        "episodes": [{kk: v for kk, v in asdict(e).items() if kk != "skills"} for e in episodes],
+        "episodes": episodes,
         "rollout_seconds": time.perf_counter() - start,
     }
 

@@ -8,11 +8,13 @@ few-shot demonstrations. It answers "do 3 demonstrations fit a new task better t
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
+
+from dmil_deploy.deploy.settings import AdaptSettings
 
 
 @dataclass
@@ -22,8 +24,13 @@ class HeldoutConfig:
     shots: str = field(default="0,1,3", metadata={"help": "comma list of k (0 = the unadapted initialisation)"})
     draws: int = field(default=5, metadata={"help": "demo draws per task and k (draws 0..N-1, as in evaluate)"})
     splits: str = field(default="train,test", metadata={"help": "which of the suite's task splits to measure"})
-    adapt_steps: int | None = field(default=None, metadata={"help": "adaptation steps (None: the run's own)"})
-    adapt_lr: float | None = field(default=None, metadata={"help": "adaptation SGD lr (None: the run's own)"})
+    adapt: AdaptSettings = field(
+        default_factory=AdaptSettings,
+        metadata={"help": "test-time adaptation (left out: the run's own; the seed: the draw)"},
+    )
+
+    def __post_init__(self) -> None:
+        self.adapt = AdaptSettings.of(self.adapt).check()
 
 
 def action_mse(policy, demos: list, normalizer) -> float:
@@ -36,7 +43,7 @@ def action_mse(policy, demos: list, normalizer) -> float:
 
 def heldout(checkpoint: str | Path, data: str | Path, cfg: HeldoutConfig, progress: bool = True) -> dict:
     from dmil_deploy.data.format import read_task_file
-    from dmil_deploy.deploy.runtime import AdaptSettings, adapt, base_policy
+    from dmil_deploy.deploy.runtime import adapt, base_policy
     from dmil_deploy.eval.fewshot import choose_demos, few_shot_plan
     from dmil_deploy.train.export import bundle_from_checkpoint
 
@@ -50,8 +57,9 @@ def heldout(checkpoint: str | Path, data: str | Path, cfg: HeldoutConfig, progre
             for draw in range(cfg.draws if k else 1):
                 chosen = choose_demos(demos, k, draw, task) if k else []
                 rest = [d for d in demos if not any(d is c for c in chosen)]
-                settings = AdaptSettings(steps=cfg.adapt_steps, lr=cfg.adapt_lr, seed=draw, backend="torch")
-                policy = adapt(bundle, chosen, settings) if k else base_policy(bundle)  # k = 0: unadapted
+                settings = replace(cfg.adapt, seed=draw if cfg.adapt.seed is None else cfg.adapt.seed)
+                # k = 0: unadapted. act_batch runs the batched torch graph whatever the backend
+                policy = adapt(bundle, chosen, settings, backend="torch") if k else base_policy(bundle)
                 errors.append(action_mse(policy, rest, bundle.normalizer))
             rows.append({"task": task, "split": split, "k": k, "mse": float(np.mean(errors)), "per_draw": errors})
     summary = {

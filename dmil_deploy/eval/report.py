@@ -49,13 +49,22 @@ def method_name(result: dict, schedule: bool = False) -> str:
     ev = result.get("eval_config", {})
     if ev.get("draw", 0) != 0:
         extras.append(f"demo draw {ev['draw']}")
-    if schedule or ev.get("adapt_steps") is not None or ev.get("adapt_lr") is not None:
+    overrides = adapt_overrides(ev)
+    if schedule or "steps" in overrides or "lr" in overrides:
         steps, lr = schedule_of(result)
         extras.append(f"test-time {steps} steps, lr {lr:g}")
-    if ev.get("adapt_levels") is not None:
+    if "levels" in overrides:
         extras.append({"both": "test-time HI+LI", "high": "test-time HI only", "low": "test-time LI only"}[
-            ev["adapt_levels"]])  # fmt: skip
+            overrides["levels"]])  # fmt: skip
     return name + (f" ({', '.join(extras)})" if extras else "")
+
+
+def adapt_overrides(config: dict) -> dict:
+    """The adaptation settings a recorded evaluation or held-out config gave, in either shape: `adapt` (a nested
+    AdaptSettings) or, in results written before it, `adapt_steps` / `adapt_lr` / `adapt_levels`."""
+    if "adapt" in config:
+        return {k: v for k, v in config["adapt"].items() if v is not None}
+    return {k.removeprefix("adapt_"): v for k, v in config.items() if k.startswith("adapt_") and v is not None}
 
 
 def schedule_of(result: dict) -> tuple[int, float]:
@@ -198,8 +207,7 @@ def heldout_table(results: list[dict]) -> str:
     """`dmil heldout` results: held-out action MSE (normalised units) by method and test-time schedule."""
 
     def steps_of(r: dict) -> int:
-        steps = r["heldout_config"].get("adapt_steps")
-        return steps if steps is not None else r["train_config"]["adapt"]["steps"]
+        return adapt_overrides(r["heldout_config"]).get("steps", r["train_config"]["adapt"]["steps"])
 
     results = sorted(results, key=lambda r: (method_name(r), steps_of(r)))
     summaries = [{f"{r['suite']} {c}": v for c, v in r["summary"].items()} for r in results]

@@ -1,0 +1,82 @@
+"""Test-time adaptation settings, the one shape of them: what `POST /adapt` accepts, what `dmil evaluate` and
+`dmil heldout` pass (`--adapt-*`), and what training records in the bundle spec as its defaults (`--adapt-*` of
+`dmil train`). `check()` is their one validation. Also the error that bad input raises everywhere (`InputError`).
+Needs no torch: configs and the server's request parsing import it."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+
+BACKENDS = ("numpy", "onnxruntime", "torch")  # how an adapted policy computes actions (a server setting)
+# AdaptSettings.levels -> (adapt the high level, adapt the sub-skills); None: the variant's, as the spec records.
+ADAPT_LEVELS = {"both": (True, True), "high": (True, False), "low": (False, True)}
+
+
+class InputError(ValueError):
+    """Bad input (an observation, a demonstration, a setting). `code` is machine-readable (bad_size, ...)."""
+
+    def __init__(self, code: str, detail: str) -> None:
+        super().__init__(detail)
+        self.code, self.detail = code, detail
+
+
+def _f(help: str) -> Any:
+    return field(default=None, metadata={"help": help})
+
+
+@dataclass
+class AdaptSettings:
+    """Test-time adaptation: HI then LI on the k demonstrations, repeated `steps` times (plain SGD). A value left
+    out (None) is the bundle's default (what training recorded in its spec)."""
+
+    MAX_STEPS: ClassVar[int] = 2000
+    MAX_LR: ClassVar[float] = 1.0
+    SEED_LIMIT: ClassVar[int] = 2**31
+
+    steps: int | None = _f("HI+LI repetitions on the demonstrations")
+    lr: float | None = _f("SGD learning rate of test-time adaptation")
+    seed: int | None = _f("seed of test-time adaptation")
+    levels: str | None = _f("which levels adaptation changes: both, high or low (default: the variant's)")
+    clip_actions: bool | None = _f("clip demonstration actions outside the bounds, with a warning (default: refuse)")
+
+    def check(self) -> AdaptSettings:
+        """Raise InputError("bad_settings") on a value outside its bounds; returns self."""
+        is_int = lambda v: isinstance(v, int | np.integer) and not isinstance(v, bool)  # noqa: E731
+        if self.steps is not None and not (is_int(self.steps) and 0 <= self.steps <= self.MAX_STEPS):
+            raise InputError("bad_settings", f"steps must be an integer in [0, {self.MAX_STEPS}] (got {self.steps!r})")
+        if self.lr is not None and not (
+            isinstance(self.lr, int | float) and not isinstance(self.lr, bool) and 0 < self.lr <= self.MAX_LR
+        ):
+            raise InputError("bad_settings", f"lr must be a number in (0, {self.MAX_LR:g}] (got {self.lr!r})")
+        if self.seed is not None and not (is_int(self.seed) and 0 <= self.seed < self.SEED_LIMIT):
+            raise InputError("bad_settings", f"seed must be an integer in [0, 2^31) (got {self.seed!r})")
+        if self.levels is not None and self.levels not in ADAPT_LEVELS:
+            raise InputError("bad_settings", f"levels must be 'both', 'high' or 'low' (got {self.levels!r})")
+        if self.clip_actions is not None and not isinstance(self.clip_actions, bool):
+            raise InputError("bad_settings", f"clip_actions must be true or false (got {self.clip_actions!r})")
+        return self
+
+    def given(self) -> dict[str, Any]:
+        """The values that were set (not None)."""
+        return {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
+
+    @classmethod
+    def of(cls, value: AdaptSettings | dict[str, Any] | None) -> AdaptSettings:
+        """Settings from settings, a dict of them (a config file, a recorded result) or None (all defaults)."""
+        if isinstance(value, cls):
+            return value
+        value = value or {}
+        unknown = set(value) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise InputError("bad_settings", f"unknown adaptation settings {sorted(unknown)}")
+        return cls(**value)
+
+
+def check_backend(backend: str) -> str:
+    if backend != "auto" and backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; choose auto or one of {BACKENDS}")
+    return backend
