@@ -51,7 +51,7 @@ def time_ours(model: Hierarchy, tasks, cfg, device) -> float:
     model.zero_grad(set_to_none=True)
     sync(device)
     start = time.perf_counter()
-    meta_gradients(model, tasks, cfg)
+    meta_gradients(model, tasks, cfg.losses, cfg.inner)
     sync(device)
     return time.perf_counter() - start
 

@@ -34,10 +34,12 @@ def test_meta_gradient_matches_reference(first_order: bool, inner_steps: int) ->
     )
     model, tasks = make_problem(seed=3)
     # Uneven skill assignments, so the per-skill subsets (and their 1/N_k) really differ in size.
-    counts = sum(skill_assignment(model, dict(model.high.named_parameters()), tb.tau4, cfg).sum(0) for tb in tasks)
+    counts = sum(
+        skill_assignment(model, dict(model.high.named_parameters()), tb.tau4, cfg.losses).sum(0) for tb in tasks
+    )
     assert len(set(counts.tolist())) > 1, counts
 
-    meta_gradients(model, tasks, cfg)
+    meta_gradients(model, tasks, cfg.losses, cfg.inner)
     ours = {n: p.grad for n, p in model.named_parameters()}
     ref = reference.to_model_layout(model, *reference.meta_gradient(*reference.from_model(model), tasks, cfg))
 
@@ -52,6 +54,7 @@ def test_second_order_differs_from_first_order() -> None:
     grads = {}
     for first_order in (False, True):
         model, tasks = make_problem(seed=3)
-        meta_gradients(model, tasks, TrainConfig(inner_steps=1, inner_lr=0.3, first_order=first_order))
+        cfg = TrainConfig(inner_steps=1, inner_lr=0.3, first_order=first_order)
+        meta_gradients(model, tasks, cfg.losses, cfg.inner)
         grads[first_order] = torch.cat([p.grad.flatten() for p in model.parameters()])
     assert (grads[False] - grads[True]).abs().max() > 1e-6

@@ -96,7 +96,8 @@ def test_continuity_loss_changes_the_meta_gradient() -> None:
             torch.manual_seed(0)
             model = Hierarchy(2, 2, 3, (16,), (16,))
             inner = {} if variant == "em" else {"inner_steps": 1}  # em fixes it at 0
-            meta_gradients(model, tasks, synthetic.synthetic_config(variant=variant, continuity=coef, **inner))
+            cfg = synthetic.synthetic_config(variant=variant, continuity=coef, **inner)
+            meta_gradients(model, tasks, cfg.losses, cfg.inner)
             grads[coef] = {n: p.grad.clone() for n, p in model.named_parameters()}
         high = [n for n in grads[0.0] if n.startswith("high")]
         assert any((grads[0.0][n] - grads[1.0][n]).abs().max() > 1e-6 for n in high), variant

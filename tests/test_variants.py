@@ -35,7 +35,7 @@ def test_variant_trains_and_adapts(variant: str, data) -> None:
     before = {n: p.detach().clone() for n, p in model.named_parameters()}
     sampler = TaskSampler(tasks, norm, seed=0)
     batch = sampler.meta_batch(cfg.tasks_per_step, cfg.trajs_per_batch, cfg.window)
-    stats = meta_step(model, torch.optim.Adam(model.parameters(), lr=1e-2), batch, cfg)
+    stats = meta_step(model, torch.optim.Adam(model.parameters(), lr=1e-2), batch, cfg.losses, cfg.inner)
     assert all(torch.isfinite(torch.tensor(v)) for v in stats.values())
     after = {n: p.detach() for n, p in model.named_parameters()}
     assert changed({n: v for n, v in before.items() if n.startswith("skills")}, after), "sub-skills not trained"
@@ -45,13 +45,12 @@ def test_variant_trains_and_adapts(variant: str, data) -> None:
     theta = LevelParams(*model.split_params())
     # Inner loop of meta-training.
     tb = batch[0]
-    lam = inner_loop(model, theta, tb.tau1, tb.tau2, cfg, steps=cfg.inner_steps, lr=cfg.inner_lr,
-                     adapt_high=cfg.meta_high, adapt_low=cfg.meta_low, create_graph=not cfg.first_order)  # fmt: skip
+    lam = inner_loop(model, theta, tb.tau1, tb.tau2, cfg.losses, cfg.inner)
     assert changed(theta.high, lam.high) == (cfg.is_meta and cfg.meta_high)
     assert changed(theta.skills, lam.skills) == (cfg.is_meta and cfg.meta_low)
     # Test-time adaptation.
     demo = demos_to_batch([tasks[sampler.names[0]][0]], norm)
-    adapted = adapt_params(model, demo, cfg, steps=3, lr=0.1)
+    adapted = adapt_params(model, demo, cfg.losses, 3, 0.1, cfg.adapt_high, cfg.adapt_low)
     assert changed(theta.high, adapted.high) == cfg.adapt_high
     assert changed(theta.skills, adapted.skills) == cfg.adapt_low
 

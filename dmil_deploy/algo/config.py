@@ -43,6 +43,35 @@ def _f(default: Any, help: str) -> Any:
     return field(default=default, metadata={"help": help})
 
 
+@dataclass(frozen=True)
+class LossConfig:
+    """What the level losses read: hard or soft EM, the soft labels' temperature, the continuity coefficient."""
+
+    em: str = "hard"
+    soft_temperature: float = 1.0
+    continuity: float = 0.1
+
+    @property
+    def soft(self) -> bool:
+        return self.em == "soft"
+
+
+@dataclass(frozen=True)
+class InnerLoop:
+    """How the inner loop runs: HI then LI `steps` times with SGD at `lr`, on the levels it adapts.
+    `create_graph` for second-order meta-gradients; `track=False` cuts the result from theta (test time);
+    `max_norm` (test time) scales a gradient whose global norm exceeds it down to it, and leaves one that does not
+    exactly as it is."""
+
+    steps: int
+    lr: float
+    adapt_high: bool
+    adapt_low: bool
+    create_graph: bool
+    track: bool = True
+    max_norm: float | None = None
+
+
 # Test-time adaptation defaults a bundle records when its training config leaves them out.
 ADAPT_DEFAULTS = {"steps": 50, "lr": 0.01, "seed": 0}
 
@@ -95,6 +124,15 @@ class TrainConfig:
                 setattr(self, key, default if fixed is None else fixed)
         if self.num_skills < 1 or self.depth < 1 or self.hidden < 1:
             raise ValueError("num_skills, depth and hidden must be positive")
+
+    @property
+    def losses(self) -> LossConfig:
+        return LossConfig(self.em, self.soft_temperature, self.continuity)
+
+    @property
+    def inner(self) -> InnerLoop:
+        """Meta-training's inner loop: the meta-learned levels, second-order unless `first_order`."""
+        return InnerLoop(self.inner_steps, self.inner_lr, self.meta_high, self.meta_low, not self.first_order)
 
     @property
     def hidden_sizes(self) -> tuple[int, ...]:

@@ -26,7 +26,7 @@ import torch
 import torch.nn.functional as F
 
 from dmil_deploy.algo.batch import Batch, TaskBatches
-from dmil_deploy.algo.config import TrainConfig
+from dmil_deploy.algo.config import InnerLoop, LossConfig
 from dmil_deploy.algo.networks import Hierarchy, Params, high_logits, skill_actions
 
 __all__ = ["Batch", "LevelParams", "TaskBatches", "adapt_params", "inner_loop", "meta_gradients", "meta_step"]
@@ -52,21 +52,21 @@ def skill_errors(model: Hierarchy, skills: Params, batch: Batch) -> torch.Tensor
 
 
 @torch.no_grad()
-def high_targets(model: Hierarchy, skills: Params, batch: Batch, cfg: TrainConfig) -> torch.Tensor:
+def high_targets(model: Hierarchy, skills: Params, batch: Batch, losses: LossConfig) -> torch.Tensor:
     """Self-supervised classes for the high level, [N, K]: one-hot of the best skill (hard) or soft weights."""
     err = skill_errors(model, skills, batch)
-    if cfg.em == "soft":
-        return torch.softmax(-err.T / cfg.soft_temperature, dim=-1)
+    if losses.soft:
+        return torch.softmax(-err.T / losses.soft_temperature, dim=-1)
     best = err.argmin(0)
     # One-hot by comparison (not F.one_hot), so the same code runs under vmap.
     return (best.unsqueeze(-1) == torch.arange(err.shape[0], device=err.device)).to(err.dtype)
 
 
 @torch.no_grad()
-def skill_assignment(model: Hierarchy, high: Params, batch: Batch, cfg: TrainConfig) -> torch.Tensor:
+def skill_assignment(model: Hierarchy, high: Params, batch: Batch, losses: LossConfig) -> torch.Tensor:
     """Which skill each state belongs to by the high level: [N, K] weights (one-hot for hard EM)."""
     logits = high_logits(model, high, batch.flat_obs)
-    if cfg.em == "soft":
+    if losses.soft:
         return torch.softmax(logits, dim=-1)
     return (logits.argmax(-1, keepdim=True) == torch.arange(logits.shape[-1], device=logits.device)).to(logits.dtype)
 
@@ -121,27 +121,15 @@ def low_loss(model: Hierarchy, skills: Params, batch: Batch, assignment: torch.T
 # The four steps.
 
 
-@dataclass(frozen=True)
-class Step:
-    """How one inner-loop SGD step is taken: `create_graph` for second-order meta-gradients; `track=False` cuts
-    the result from theta (test time); `max_norm` (test time) scales a gradient whose global norm exceeds it down
-    to it, and leaves one that does not exactly as it is."""
-
-    lr: float
-    create_graph: bool
-    track: bool
-    max_norm: float | None = None
-
-
-def sgd_update(params: Params, loss: torch.Tensor, step: Step) -> Params:
+def sgd_update(params: Params, loss: torch.Tensor, inner: InnerLoop) -> Params:
     """lambda = theta - lr * grad."""
     if not loss.requires_grad:
         return params
-    grads = torch.autograd.grad(loss, tuple(params.values()), create_graph=step.create_graph, allow_unused=True)
-    if step.max_norm is not None:
-        grads = clip_grads(grads, step.max_norm)
-    new = {n: p if g is None else p - step.lr * g for (n, p), g in zip(params.items(), grads, strict=True)}
-    if not step.track:
+    grads = torch.autograd.grad(loss, tuple(params.values()), create_graph=inner.create_graph, allow_unused=True)
+    if inner.max_norm is not None:
+        grads = clip_grads(grads, inner.max_norm)
+    new = {n: p if g is None else p - inner.lr * g for (n, p), g in zip(params.items(), grads, strict=True)}
+    if not inner.track:
         new = {n: p.detach().requires_grad_(True) for n, p in new.items()}
     return new
 
@@ -154,82 +142,61 @@ def clip_grads(grads: tuple[torch.Tensor | None, ...], max_norm: float) -> tuple
     return tuple(None if g is None else g * scale for g in grads)
 
 
-def hi_step(model: Hierarchy, params: LevelParams, tau1: Batch, cfg: TrainConfig, step: Step) -> Params:
+def hi_step(model: Hierarchy, params: LevelParams, tau1: Batch, losses: LossConfig, inner: InnerLoop) -> Params:
     """HI: label tau1 with the (frozen) sub-skills, take one SGD step of L_h on the high level."""
-    targets = high_targets(model, params.skills, tau1, cfg)
-    loss = high_loss(model, params.high, tau1, targets, cfg.continuity)
-    return sgd_update(params.high, loss, step)
+    targets = high_targets(model, params.skills, tau1, losses)
+    loss = high_loss(model, params.high, tau1, targets, losses.continuity)
+    return sgd_update(params.high, loss, inner)
 
 
-def li_step(model: Hierarchy, params: LevelParams, tau2: Batch, cfg: TrainConfig, step: Step) -> Params:
+def li_step(model: Hierarchy, params: LevelParams, tau2: Batch, losses: LossConfig, inner: InnerLoop) -> Params:
     """LI: the (frozen, adapted) high level splits tau2 into D_2k; one SGD step of L_BC on every sub-skill."""
-    assignment = skill_assignment(model, params.high, tau2, cfg)
-    loss = low_loss(model, params.skills, tau2, assignment, cfg.em == "soft")
-    return sgd_update(params.skills, loss, step)
+    assignment = skill_assignment(model, params.high, tau2, losses)
+    loss = low_loss(model, params.skills, tau2, assignment, losses.soft)
+    return sgd_update(params.skills, loss, inner)
 
 
 def inner_loop(
-    model: Hierarchy,
-    theta: LevelParams,
-    tau1: Batch,
-    tau2: Batch,
-    cfg: TrainConfig,
-    *,
-    steps: int,
-    lr: float,
-    adapt_high: bool,
-    adapt_low: bool,
-    create_graph: bool,
-    track: bool = True,
-    max_norm: float | None = None,
+    model: Hierarchy, theta: LevelParams, tau1: Batch, tau2: Batch, losses: LossConfig, inner: InnerLoop
 ) -> LevelParams:
-    """HI then LI, `steps` times. A level that is not adapted keeps theta (DMIL-High / DMIL-Low)."""
-    lam, step = LevelParams(theta.high, theta.skills), Step(lr, create_graph, track, max_norm)
-    for _ in range(steps):
-        if adapt_high:
-            lam = LevelParams(hi_step(model, lam, tau1, cfg, step), lam.skills)
-        if adapt_low:
-            lam = LevelParams(lam.high, li_step(model, lam, tau2, cfg, step))
+    """HI then LI, `inner.steps` times. A level that is not adapted keeps theta (DMIL-High / DMIL-Low)."""
+    lam = LevelParams(theta.high, theta.skills)
+    for _ in range(inner.steps):
+        if inner.adapt_high:
+            lam = LevelParams(hi_step(model, lam, tau1, losses, inner), lam.skills)
+        if inner.adapt_low:
+            lam = LevelParams(lam.high, li_step(model, lam, tau2, losses, inner))
     return lam
 
 
-def ho_loss(model: Hierarchy, lam: LevelParams, tau3: Batch, cfg: TrainConfig) -> torch.Tensor:
+def ho_loss(model: Hierarchy, lam: LevelParams, tau3: Batch, losses: LossConfig) -> torch.Tensor:
     """HO: L_h(lambda_h, tau3), labels from the adapted skills; its gradient w.r.t. theta_h is the meta-gradient."""
-    targets = high_targets(model, lam.skills, tau3, cfg)
-    return high_loss(model, lam.high, tau3, targets, cfg.continuity)
+    targets = high_targets(model, lam.skills, tau3, losses)
+    return high_loss(model, lam.high, tau3, targets, losses.continuity)
 
 
-def lo_loss(model: Hierarchy, lam: LevelParams, tau4: Batch, cfg: TrainConfig) -> torch.Tensor:
+def lo_loss(model: Hierarchy, lam: LevelParams, tau4: Batch, losses: LossConfig) -> torch.Tensor:
     """LO: L_BC(lambda_k, D_4k), assignment by lambda_h; its gradient w.r.t. theta_k is the meta-gradient."""
-    assignment = skill_assignment(model, lam.high, tau4, cfg)
-    return low_loss(model, lam.skills, tau4, assignment, cfg.em == "soft")
+    assignment = skill_assignment(model, lam.high, tau4, losses)
+    return low_loss(model, lam.skills, tau4, assignment, losses.soft)
 
 
 def task_meta_loss(
-    model: Hierarchy, theta: LevelParams, tb: TaskBatches, cfg: TrainConfig
+    model: Hierarchy, theta: LevelParams, tb: TaskBatches, losses: LossConfig, inner: InnerLoop
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Inner loop on tau1/tau2, then the outer losses (HO, LO) of one task."""
-    lam = inner_loop(
-        model,
-        theta,
-        tb.tau1,
-        tb.tau2,
-        cfg,
-        steps=cfg.inner_steps,
-        lr=cfg.inner_lr,
-        adapt_high=cfg.meta_high,
-        adapt_low=cfg.meta_low,
-        create_graph=not cfg.first_order,
-    )
-    return ho_loss(model, lam, tb.tau3, cfg), lo_loss(model, lam, tb.tau4, cfg)
+    lam = inner_loop(model, theta, tb.tau1, tb.tau2, losses, inner)
+    return ho_loss(model, lam, tb.tau3, losses), lo_loss(model, lam, tb.tau4, losses)
 
 
-def meta_gradients(model: Hierarchy, tasks: list[TaskBatches], cfg: TrainConfig) -> dict[str, float]:
+def meta_gradients(
+    model: Hierarchy, tasks: list[TaskBatches], losses: LossConfig, inner: InnerLoop
+) -> dict[str, float]:
     """Accumulate the mean meta-gradient of all tasks into the parameters' .grad; return loss statistics."""
     theta = LevelParams(*model.split_params())
     ho_sum = lo_sum = 0.0
     for tb in tasks:
-        ho, lo = task_meta_loss(model, theta, tb, cfg)
+        ho, lo = task_meta_loss(model, theta, tb, losses, inner)
         loss = (ho + lo) / len(tasks)
         if loss.requires_grad:  # backward per task frees that task's graph before the next one
             loss.backward()
@@ -238,10 +205,12 @@ def meta_gradients(model: Hierarchy, tasks: list[TaskBatches], cfg: TrainConfig)
     return {"ho_loss": ho_sum / len(tasks), "lo_loss": lo_sum / len(tasks)}
 
 
-def meta_step(model: Hierarchy, optimizer: torch.optim.Optimizer, tasks: list[TaskBatches], cfg: TrainConfig):
+def meta_step(
+    model: Hierarchy, optimizer: torch.optim.Optimizer, tasks: list[TaskBatches], losses: LossConfig, inner: InnerLoop
+):
     """One iteration of Algorithm 1: both levels updated together, once."""
     optimizer.zero_grad(set_to_none=True)
-    stats = meta_gradients(model, tasks, cfg)
+    stats = meta_gradients(model, tasks, losses, inner)
     optimizer.step()
     return stats
 
@@ -253,34 +222,22 @@ def meta_step(model: Hierarchy, optimizer: torch.optim.Optimizer, tasks: list[Ta
 def adapt_params(
     model: Hierarchy,
     demos: Batch,
-    cfg: TrainConfig,
+    losses: LossConfig,
     steps: int,
     lr: float,
-    adapt_high: bool | None = None,
-    adapt_low: bool | None = None,
+    adapt_high: bool,
+    adapt_low: bool,
     max_norm: float | None = None,
 ) -> LevelParams:
-    """HI then LI on the demonstrations (tau1 = tau2 = the demos), `steps` times. Returns detached lambda. Which
-    levels change follows the variant unless `adapt_high` / `adapt_low` say otherwise; `max_norm` bounds each
-    step's gradient norm (a safeguard for unusual demonstrations, not reached on ordinary ones)."""
+    """HI then LI on the demonstrations (tau1 = tau2 = the demos), `steps` times, on the levels given. Returns
+    detached lambda. `max_norm` bounds each step's gradient norm (a safeguard for unusual demonstrations, not
+    reached on ordinary ones)."""
     theta = LevelParams(
         {n: p.detach().clone().requires_grad_(True) for n, p in model.high.named_parameters()},
         {n: p.detach().clone().requires_grad_(True) for n, p in model.skills.named_parameters()},
     )
-    lam = inner_loop(
-        model,
-        theta,
-        demos,
-        demos,
-        cfg,
-        steps=steps,
-        lr=lr,
-        adapt_high=cfg.adapt_high if adapt_high is None else adapt_high,
-        adapt_low=cfg.adapt_low if adapt_low is None else adapt_low,
-        create_graph=False,
-        track=False,
-        max_norm=max_norm,
-    )
+    inner = InnerLoop(steps, lr, adapt_high, adapt_low, create_graph=False, track=False, max_norm=max_norm)
+    lam = inner_loop(model, theta, demos, demos, losses, inner)
     return LevelParams({n: p.detach() for n, p in lam.high.items()}, {n: p.detach() for n, p in lam.skills.items()})
 
 

@@ -12,12 +12,13 @@ import hashlib
 import math
 import time
 import warnings
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
 import torch
 
+from dmil_deploy.algo.config import LossConfig
 from dmil_deploy.algo.dmil import (
     LevelParams,
     adapt_params,
@@ -209,12 +210,12 @@ def demo_digest(demos: list[Demo]) -> str:
 # Adaptation.
 
 
-def _losses(bundle: Bundle, params: LevelParams, batch, cfg) -> tuple[float, float]:
+def _losses(bundle: Bundle, params: LevelParams, batch, losses: LossConfig) -> tuple[float, float]:
     with torch.no_grad():
-        targets = high_targets(bundle.model, params.skills, batch, cfg)
-        hl = high_loss(bundle.model, params.high, batch, targets, cfg.continuity)
-        assign = skill_assignment(bundle.model, params.high, batch, cfg)
-        ll = low_loss(bundle.model, params.skills, batch, assign, cfg.em == "soft")
+        targets = high_targets(bundle.model, params.skills, batch, losses)
+        hl = high_loss(bundle.model, params.high, batch, targets, losses.continuity)
+        assign = skill_assignment(bundle.model, params.high, batch, losses)
+        ll = low_loss(bundle.model, params.skills, batch, assign, losses.soft)
     return float(hl), float(ll)
 
 
@@ -241,15 +242,15 @@ def adapt(
     # Everything adaptation reads comes from the spec's adaptation section; the training config (provenance) is
     # the fallback for bundles written before a value was recorded there.
     temperature = defaults.get("soft_temperature", bundle.config.soft_temperature)
-    cfg = replace(bundle.config, continuity=defaults["continuity"], em=defaults["em"], soft_temperature=temperature)
+    losses = LossConfig(defaults["em"], temperature, defaults["continuity"])
     start = time.perf_counter()
     torch.manual_seed(seed)
     batch = demos_to_batch(demos, bundle.normalizer)
-    before = _losses(bundle, bundle.params, batch, cfg)
-    lam = adapt_params(bundle.model, batch, cfg, steps, lr, adapt_high, adapt_low, max_norm)
+    before = _losses(bundle, bundle.params, batch, losses)
+    lam = adapt_params(bundle.model, batch, losses, steps, lr, adapt_high, adapt_low, max_norm)
     check_finite_params(lam, "the adapted weights")
-    after = _losses(bundle, lam, batch, cfg)
-    usage = skill_assignment(bundle.model, lam.high, batch, cfg).mul(batch.flat_mask[:, None]).sum(0)
+    after = _losses(bundle, lam, batch, losses)
+    usage = skill_assignment(bundle.model, lam.high, batch, losses).mul(batch.flat_mask[:, None]).sum(0)
     report = AdaptationReport(
         steps=steps,
         lr=lr,

@@ -135,7 +135,7 @@ def evaluate_few_shot(
         support = demos_to_batch([rollout_expert(task, rng, noise) for _ in range(shots)], norm)
         query_demos = [rollout_expert(task, rng, noise) for _ in range(queries)]
         query = demos_to_batch(query_demos, norm)
-        lam = adapt_params(model, support, cfg, cfg.adapt.steps, cfg.adapt.lr)
+        lam = adapt_params(model, support, cfg.losses, cfg.adapt.steps, cfg.adapt.lr, cfg.adapt_high, cfg.adapt_low)
         valid = query.flat_mask.bool()
 
         def bc_loss(params, query=query, valid=valid):

@@ -105,7 +105,7 @@ class Trainer:
         while self.step < total:
             tasks = self.sampler.meta_batch(cfg.tasks_per_step, cfg.trajs_per_batch, cfg.window)
             tasks = [_to_device(tb, self.device) for tb in tasks]
-            stats = meta_step(self.model, self.optimizer, tasks, cfg)
+            stats = meta_step(self.model, self.optimizer, tasks, cfg.losses, cfg.inner)
             self.step += 1
             bar.update(1)
             if self.step % cfg.log_every == 0 or self.step == total:
@@ -122,7 +122,9 @@ class Trainer:
     def _log_row(self, stats: dict[str, float], tasks, seconds: float) -> dict:
         high = dict(self.model.high.named_parameters())
         tau4 = [tb.tau4 for tb in tasks]
-        usage = sum(skill_assignment(self.model, high, b, self.cfg).mul(b.flat_mask[:, None]).sum(0) for b in tau4)
+        usage = sum(
+            skill_assignment(self.model, high, b, self.cfg.losses).mul(b.flat_mask[:, None]).sum(0) for b in tau4
+        )
         usage = (usage / usage.sum().clamp_min(1.0)).tolist()
         sw = float(np.mean([switch_rate(self.model, high, b) for b in tau4]))
         return {
