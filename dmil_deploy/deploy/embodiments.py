@@ -24,6 +24,14 @@ class Embodiment:
         return sum(dim for _, dim in self.obs_keys)
 
     @property
+    def slices(self) -> dict[str, slice]:
+        """Where each key lies in the observation vector."""
+        out, start = {}, 0
+        for key, dim in self.obs_keys:
+            out[key], start = slice(start, start + dim), start + dim
+        return out
+
+    @property
     def obs_names(self) -> list[str]:
         return [f"{key}[{i}]" if dim > 1 else key for key, dim in self.obs_keys for i in range(dim)]
 
@@ -65,8 +73,8 @@ SAWYER_METAWORLD = Embodiment(
 
 PANDA_ROBOSUITE = Embodiment(
     name="panda-robosuite",
-    # robosuite 1.5 Panda, OSC_POSE: the 50-d proprioception, then canonical object slots (dmil_deploy/envs/
-    # robosuite_env.py says which object is A and B in each task), then articulation scalars.
+    # robosuite 1.5 Panda, OSC_POSE: the 50-d proprioception, then canonical object slots (envs/robosuite/adapter.py
+    # says which object is A and B in each task), then articulation scalars.
     obs_keys=(
         ("robot0_joint_pos", 7),
         ("robot0_joint_pos_cos", 7),
@@ -99,8 +107,7 @@ POINT_MASS = Embodiment(
     hold_action=(0.0, 0.0),
 )
 
-EMBODIMENTS = {e.name: e for e in (SAWYER_METAWORLD, PANDA_ROBOSUITE, POINT_MASS)}
-BY_ENV = {"metaworld": SAWYER_METAWORLD, "robosuite": PANDA_ROBOSUITE, "synthetic": POINT_MASS}
+EMBODIMENTS = {e.name: e for e in (SAWYER_METAWORLD, PANDA_ROBOSUITE, POINT_MASS)}  # which simulator: envs/registry.py
 
 
 def generic(obs_dim: int, act_dim: int, gripper_channels: tuple[int, ...] = ()) -> Embodiment:

@@ -13,6 +13,7 @@ class Simulator:
     description: str
     module: str  # holds `suite_tasks(suite)` and the adapter class
     adapter: str
+    embodiment: str  # the name of its robot's embodiment (deploy/embodiments.py), which bundles record
 
     def _module(self):
         return importlib.import_module(self.module)
@@ -28,12 +29,24 @@ class Simulator:
 
 SIMULATORS: dict[str, Simulator] = {
     "metaworld": Simulator(
-        "metaworld", "Meta-world Sawyer arm", "dmil_deploy.envs.metaworld.adapter", "MetaworldAdapter"
+        "metaworld",
+        "Meta-world Sawyer arm",
+        "dmil_deploy.envs.metaworld.adapter",
+        "MetaworldAdapter",
+        "sawyer-metaworld",
     ),
     "robosuite": Simulator(
-        "robosuite", "robosuite's Panda arm", "dmil_deploy.envs.robosuite.adapter", "RobosuiteAdapter"
+        "robosuite",
+        "robosuite's Panda arm",
+        "dmil_deploy.envs.robosuite.adapter",
+        "RobosuiteAdapter",
+        "panda-robosuite",
     ),
 }
+
+
+# The embodiment of each source of training data: the simulators, and the synthetic family (no simulator).
+EMBODIMENT_OF = {**{s.name: s.embodiment for s in SIMULATORS.values()}, "synthetic": "point-mass-synthetic"}
 
 
 def simulator(name: str) -> Simulator:

@@ -9,7 +9,8 @@ from typing import Any
 from dmil_deploy.algo.dmil import LevelParams
 from dmil_deploy.algo.networks import Hierarchy
 from dmil_deploy.deploy.bundle import Bundle, BundleError, build_spec, bundle_from_parts, code_version, write_bundle
-from dmil_deploy.deploy.embodiments import BY_ENV, EMBODIMENTS, generic
+from dmil_deploy.deploy.embodiments import EMBODIMENTS, generic
+from dmil_deploy.envs.registry import EMBODIMENT_OF
 from dmil_deploy.train.checkpoint import load_checkpoint
 
 
@@ -23,8 +24,8 @@ def spec_from_checkpoint(
             raise BundleError(f"unknown embodiment {embodiment!r}; known: {sorted(EMBODIMENTS)} (or leave it out)")
         emb = EMBODIMENTS[embodiment]
     else:
-        emb = BY_ENV.get(ckpt.extra.get("env") or ckpt.extra.get("suite", ""), None)
-        emb = emb or generic(ckpt.obs_dim, ckpt.act_dim, gripper_channels)
+        known = EMBODIMENT_OF.get(ckpt.extra.get("env") or ckpt.extra.get("suite", ""))
+        emb = EMBODIMENTS[known] if known else generic(ckpt.obs_dim, ckpt.act_dim, gripper_channels)
     if emb.obs_dim != ckpt.obs_dim or len(emb.act_names) != ckpt.act_dim:
         raise BundleError(
             f"embodiment {emb.name} has obs/act dims {emb.obs_dim}/{len(emb.act_names)} but the checkpoint "

@@ -1,0 +1,351 @@
+"""The scripted experts of the Panda tasks, one class per task (`EXPERTS`), apart from the adapter they read.
+
+Each expert reads the simulator through its adapter (object poses, the grip site) and keeps a phase state machine,
+cleared by `reset()` (the adapter calls it on every episode reset). They P-control the grip site position,
+`clip(10 * (target - eef))` (plus a small I term near fine targets: joint friction otherwise leaves a few-mm offset
+once the commanded delta gets small), and its orientation by the axis-angle error `log(R_target R_site^T)`; the
+fingers close along the x-axis of the grip site (`robot0_eef_quat_site`) and its z-axis is the approach direction.
+Recipes:
+
+    Lift               top-down over the cube (closing yaw along a cube face), descend, close 12 steps, lift 20 cm
+    Stack              pick A as in Lift (fingers opened across A->B when B is close), lift, carry with the A->B
+                       offset, lower A to 4 mm above B, open, back off
+    PickPlaceCan       pick the can top-down, lift to z = 1.0, carry to 6 cm inside the quadrant's robot-side corner
+                       (its centre is out of reach at that height), open, back off
+    Door               hand horizontal pointing into the door, fingers closing across the lever; press the lever past
+                       1.15 rad rolling the hand with it, then pull along the panel's outward normal (every step)
+    NutAssemblySquare  pick the handle top-down (fingers along the nut's y), lift, turn the nut so the handle does not
+                       point away from the robot (wrist-limit aware), carry the nut's centre over the peg, lower, open
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from dmil_deploy.envs.robosuite.rotations import frame, log_rot, quat_xyzw_to_mat, rot_y, top_down, wrap, yaw_of
+
+if TYPE_CHECKING:
+    from dmil_deploy.envs.robosuite.adapter import RobosuiteAdapter
+
+POS_GAIN = 10.0
+ROT_GAIN = 2.0
+POS_I_GAIN = 1.0
+OPEN, CLOSE = -1.0, 1.0
+NUT_MIN_YAW = np.radians(105.0)
+Q7_SAFE = 2.5  # rad; the Panda's wrist joint stops at +-2.9
+Q7_STOP = 2.75  # rad; the nut's carrying turn stops here
+Q7_PER_YAW = 1.2  # measured: q7 moves ~1.15 rad the other way per rad of top-down hand yaw
+
+
+class PandaExpert:
+    """The shared machinery: phases, P(+I) control of the grip site, and the top-down pick."""
+
+    def __init__(self, adapter: RobosuiteAdapter) -> None:
+        self.adapter, self.env, self.sim = adapter, adapter.env, adapter.sim
+        self.reset()
+
+    def reset(self) -> None:
+        self.goto(0)
+        self.r: np.ndarray | None = None  # the grasp rotation, chosen once per episode
+        self.hold: np.ndarray | None = None  # the grip site where the hand closed (or opened)
+
+    def action(self) -> np.ndarray:
+        act = self.policy()
+        self.phase_t += 1
+        return np.clip(act, -1.0, 1.0).astype(np.float32)
+
+    def policy(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def goto(self, phase: int) -> None:
+        self.phase, self.phase_t = phase, 0
+        self.ierr = np.zeros(3)
+
+    def eef(self) -> np.ndarray:
+        return np.array(self.sim.data.site_xpos[self.adapter.site_id])
+
+    def eef_rot(self) -> np.ndarray:
+        return np.array(self.sim.data.site_xmat[self.adapter.site_id]).reshape(3, 3)
+
+    def rot_err(self, r_target: np.ndarray) -> float:
+        return float(np.linalg.norm(log_rot(r_target @ self.eef_rot().T)))
+
+    def act(
+        self, target: np.ndarray, r_target: np.ndarray | None, grip: float, integ: bool = False, rot_max: float = 1.0
+    ) -> np.ndarray:
+        """P(+I) control of the grip site to `target` / `r_target`. The I term (reset on every phase change)
+        removes the few-mm offset joint friction leaves when the commanded delta gets small."""
+        err = target - self.eef()
+        a = np.zeros(7)
+        a[:3] = POS_GAIN * err
+        if integ and np.linalg.norm(err) < 0.02:
+            self.ierr = self.ierr + err
+            a[:3] += POS_I_GAIN * self.ierr
+        a[:3] = np.clip(a[:3], -1.0, 1.0)
+        if r_target is not None:
+            a[3:6] = np.clip(ROT_GAIN * log_rot(r_target @ self.eef_rot().T), -rot_max, rot_max)
+        a[6] = grip
+        return a
+
+    def grasp_yaw(self, obj_rot: np.ndarray, axis: int, period: float) -> float:
+        """Closing yaw along the object's `axis` (mod `period`) nearest the gripper's current closing yaw (mod pi)."""
+        cur = yaw_of(self.eef_rot())
+        d = wrap(yaw_of(obj_rot, axis) - cur, period)
+        d = wrap(d, np.pi)
+        return cur + d
+
+    def pick(self, obj_pos: np.ndarray, r_grasp: np.ndarray, z_grasp: float, above: float = 0.08) -> np.ndarray | None:
+        """Phases 0-2 of a top-down pick: hover, descend, close. Returns an action, or None once grasped."""
+        eef = self.eef()
+        if self.phase == 0:  # above the object, open, aligned
+            target = np.array([obj_pos[0], obj_pos[1], z_grasp + above])
+            if (
+                np.linalg.norm((target - eef)[:2]) < 0.01
+                and abs(target[2] - eef[2]) < 0.02
+                and self.rot_err(r_grasp) < 0.08
+            ) or self.phase_t > 60:
+                self.goto(1)
+            else:
+                return self.act(target, r_grasp, OPEN, integ=True)
+        if self.phase == 1:  # straight down
+            target = np.array([obj_pos[0], obj_pos[1], z_grasp])
+            if np.linalg.norm(target - eef) < 0.008 or self.phase_t > 40:
+                self.goto(2)
+                self.hold = eef.copy()
+            else:
+                return self.act(target, r_grasp, OPEN, integ=True)
+        if self.phase == 2:  # close in place
+            if self.phase_t >= 12:
+                self.goto(3)
+                return None
+            return self.act(self.hold, r_grasp, CLOSE)
+        return None
+
+
+class LiftExpert(PandaExpert):
+    def policy(self) -> np.ndarray:
+        pos, quat = self.adapter.pose(self.adapter.a_id)
+        if self.r is None:
+            self.r = top_down(self.grasp_yaw(quat_xyzw_to_mat(quat), 0, np.pi / 2))
+        r = self.r
+        a = self.pick(pos, r, pos[2])
+        if a is not None:
+            return a
+        target = self.eef().copy()
+        target[:2] = self.hold[:2]
+        target[2] = self.hold[2] + 0.2
+        return self.act(target, r, CLOSE)
+
+
+class StackExpert(PandaExpert):
+    def policy(self) -> np.ndarray:
+        env = self.env
+        a_pos, a_quat = self.adapter.pose(self.adapter.a_id)
+        b_pos, _ = self.adapter.pose(self.adapter.b_id)
+        if self.r is None:
+            yaw = self.grasp_yaw(quat_xyzw_to_mat(a_quat), 0, np.pi / 2)
+            to_b = b_pos[:2] - a_pos[:2]
+            if np.linalg.norm(to_b) < 0.12:  # B is close: open the fingers across A->B, not onto B
+                heading = float(np.arctan2(to_b[1], to_b[0]))
+                yaw = max((yaw, yaw + np.pi / 2), key=lambda y: abs(np.sin(y - heading)))
+                cur = yaw_of(self.eef_rot())
+                yaw = cur + wrap(yaw - cur, np.pi)  # the fingers are symmetric: the nearer of yaw, yaw + pi
+            self.r = top_down(yaw)
+        r = self.r
+        a = self.pick(a_pos, r, a_pos[2])
+        if a is not None:
+            return a
+        eef = self.eef()
+        stacked_z = b_pos[2] + env.cubeB.size[2] + env.cubeA.size[2]
+        if self.phase == 3:  # lift and carry A over B
+            goal_a = np.array([b_pos[0], b_pos[1], stacked_z + 0.05])
+            if np.linalg.norm((goal_a - a_pos)[:2]) < 0.006 and abs(goal_a[2] - a_pos[2]) < 0.02:
+                self.goto(4)
+            elif a_pos[2] < stacked_z + 0.03:  # lift first
+                return self.act(eef + np.array([0, 0, goal_a[2] - a_pos[2]]), r, CLOSE)
+            else:
+                return self.act(eef + goal_a - a_pos, r, CLOSE)
+        if self.phase == 4:  # lower A onto B
+            goal_a = np.array([b_pos[0], b_pos[1], stacked_z + 0.004])
+            if abs(goal_a[2] - a_pos[2]) < 0.004 or self.phase_t > 40:
+                self.goto(5)
+                self.hold = eef.copy()
+            else:
+                return self.act(eef + goal_a - a_pos, r, CLOSE)
+        if self.phase == 5:  # release
+            if self.phase_t >= 10:
+                self.goto(6)
+            else:
+                return self.act(self.hold, r, OPEN)
+        return self.act(self.hold + np.array([0, 0, 0.1]), r, OPEN)
+
+
+class PickPlaceCanExpert(PandaExpert):
+    def policy(self) -> np.ndarray:
+        pos, _ = self.adapter.pose(self.adapter.a_id)
+        if self.r is None:  # a cylinder: keep the current closing yaw
+            self.r = top_down(yaw_of(self.eef_rot()))
+        r = self.r
+        a = self.pick(pos, r, pos[2] + 0.01, above=0.1)
+        if a is not None:
+            return a
+        eef = self.eef()
+        # The quadrant's centre is out of reach at carrying height: aim 6 cm inside its robot-side corner.
+        lo = self.env.bin2_pos[:2]  # the Can's quadrant spans [lo, lo + bin_size / 2]
+        drop = np.array([lo[0] + 0.06, lo[1] + 0.06, 1.0])
+        if self.phase == 3:  # lift straight up, then carry
+            if eef[2] < 0.95 and np.linalg.norm((drop - eef)[:2]) > 0.05:
+                return self.act(np.array([eef[0], eef[1], drop[2]]), r, CLOSE)
+            if np.linalg.norm(drop - eef) < 0.015:
+                self.goto(4)
+                self.hold = eef.copy()
+            else:
+                return self.act(drop, r, CLOSE)
+        if self.phase == 4:  # release
+            if self.phase_t >= 10:
+                self.goto(5)
+            else:
+                return self.act(self.hold, r, OPEN)
+        return self.act(self.hold + np.array([0, 0, 0.1]), r, OPEN)
+
+
+class DoorExpert(PandaExpert):
+    # The lever (latch body frame L) sticks out along +x_L on the -y_L (robot) side of the panel and turns about
+    # y_L; a positive angle presses its tip down. The hand is horizontal, pointing into the door (site z = +y_L),
+    # fingers closing across the lever's height (site x = -+z_L).
+    GRASP = np.array([0.10, -0.10, 0.0])  # the grip point in the lever's frame
+
+    def reset(self) -> None:
+        super().reset()
+        self.g: np.ndarray | None = None  # the grasp rotation in L, the closing sign nearest the current hand
+
+    def policy(self) -> np.ndarray:
+        env, sim = self.env, self.sim
+        l_pos = np.array(sim.data.body_xpos[self.adapter.a_id])
+        l_rot = np.array(sim.data.body_xmat[self.adapter.a_id]).reshape(3, 3)
+        d_rot = np.array(sim.data.body_xmat[self.adapter.b_id]).reshape(3, 3)
+        lever = float(sim.data.qpos[env.handle_qpos_addr])
+        if self.g is None:
+            cands = [frame(np.array([0.0, 0.0, s]), np.array([0.0, 1.0, 0.0])) for s in (-1.0, 1.0)]
+            self.g = min(cands, key=lambda g: self.rot_err(l_rot @ g))
+        g = self.g
+
+        def pose(angle: float, offset: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            r = l_rot @ rot_y(angle - lever)  # the lever frame turned to `angle`
+            return l_pos + r @ (self.GRASP + offset), r @ g
+
+        eef = self.eef()
+        if self.phase == 0:  # in front of the lever
+            target, r = pose(lever, np.array([0.0, -0.08, 0.0]))
+            if (np.linalg.norm(target - eef) < 0.01 and self.rot_err(r) < 0.08) or self.phase_t > 80:
+                self.goto(1)
+            else:
+                return self.act(target, r, OPEN)
+        if self.phase == 1:  # slide the fingers around it
+            target, r = pose(lever, np.zeros(3))
+            if np.linalg.norm(target - eef) < 0.008 or self.phase_t > 40:
+                self.goto(2)
+            else:
+                return self.act(target, r, OPEN)
+        if self.phase == 2:  # close
+            target, r = pose(lever, np.zeros(3))
+            if self.phase_t >= 10:
+                self.goto(3)
+            else:
+                return self.act(target, r, CLOSE)
+        press = min(lever + 0.3, 1.35)
+        if self.phase == 3:  # press the lever down, rolling the hand with it
+            target, r = pose(press, np.zeros(3))
+            if lever > 1.15:
+                self.goto(4)
+            else:
+                return self.act(target, r, CLOSE)
+        # pull along the panel's outward normal (-y of the door body), keeping the lever pressed
+        target, r = pose(min(lever + 0.1, 1.35), np.zeros(3))
+        return self.act(target - d_rot[:, 1] * 0.1, r, CLOSE)
+
+
+class NutAssemblySquareExpert(PandaExpert):
+    # Grasp the handle (centre 0.054 m along the nut's x; grasped at 0.062 so the fingers clear the ring) top-down,
+    # the fingers closing along the nut's y; carry the nut's centre over the peg (turning the handle away from
+    # pointing out of reach), lower it around the peg, release, back off.
+
+    def reset(self) -> None:
+        super().reset()
+        self.turn: np.ndarray | None = None  # the hand's rotation while carrying (the planned turn)
+        self.frozen = False  # the wrist reached its stop: the turn was frozen where it was
+        self.lifted = False  # the nut cleared the peg once
+
+    def q7(self) -> float:
+        return float(self.sim.data.qpos[self.adapter.q7_addr])
+
+    def plan_turn(self, n_rot: np.ndarray) -> float:
+        """The hand's yaw turn while carrying the nut, once grasped.
+
+        Placing with the handle pointing away (+x) puts the hand out of reach, so the nut is turned until the handle
+        points at least `NUT_MIN_YAW` off +x, either way round. A +yaw turn of the hand moves the wrist joint q7 by
+        about -Q7_PER_YAW times as much: take the nearer way unless that would drive q7 past +-Q7_SAFE; no turn
+        at all if neither way fits (a turn near pi or more would be taken the short way round by the controller).
+        """
+        psi = yaw_of(n_rot)
+        if abs(psi) >= NUT_MIN_YAW:
+            return 0.0
+        near = float(np.copysign(NUT_MIN_YAW, psi)) - psi
+        far = near - float(np.copysign(2 * NUT_MIN_YAW, near))
+        q7 = self.q7()
+        for turn in (near, far):
+            if abs(q7 - Q7_PER_YAW * turn) < Q7_SAFE and abs(turn) < np.pi - 0.2:
+                return turn
+        return 0.0
+
+    def policy(self) -> np.ndarray:
+        n_pos, n_quat = self.adapter.pose(self.adapter.a_id)
+        n_rot = quat_xyzw_to_mat(n_quat)
+        peg = np.array(self.sim.data.body_xpos[self.adapter.b_id])
+        handle = n_pos + n_rot @ np.array([0.062, 0.0, 0.0])  # the handle spans 0.029..0.079: clear the ring
+        if self.r is None:
+            self.r = top_down(self.grasp_yaw(n_rot, 1, np.pi))
+        a = self.pick(handle, self.r, handle[2] + 0.004)
+        if a is not None:
+            return a
+        eef = self.eef()
+        if self.turn is None:
+            self.turn = top_down(yaw_of(self.eef_rot()) + self.plan_turn(n_rot))
+        if abs(self.q7()) > Q7_STOP and not self.frozen:  # the wrist is nearly at its stop: turn no further
+            self.frozen, self.turn = True, top_down(yaw_of(self.eef_rot()))
+        r = self.turn
+        table_z = self.env.table_offset[2]
+        if self.phase == 3:  # lift clear of the peg, carry the nut's centre over it
+            goal = np.array([peg[0], peg[1], table_z + 0.16])
+            if n_pos[2] > table_z + 0.15:
+                self.lifted = True  # once clear, carry on even if the nut sags a little
+            if not self.lifted:  # straight up (turning slowly)
+                up = np.array([self.hold[0], self.hold[1], eef[2] + table_z + 0.18 - n_pos[2]])
+                return self.act(up, r, CLOSE, integ=True, rot_max=0.3)
+            if np.linalg.norm((goal - n_pos)[:2]) > 0.005 or self.rot_err(r) > 0.1:
+                return self.act(eef + goal - n_pos, r, CLOSE, integ=True, rot_max=0.3)
+            self.goto(4)
+        if self.phase == 4:  # lower around the peg
+            goal = np.array([peg[0], peg[1], table_z + 0.03])
+            if n_pos[2] < table_z + 0.035 or self.phase_t > 50:
+                self.goto(5)
+                self.hold = eef.copy()
+            else:
+                return self.act(eef + goal - n_pos, r, CLOSE, integ=True)
+        if self.phase == 5:  # release
+            if self.phase_t >= 8:
+                self.goto(6)
+            else:
+                return self.act(self.hold, r, OPEN)
+        return self.act(self.hold + np.array([0, 0, 0.15]), r, OPEN)
+
+
+EXPERTS: dict[str, type[PandaExpert]] = {
+    "Lift": LiftExpert,
+    "Stack": StackExpert,
+    "PickPlaceCan": PickPlaceCanExpert,
+    "Door": DoorExpert,
+    "NutAssemblySquare": NutAssemblySquareExpert,
+}
