@@ -1,6 +1,6 @@
 """Meta-steps per second: this implementation against a reference computed the way the authors' code does it.
 
-The reference (dmil_deploy/reference.py): separate MLPs for the high level and for each skill, manual functional
+The reference (dmil_deploy/algo/reference.py): separate MLPs for the high level and for each skill, manual functional
 parameters, a Python loop over tasks, labels and assignments under no_grad, every skill evaluated on every state
 and masked in LI and LO, second-order through autograd.grad(create_graph=True). Both compute the same
 meta-gradient (tests/test_meta_gradient.py checks it in float64); here both run on the same random batches, in

@@ -1,46 +1,19 @@
-"""The `dmil` command: train, inspect, and the synthetic demonstration."""
+"""The `dmil` command: collect demonstrations, meta-train, export a bundle, evaluate, report, plot, inspect, and the
+synthetic demonstration. Options come from the configs' dataclasses (`cli_args`)."""
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
-import typing
 from pathlib import Path
-from typing import Any
 
 from dmil_deploy.algo.config import PRESETS, VARIANTS, TrainConfig, make_config
+from dmil_deploy.cli_args import add_options, build, given, list_argument
 from dmil_deploy.data.collect import CollectConfig
-from dmil_deploy.deploy.settings import ADAPT_LEVELS
 from dmil_deploy.envs.registry import SIMULATORS
 from dmil_deploy.eval.fewshot import EvalConfig
 from dmil_deploy.eval.heldout import HeldoutConfig
-
-
-def add_config_args(
-    parser: argparse.ArgumentParser, cls: type = TrainConfig, prefix: str = "", skip: tuple[str, ...] = ()
-) -> None:
-    """One --flag per config field, with the field's help and default (flags left out keep the preset's value)."""
-    hints = typing.get_type_hints(cls)
-    group = parser.add_argument_group(f"{cls.__name__}: {cls.__doc__.strip().splitlines()[0].rstrip('.')}")
-    for f in dataclasses.fields(cls):
-        kind = hints[f.name]
-        if type(None) in typing.get_args(kind):  # `int | None`: the flag takes an int, left out means None
-            kind = next(a for a in typing.get_args(kind) if a is not type(None))
-        if f.name in skip:
-            continue
-        if dataclasses.is_dataclass(kind):
-            add_config_args(parser, kind, prefix=f"{prefix}{f.name}-")
-            continue
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-        flag, dest = f"--{prefix}{f.name}".replace("_", "-"), f"{prefix}{f.name}".replace("-", "_")
-        help_text = f"{f.metadata.get('help', '')} (default: {default})"
-        if kind is bool:
-            group.add_argument(flag, dest=dest, action=argparse.BooleanOptionalAction, default=None, help=help_text)
-        else:
-            choices = {"variant": sorted(VARIANTS), "em": ["hard", "soft"], "levels": list(ADAPT_LEVELS)}.get(f.name)
-            group.add_argument(flag, dest=dest, type=kind, default=None, choices=choices, help=help_text)
 
 
 def add_few_shot_args(parser: argparse.ArgumentParser, cls: type, out_example: str) -> None:
@@ -48,24 +21,12 @@ def add_few_shot_args(parser: argparse.ArgumentParser, cls: type, out_example: s
     parser.add_argument("checkpoint", help="checkpoint directory")
     parser.add_argument("--data", required=True, help="the collected suite (its fewshot/ split and manifest)")
     parser.add_argument("--out", required=True, help=f"result JSON to write (e.g. {out_example})")
-    add_config_args(parser, cls)
-
-
-def given_fields(cls: type, args: argparse.Namespace, prefix: str = "") -> dict[str, Any]:
-    """The dataclass fields given on the command line, nested dataclasses as dicts of theirs (flags left out keep
-    the defaults, or the preset's values)."""
-    out: dict[str, Any] = {}
-    hints = typing.get_type_hints(cls)
-    for f in dataclasses.fields(cls):
-        if dataclasses.is_dataclass(hints[f.name]):
-            out[f.name] = given_fields(hints[f.name], args, prefix=f"{prefix}{f.name}_")
-        elif getattr(args, prefix + f.name, None) is not None:
-            out[f.name] = getattr(args, prefix + f.name)
-    return out
+    add_options(parser, cls)
 
 
 def config_from_args(args: argparse.Namespace, preset: str) -> TrainConfig:
-    return make_config(preset, **given_fields(TrainConfig, args))
+    """The preset, with the flags given on top (a flag that contradicts the variant raises)."""
+    return make_config(preset, **given(TrainConfig, args))
 
 
 def _presets_epilog() -> str:
@@ -95,15 +56,13 @@ def build_parser() -> argparse.ArgumentParser:
     source.add_argument(
         "--suite", default="synthetic", choices=["synthetic"], help="built-in data (default: synthetic)"
     )
-    train.add_argument(
-        "--tasks", default=None, help="--data: comma list of tasks (default: the manifest's train split)"
-    )
+    list_argument(train, "--tasks", help="--data: the tasks to train on (default: the manifest's train split)")
     train.add_argument("--demos-per-task", type=int, default=30, help="synthetic suite: demos per task (default: 30)")
     train.add_argument("--out", required=True, help="checkpoint directory (an existing checkpoint is resumed)")
     train.add_argument(
         "--preset", default=None, choices=sorted(PRESETS), help="defaults: synthetic for the synthetic suite"
     )
-    add_config_args(train)
+    add_options(train, TrainConfig)
 
     collect = sub.add_parser(
         "collect",
@@ -112,7 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
         "(docs/data-format.md). An interrupted run continues where it stopped.",
     )
     collect.add_argument("env", choices=list(SIMULATORS), help="simulator")
-    add_config_args(collect, CollectConfig, skip=("env",))
+    add_options(collect, CollectConfig, skip=("env",))
 
     export = sub.add_parser(
         "export",
@@ -125,9 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("--out", required=True, help="bundle directory to create (must not exist or be empty)")
     export.add_argument("--name", default=None, help="model name in the spec (default: the --out directory's name)")
     export.add_argument("--embodiment", default=None, help="embodiment (default: from the training data's simulator)")
-    export.add_argument(
-        "--gripper-channels", default="", help="generic robots: comma list of gripper action channels (e.g. 6)"
-    )
+    list_argument(export, "--gripper-channels", kind=int, help="generic robots: the gripper action channels (e.g. 6)")
 
     evaluate = sub.add_parser(
         "evaluate",
@@ -162,7 +119,7 @@ def build_parser() -> argparse.ArgumentParser:
     plot.add_argument("--curves", nargs="*", default=[], help="run directories (their train_log.csv)")
     plot.add_argument("--skills", default=None, help="a checkpoint: plot p(z|s) along few-shot demos")
     plot.add_argument("--data", default=None, help="--skills: the collected suite")
-    plot.add_argument("--tasks", default=None, help="--skills: comma list of tasks (default: the test split)")
+    list_argument(plot, "--tasks", help="--skills: the tasks (default: the test split)")
     plot.add_argument("--out", required=True, help="PNG to write")
 
     info = sub.add_parser("info", help="print a checkpoint's configuration and provenance")
@@ -187,7 +144,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
         cfg = config_from_args(args, args.preset or "cpu")
         manifest = read_manifest(args.data)
-        names = args.tasks.split(",") if args.tasks else manifest.get("split", {}).get("train")
+        names = args.tasks or manifest.get("split", {}).get("train")
         tasks = load_split(args.data, "train", names)
         act_bounds = (manifest["act_low"], manifest["act_high"]) if "act_low" in manifest else None
         extra = {"data": str(args.data), "suite": manifest.get("suite", "custom"), "env": manifest.get("env")}
@@ -215,7 +172,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_collect(args: argparse.Namespace) -> int:
     from dmil_deploy.data.collect import collect
 
-    cfg = CollectConfig(**{**given_fields(CollectConfig, args), "env": args.env})
+    cfg = build(CollectConfig, args, env=args.env)
     manifest = collect(cfg)
     rates = {t: round(v["expert_success_rate"], 3) for t, v in manifest["tasks"].items()}
     print(f"wrote {cfg.out}: {len(rates)} tasks; expert success rates: {rates}")
@@ -226,7 +183,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     from dmil_deploy.deploy.bundle import load_bundle, reexport_bundle
     from dmil_deploy.train.export import export_checkpoint
 
-    grippers = tuple(int(c) for c in args.gripper_channels.split(",") if c.strip())
+    grippers = tuple(args.gripper_channels or ())
     if (Path(args.checkpoint) / "spec.json").is_file():
         out = reexport_bundle(args.checkpoint, args.out, args.name)
     else:
@@ -242,7 +199,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from dmil_deploy.eval.fewshot import evaluate, write_results
 
-    result = evaluate(args.checkpoint, args.data, EvalConfig(**given_fields(EvalConfig, args)))
+    result = evaluate(args.checkpoint, args.data, build(EvalConfig, args))
     path = write_results(result, args.out)
     for key, row in result["summary"].items():
         within = f"within 300 steps {row['success_300']:.3f}"
@@ -271,7 +228,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
     if args.skills:
         from dmil_deploy.data.format import read_manifest
 
-        tasks = args.tasks.split(",") if args.tasks else read_manifest(args.data)["split"]["test"]
+        tasks = args.tasks or read_manifest(args.data)["split"]["test"]
         path = plots.plot_skill_probabilities(args.skills, args.data, tasks, args.out)
     elif args.curves:
         path = plots.plot_training_curves(args.curves, args.out)
@@ -301,7 +258,7 @@ def cmd_info(args: argparse.Namespace) -> int:
 def cmd_heldout(args: argparse.Namespace) -> int:
     from dmil_deploy.eval.heldout import heldout
 
-    result = heldout(args.checkpoint, args.data, HeldoutConfig(**given_fields(HeldoutConfig, args)))
+    result = heldout(args.checkpoint, args.data, build(HeldoutConfig, args))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=1) + "\n")

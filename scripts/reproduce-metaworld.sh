@@ -62,7 +62,7 @@ heldout() {
   done
   for n in 1 5 20; do for run in ml10-dmil ml10-bc; do
     $DMIL heldout "runs/$run" --data data/ML10 --out "docs/results/heldout/$run-steps$n.json" --splits test \
-      --shots 1,3 --adapt-steps "$n"
+      --shots 1 3 --adapt-steps "$n"
   done; done
 }
 draws() {  # a second draw of few-shot demonstrations on the meta-test tasks

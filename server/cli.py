@@ -1,4 +1,5 @@
-"""`dmil-server`: load bundles, open Zenoh, serve HTTP on uvicorn. Every option has an environment variable."""
+"""`dmil-server`: load bundles, open Zenoh, serve HTTP on uvicorn. Every option has an environment variable
+(`DMIL_*`); the options are `ServerOptions`' fields, parsed by the package's one CLI mechanism (`cli_args`)."""
 
 from __future__ import annotations
 
@@ -6,19 +7,52 @@ import argparse
 import logging
 import os
 import sys
+from dataclasses import dataclass
 from pathlib import Path
+
+from dmil_deploy.cli_args import add_options, build, option
+from dmil_deploy.deploy.settings import BACKENDS
 
 DEFAULT_ZENOH_LISTEN = "tcp/127.0.0.1:7447"
 
 
-def env_list(name: str) -> list[str]:
-    return [v for v in os.environ.get(name, "").split(",") if v.strip()]
+@dataclass
+class ServerOptions:
+    """What dmil-server serves, where, and how"""
 
-
-def option(p: argparse.ArgumentParser, flag: str, env: str, default, help: str, kind=str) -> None:
-    """An option whose default comes from an environment variable when that is set."""
-    raw = os.environ.get(env)
-    p.add_argument(flag, type=kind, default=default if raw is None else kind(raw), help=f"{help} (env {env})")
+    bundle: list[str] = option(
+        factory=list, help="bundles to load, PATH or NAME=PATH (space-separated, or the flag repeated)",
+        env="DMIL_BUNDLES",
+    )  # fmt: skip
+    host: str = option("127.0.0.1", "HTTP host", env="DMIL_HOST")
+    port: int = option(8000, "HTTP port", env="DMIL_PORT")
+    state_dir: str = option("dmil-state", "where robots and their adapted versions persist", env="DMIL_STATE_DIR")
+    keep_versions: int = option(5, "adapted versions kept per robot", env="DMIL_KEEP_VERSIONS")
+    max_body_mb: float = option(64.0, "largest accepted request body in MiB", env="DMIL_MAX_BODY_MB")
+    body_timeout_s: float = option(
+        10.0, "longest wait for the next chunk of a request body before answering 408", env="DMIL_BODY_TIMEOUT_S"
+    )
+    backend: str = option(
+        "auto", "how adapted policies compute actions (auto: the fastest, measured at each install)",
+        env="DMIL_BACKEND", choices=["auto", *BACKENDS],
+    )  # fmt: skip
+    zenoh_mode: str = option("peer", "Zenoh mode", env="DMIL_ZENOH_MODE", choices=["peer", "client", "router"])
+    zenoh_listen: list[str] = option(
+        factory=list, help=f"Zenoh listen endpoints (none given: {DEFAULT_ZENOH_LISTEN})", env="DMIL_ZENOH_LISTEN"
+    )
+    zenoh_connect: list[str] = option(factory=list, help="Zenoh endpoints to connect to", env="DMIL_ZENOH_CONNECT")
+    zenoh_config: str | None = option(
+        None, "a Zenoh JSON5 config file (TLS, authentication); replaces the three options above",
+        env="DMIL_ZENOH_CONFIG",
+    )  # fmt: skip
+    token_file: str | None = option(
+        None, "file holding the API bearer token (or set DMIL_TOKEN)", env="DMIL_TOKEN_FILE"
+    )
+    insecure: bool = option(
+        False, "run WITHOUT a token: anyone who reaches the port can adapt, stop or delete robots",
+        env="DMIL_INSECURE",
+    )  # fmt: skip
+    log_level: str = option("info", "log level", env="DMIL_LOG_LEVEL", choices=["debug", "info", "warning", "error"])
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -26,54 +60,13 @@ def build_parser() -> argparse.ArgumentParser:
         prog="dmil-server",
         description="The DMIL policy server: POST /adapt with one demonstration, then robots query actions over "
         "Zenoh (dmil/@v1/robots/<id>/act). Protocol: docs/protocol.md. OpenAPI: http://HOST:PORT/docs.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument(
-        "--bundle",
-        action="append",
-        default=env_list("DMIL_BUNDLES"),
-        help="bundle to load, PATH or NAME=PATH; repeatable (env DMIL_BUNDLES, comma-separated)",
-    )
-    option(p, "--host", "DMIL_HOST", "127.0.0.1", "HTTP host")
-    option(p, "--port", "DMIL_PORT", 8000, "HTTP port", int)
-    option(p, "--state-dir", "DMIL_STATE_DIR", "dmil-state", "where robots and their adapted versions persist")
-    option(p, "--keep-versions", "DMIL_KEEP_VERSIONS", 5, "adapted versions kept per robot", int)
-    option(p, "--max-body-mb", "DMIL_MAX_BODY_MB", 64.0, "largest accepted request body in MiB", float)
-    option(
-        p, "--body-timeout-s", "DMIL_BODY_TIMEOUT_S", 10.0,
-        "longest wait for the next chunk of a request body before answering 408", float,
-    )  # fmt: skip
-    p.add_argument(
-        "--zenoh-mode",
-        default=os.environ.get("DMIL_ZENOH_MODE", "peer"),
-        choices=["peer", "client", "router"],
-        help="Zenoh mode (env DMIL_ZENOH_MODE)",
-    )
-    p.add_argument(
-        "--zenoh-listen",
-        action="append",
-        default=env_list("DMIL_ZENOH_LISTEN"),
-        help=f"Zenoh listen endpoint, repeatable (env DMIL_ZENOH_LISTEN; default {DEFAULT_ZENOH_LISTEN})",
-    )
-    p.add_argument(
-        "--zenoh-connect",
-        action="append",
-        default=env_list("DMIL_ZENOH_CONNECT"),
-        help="Zenoh endpoint to connect to, repeatable (env DMIL_ZENOH_CONNECT)",
-    )
-    option(
-        p, "--zenoh-config", "DMIL_ZENOH_CONFIG", None,
-        "a Zenoh JSON5 config file (TLS, authentication); replaces the three options above",
-    )  # fmt: skip
-    option(p, "--token-file", "DMIL_TOKEN_FILE", None, "file holding the API bearer token (or set DMIL_TOKEN)")
-    p.add_argument(
-        "--insecure",
-        action="store_true",
-        default=os.environ.get("DMIL_INSECURE", "").lower() in ("1", "true", "yes"),
-        help="run WITHOUT a token: anyone who reaches the port can adapt, stop or delete robots (env DMIL_INSECURE=1)",
-    )
-    option(p, "--log-level", "DMIL_LOG_LEVEL", "info", "log level: debug, info, warning, error")
+    add_options(p, ServerOptions, title="options (each flag, when left out, reads its environment variable)")
     return p
+
+
+def parse_options(argv: list[str] | None = None) -> ServerOptions:
+    return build(ServerOptions, build_parser().parse_args(argv))
 
 
 def parse_bundles(items: list[str]):
@@ -94,7 +87,7 @@ def parse_bundles(items: list[str]):
     return bundles
 
 
-def read_token(args: argparse.Namespace, log: logging.Logger) -> str | None:
+def read_token(args: ServerOptions, log: logging.Logger) -> str | None:
     token = os.environ.get("DMIL_TOKEN")
     if args.token_file:
         try:
@@ -112,7 +105,7 @@ def read_token(args: argparse.Namespace, log: logging.Logger) -> str | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args = parse_options(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     log = logging.getLogger("dmil.server")
     token = read_token(args, log)
@@ -133,6 +126,7 @@ def main(argv: list[str] | None = None) -> int:
         keep_versions=args.keep_versions,
         max_body_bytes=int(args.max_body_mb * 1024 * 1024),
         body_timeout_s=args.body_timeout_s,
+        backend=args.backend,
     )
     uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level.lower())
     return 0

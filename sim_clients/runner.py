@@ -14,25 +14,29 @@ from pathlib import Path
 
 import numpy as np
 
+from dmil_deploy.cli_args import option
 from dmil_deploy.client import ActClient, RemotePolicy, ServerClient, open_session
+from dmil_deploy.envs.registry import SIMULATORS
 from dmil_deploy.envs.rollout import eval_seed, fewshot_demos, run_episode
 
 
 @dataclass
 class SimConfig:
-    env: str
-    task: str
-    robot_id: str
-    episodes: int = 3
-    model: str | None = None
-    shots: int = 1
-    server: str = "http://127.0.0.1:8000"
-    zenoh: str = "tcp/127.0.0.1:7447"
-    token: str | None = None
-    paced: bool = True
-    max_steps: int = 500
-    out: str = "sim-out"
-    seed: int = 0
+    """One simulated arm: which task, which robot on which server, how many episodes"""
+
+    env: str = option(help="the simulator", positional=True, choices=list(SIMULATORS))
+    task: str = option(help="e.g. drawer-open-v3 (metaworld) or Lift (robosuite)")
+    robot_id: str = option(help="the robot's id on the server (registered by its first /adapt)")
+    episodes: int = option(3, "closed-loop episodes after the adaptation")
+    model: str | None = option(None, "model name on the server (default: the only one)")
+    shots: int = option(1, "demonstrations to adapt on")
+    server: str = option("http://127.0.0.1:8000", "the server's HTTP address", env="DMIL_SERVER")
+    zenoh: str = option("tcp/127.0.0.1:7447", "Zenoh endpoint", env="DMIL_ZENOH")
+    token: str | None = None  # the API token (the command reads it from --token-file or DMIL_TOKEN)
+    paced: bool = option(True, "pace the steps at the control rate (--no-paced: as fast as the server answers)")
+    max_steps: int = option(500, "episode limit")
+    out: str = option("sim-out", "where skill sequences (JSON, PNG) and reports go")
+    seed: int = option(0, "which block of demo and episode seeds to draw")
 
 
 @dataclass

@@ -11,8 +11,11 @@ import torch
 from dmil_deploy.algo.config import PRESETS, TrainConfig, make_config
 from dmil_deploy.algo.dmil import LevelParams, hierarchy_actions
 from dmil_deploy.cli import build_parser, config_from_args
+from dmil_deploy.cli_args import build
 from dmil_deploy.data.demos import demos_to_batch
+from dmil_deploy.deploy.settings import AdaptSettings, InputError
 from dmil_deploy.envs import synthetic
+from dmil_deploy.eval.fewshot import EvalConfig
 from dmil_deploy.train.checkpoint import load_checkpoint
 from dmil_deploy.train.trainer import Trainer
 
@@ -134,3 +137,26 @@ def test_cli_train_and_info(tmp_path) -> None:
         [sys.executable, "-m", "dmil_deploy.cli", "info", str(tmp_path)], capture_output=True, text=True
     )
     assert bad.returncode == 2 and "is missing" in bad.stderr
+
+
+def test_list_options_take_spaces_and_still_split_commas_with_a_warning() -> None:
+    parse = build_parser().parse_args
+    spaced = parse(["evaluate", "ckpt", "--data", "d", "--out", "o", "--shots", "1", "3", "--splits", "test"])
+    assert build(EvalConfig, spaced).shots == [1, 3] and build(EvalConfig, spaced).splits == ["test"]
+    with pytest.warns(FutureWarning, match="comma-separated values are deprecated"):
+        commas = parse(["evaluate", "ckpt", "--data", "d", "--out", "o", "--shots", "1,3"])
+    assert build(EvalConfig, commas).shots == [1, 3]
+    assert build(EvalConfig, parse(["evaluate", "ckpt", "--data", "d", "--out", "o"])) == EvalConfig()
+    with pytest.raises(SystemExit):  # a value of the wrong type is refused by argparse, naming the flag
+        parse(["evaluate", "ckpt", "--data", "d", "--out", "o", "--shots", "one"])
+
+
+def test_adaptation_flags_are_one_settings_shape() -> None:
+    args = build_parser().parse_args(["evaluate", "ckpt", "--data", "d", "--out", "o", "--adapt-steps", "5"])
+    assert build(EvalConfig, args).adapt == AdaptSettings(steps=5)
+    args = build_parser().parse_args(["evaluate", "c", "--data", "d", "--out", "o", "--adapt-levels", "low"])
+    assert build(EvalConfig, args).adapt.levels == "low"
+    with pytest.raises(InputError, match="steps must be an integer"):  # the one validation, wherever they come from
+        EvalConfig(adapt={"steps": -1})
+    with pytest.raises(InputError, match="unknown adaptation settings"):
+        EvalConfig(adapt={"stpes": 5})

@@ -451,13 +451,14 @@ def test_zenoh_config_file_is_honoured(bundle_path, tmp_path) -> None:
 
 def test_environment_variables_set_every_option(monkeypatch) -> None:
     """The container starts dmil-server with no arguments: its options come from the environment."""
-    from server.cli import build_parser
+    from server.cli import parse_options
 
     monkeypatch.setenv("DMIL_INSECURE", "1")
     monkeypatch.setenv("DMIL_PORT", "9001")
     monkeypatch.setenv("DMIL_BODY_TIMEOUT_S", "2.5")
     monkeypatch.setenv("DMIL_BUNDLES", "a=/x,/y")
-    args = build_parser().parse_args([])
+    args = parse_options([])
     assert args.insecure is True and args.port == 9001 and args.body_timeout_s == 2.5 and args.bundle == ["a=/x", "/y"]
     monkeypatch.setenv("DMIL_INSECURE", "0")
-    assert build_parser().parse_args([]).insecure is False
+    assert parse_options([]).insecure is False
+    assert parse_options(["--port", "9002"]).port == 9002  # a flag wins over its variable

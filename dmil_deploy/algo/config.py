@@ -6,12 +6,13 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
+from dmil_deploy.cli_args import option
 from dmil_deploy.deploy.settings import AdaptSettings
 
 
 @dataclass(frozen=True)
 class Variant:
-    """A variant of the paper or one of its baselines, all run by the same code (dmil_deploy/dmil.py).
+    """A variant of the paper or one of its baselines, all run by the same code (algo/dmil.py).
 
     meta_high / meta_low: which level is adapted in the inner loop (and therefore meta-learned). A variant that
     fixes inner_steps = 0 is not meta-learned at all: it is trained multi-task and fine-tuned at test time."""
@@ -38,9 +39,7 @@ VARIANTS: dict[str, Variant] = {
 FIXED_BY_VARIANT = {"num_skills": 3, "inner_steps": 1}
 
 
-def _f(default: Any, help: str) -> Any:
-    """A dataclass field with its --help text next to its default."""
-    return field(default=default, metadata={"help": help})
+_f = option  # a field with its --help text next to its default
 
 
 @dataclass(frozen=True)
@@ -80,7 +79,7 @@ ADAPT_DEFAULTS = {"steps": 50, "lr": 0.01, "seed": 0}
 class TrainConfig:
     """Meta-training of a DMIL hierarchy (Algorithm 1 of the paper)."""
 
-    variant: str = _f("dmil", f"one of {', '.join(VARIANTS)}")
+    variant: str = _f("dmil", "the variant (the paper's method, a baseline or an ablation)", choices=list(VARIANTS))
     num_skills: int | None = _f(None, "K, the number of sub-skills (3; the variants maml-bc and bc fix it at 1)")
     hidden: int = _f(256, "width of every hidden layer of both levels")
     depth: int = _f(3, "hidden layers per network (the paper's '4-layer' MLP has 3)")
@@ -94,7 +93,7 @@ class TrainConfig:
     outer_lr: float = _f(1e-4, "beta, the meta (Adam) learning rate")
     first_order: bool = _f(False, "first-order meta-gradients instead of second-order")
     continuity: float = _f(0.1, "coefficient of the differentiable continuity loss (0 = off)")
-    em: str = _f("hard", "'hard' (argmin labels, argmax assignment) or 'soft' EM")
+    em: str = _f("hard", "'hard' (argmin labels, argmax assignment) or 'soft' EM", choices=["hard", "soft"])
     soft_temperature: float = _f(1.0, "soft EM: labels = softmax(-mse / temperature)")
     steps: int = _f(2000, "meta-steps in total")
     seed: int = _f(0, "seed of initialisation and batch sampling")

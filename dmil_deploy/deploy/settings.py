@@ -6,10 +6,12 @@ Needs no torch: configs and the server's request parsing import it."""
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
+
+from dmil_deploy.cli_args import option
 
 BACKENDS = ("numpy", "onnxruntime", "torch")  # how an adapted policy computes actions (a server setting)
 # AdaptSettings.levels -> (adapt the high level, adapt the sub-skills); None: the variant's, as the spec records.
@@ -24,8 +26,8 @@ class InputError(ValueError):
         self.code, self.detail = code, detail
 
 
-def _f(help: str) -> Any:
-    return field(default=None, metadata={"help": help})
+def _f(help: str, **meta: Any) -> Any:
+    return option(None, help, **meta)
 
 
 @dataclass
@@ -40,7 +42,7 @@ class AdaptSettings:
     steps: int | None = _f("HI+LI repetitions on the demonstrations")
     lr: float | None = _f("SGD learning rate of test-time adaptation")
     seed: int | None = _f("seed of test-time adaptation")
-    levels: str | None = _f("which levels adaptation changes: both, high or low (default: the variant's)")
+    levels: str | None = _f("which levels adaptation changes (default: the variant's)", choices=list(ADAPT_LEVELS))
     clip_actions: bool | None = _f("clip demonstration actions outside the bounds, with a warning (default: refuse)")
 
     def check(self) -> AdaptSettings:

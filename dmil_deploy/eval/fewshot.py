@@ -30,12 +30,16 @@ AUTHORS_LIMIT = 300
 class EvalConfig:
     """Few-shot evaluation of a checkpoint on a collected suite."""
 
-    shots: str = field(default="1,3", metadata={"help": "comma list of k (demonstrations per adaptation)"})
+    shots: list[int] = field(
+        default_factory=lambda: [1, 3], metadata={"help": "k values (demonstrations per adaptation)"}
+    )
     episodes: int = field(default=20, metadata={"help": "evaluation episodes per task and k"})
     max_steps: int = field(default=500, metadata={"help": "episode limit (success within 300 is also recorded)"})
     draw: int = field(default=0, metadata={"help": "which draw of few-shot demonstrations (seeds the choice)"})
     workers: int = field(default=os.cpu_count() or 1, metadata={"help": "parallel worker processes"})
-    splits: str = field(default="train,test", metadata={"help": "which of the suite's task splits to evaluate"})
+    splits: list[str] = field(
+        default_factory=lambda: ["train", "test"], metadata={"help": "which of the suite's task splits to evaluate"}
+    )
     adapt: AdaptSettings = field(
         default_factory=AdaptSettings,
         metadata={"help": "test-time adaptation (left out: the run's own; the seed: the draw)"},
@@ -93,17 +97,18 @@ def eval_job(args: tuple) -> dict:
 
 
 def few_shot_plan(
-    data: str | Path, splits: str, shots: str
+    data: str | Path, splits: list[str] | str, shots: list[int] | str
 ) -> tuple[dict, list[str], list[tuple[str, str]], list[int]]:
-    """The collected suite's manifest, the chosen splits, their (split, task) pairs and the k values."""
+    """The collected suite's manifest, the chosen splits, their (split, task) pairs and the k values (lists, or the
+    comma-separated strings of configs recorded before)."""
     from dmil_deploy.data.format import read_manifest
 
     manifest = read_manifest(data)
     if not manifest:
         raise FileNotFoundError(f"{data}/manifest.json is missing (collect with `dmil collect`)")
-    names = [s.strip() for s in splits.split(",") if s.strip()]
+    names = [s.strip() for s in (splits.split(",") if isinstance(splits, str) else splits) if s.strip()]
     tasks = [(split, t) for split in names for t in manifest["split"].get(split, [])]
-    return manifest, names, tasks, [int(k) for k in shots.split(",")]
+    return manifest, names, tasks, [int(k) for k in (shots.split(",") if isinstance(shots, str) else shots)]
 
 
 def evaluate(checkpoint: str | Path, data: str | Path, cfg: EvalConfig, progress: bool = True) -> dict:

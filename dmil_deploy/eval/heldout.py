@@ -21,9 +21,13 @@ from dmil_deploy.deploy.settings import AdaptSettings
 class HeldoutConfig:
     """Held-out imitation error of adapted policies."""
 
-    shots: str = field(default="0,1,3", metadata={"help": "comma list of k (0 = the unadapted initialisation)"})
+    shots: list[int] = field(
+        default_factory=lambda: [0, 1, 3], metadata={"help": "k values (0 = the unadapted initialisation)"}
+    )
     draws: int = field(default=5, metadata={"help": "demo draws per task and k (draws 0..N-1, as in evaluate)"})
-    splits: str = field(default="train,test", metadata={"help": "which of the suite's task splits to measure"})
+    splits: list[str] = field(
+        default_factory=lambda: ["train", "test"], metadata={"help": "which of the suite's task splits to measure"}
+    )
     adapt: AdaptSettings = field(
         default_factory=AdaptSettings,
         metadata={"help": "test-time adaptation (left out: the run's own; the seed: the draw)"},
