@@ -18,16 +18,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from dmil_deploy.algo import dmil
 from dmil_deploy.algo.config import LossConfig
-from dmil_deploy.algo.dmil import (
-    LevelParams,
-    adapt_params,
-    high_loss,
-    high_targets,
-    low_loss,
-    skill_assignment,
-    switch_rate,
-)
+from dmil_deploy.algo.dmil import LevelParams
 from dmil_deploy.data.demos import Demo, demos_to_batch
 from dmil_deploy.deploy.bundle import OBS_MARGIN_STD, Bundle
 from dmil_deploy.deploy.policy import AdaptedPolicy, base_policy
@@ -212,10 +205,10 @@ def demo_digest(demos: list[Demo]) -> str:
 
 def _losses(bundle: Bundle, params: LevelParams, batch, losses: LossConfig) -> tuple[float, float]:
     with torch.no_grad():
-        targets = high_targets(bundle.model, params.skills, batch, losses)
-        hl = high_loss(bundle.model, params.high, batch, targets, losses.continuity)
-        assign = skill_assignment(bundle.model, params.high, batch, losses)
-        ll = low_loss(bundle.model, params.skills, batch, assign, losses.soft)
+        targets = dmil.high_targets(bundle.model, params.skills, batch, losses)
+        hl = dmil.high_loss(bundle.model, params.high, batch, targets, losses.continuity)
+        assign = dmil.skill_assignment(bundle.model, params.high, batch, losses)
+        ll = dmil.low_loss(bundle.model, params.skills, batch, assign, losses.soft)
     return float(hl), float(ll)
 
 
@@ -247,10 +240,10 @@ def adapt(
     torch.manual_seed(seed)
     batch = demos_to_batch(demos, bundle.normalizer)
     before = _losses(bundle, bundle.params, batch, losses)
-    lam = adapt_params(bundle.model, batch, losses, steps, lr, adapt_high, adapt_low, max_norm)
+    lam = dmil.adapt_params(bundle.model, batch, losses, steps, lr, adapt_high, adapt_low, max_norm)
     check_finite_params(lam, "the adapted weights")
     after = _losses(bundle, lam, batch, losses)
-    usage = skill_assignment(bundle.model, lam.high, batch, losses).mul(batch.flat_mask[:, None]).sum(0)
+    usage = dmil.skill_assignment(bundle.model, lam.high, batch, losses).mul(batch.flat_mask[:, None]).sum(0)
     report = AdaptationReport(
         steps=steps,
         lr=lr,
@@ -262,7 +255,7 @@ def adapt(
         low_loss_before=before[1],
         low_loss_after=after[1],
         skill_usage=(usage / usage.sum()).tolist(),
-        switch_rate=switch_rate(bundle.model, lam.high, batch),
+        switch_rate=dmil.switch_rate(bundle.model, lam.high, batch),
         wall_time_s=time.perf_counter() - start,
         demo_digest=demo_digest(demos),
         clipped_actions=clipped,

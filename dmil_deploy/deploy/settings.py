@@ -78,6 +78,11 @@ class AdaptSettings:
         return cls(**value)
 
 
+def adapt_option(help: str) -> Any:
+    """A config's `adapt` field: AdaptSettings, every value left out by default."""
+    return option(factory=AdaptSettings, help=help)
+
+
 def check_backend(backend: str) -> str:
     if backend != "auto" and backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; choose auto or one of {BACKENDS}")

@@ -20,7 +20,7 @@ import numpy as np
 from tqdm import tqdm
 
 from dmil_deploy.data.collect import make_adapter
-from dmil_deploy.deploy.settings import AdaptSettings
+from dmil_deploy.deploy.settings import AdaptSettings, adapt_option
 from dmil_deploy.envs.rollout import Episode, eval_seed, run_episode
 
 AUTHORS_LIMIT = 300
@@ -40,10 +40,7 @@ class EvalConfig:
     splits: list[str] = field(
         default_factory=lambda: ["train", "test"], metadata={"help": "which of the suite's task splits to evaluate"}
     )
-    adapt: AdaptSettings = field(
-        default_factory=AdaptSettings,
-        metadata={"help": "test-time adaptation (left out: the run's own; the seed: the draw)"},
-    )
+    adapt: AdaptSettings = adapt_option("test-time adaptation (left out: the run's own; the seed: the draw)")
 
     def __post_init__(self) -> None:
         self.adapt = AdaptSettings.of(self.adapt).check()

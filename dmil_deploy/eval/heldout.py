@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from dmil_deploy.deploy.settings import AdaptSettings
+from dmil_deploy.deploy.settings import AdaptSettings, adapt_option
 
 
 @dataclass
@@ -28,10 +28,7 @@ class HeldoutConfig:
     splits: list[str] = field(
         default_factory=lambda: ["train", "test"], metadata={"help": "which of the suite's task splits to measure"}
     )
-    adapt: AdaptSettings = field(
-        default_factory=AdaptSettings,
-        metadata={"help": "test-time adaptation (left out: the run's own; the seed: the draw)"},
-    )
+    adapt: AdaptSettings = adapt_option("test-time adaptation (left out: the run's own; the seed: the draw)")
 
     def __post_init__(self) -> None:
         self.adapt = AdaptSettings.of(self.adapt).check()
