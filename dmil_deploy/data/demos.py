@@ -3,12 +3,13 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import InitVar, dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from dmil_deploy.algo.batch import Batch, TaskBatches
+from dmil_deploy.deploy.settings import InputError
 
 if TYPE_CHECKING:
     pass
@@ -21,14 +22,20 @@ class Demo:
     observations: np.ndarray
     actions: np.ndarray
     info: dict = field(default_factory=dict)
+    where: InitVar[str] = "a demonstration"  # how errors name it
 
-    def __post_init__(self) -> None:
-        self.observations = np.asarray(self.observations, dtype=np.float32)
-        self.actions = np.asarray(self.actions, dtype=np.float32)
-        if self.observations.ndim != 2 or self.actions.ndim != 2:
-            raise ValueError("a demonstration needs 2-D observations (T, obs_dim) and actions (T, act_dim)")
-        if len(self.observations) != len(self.actions):
-            raise ValueError(f"{len(self.observations)} observations but {len(self.actions)} actions")
+    def __post_init__(self, where: str) -> None:
+        """The one structural check of a demonstration (InputError, a ValueError, with a machine-readable code)."""
+        o = self.observations = np.asarray(self.observations, dtype=np.float32)
+        a = self.actions = np.asarray(self.actions, dtype=np.float32)
+        if o.ndim != 2 or a.ndim != 2:
+            if o.size == 0 or a.size == 0:
+                raise InputError("empty", f"{where} has no steps")
+            raise InputError(
+                "bad_shape", f"{where}: observations and actions must be 2-D (T, dim); got {o.shape} and {a.shape}"
+            )
+        if len(o) != len(a):
+            raise InputError("bad_shape", f"{where}: {len(o)} observations but {len(a)} actions")
 
     def __len__(self) -> int:
         return len(self.observations)

@@ -70,23 +70,15 @@ class AdaptationReport:
 
 
 def as_demo(obs: Any, act: Any, where: str) -> Demo:
-    """Arrays or nested lists -> a Demo: the one structural check of a demonstration (the server's uploads use
-    it too). What the model needs (sizes, finiteness, range, bounds) is `validate_demos`."""
+    """Arrays or nested lists -> a Demo (the server's uploads use it too): numbers, then `Demo`'s own structural
+    check, named `where`. What the model needs (sizes, finiteness, range, bounds) is `validate_demos`."""
     try:
         o = np.asarray(obs, dtype=np.float32)
         a = np.asarray(act, dtype=np.float32)
     except (ValueError, TypeError, OverflowError) as err:
         detail = f"{where}: observations and actions must be rectangular number arrays ({err})"
         raise InputError("bad_shape", detail) from err
-    if o.ndim != 2 or a.ndim != 2:
-        if o.size == 0 or a.size == 0:
-            raise InputError("empty", f"{where} has no steps")
-        raise InputError(
-            "bad_shape", f"{where}: observations and actions must be 2-D (T, dim); got {o.shape} and {a.shape}"
-        )
-    if len(o) != len(a):
-        raise InputError("bad_shape", f"{where}: {len(o)} observations but {len(a)} actions")
-    return Demo(o, a)
+    return Demo(o, a, where=where)
 
 
 def as_demos(demonstrations: list) -> list[Demo]:

@@ -158,7 +158,8 @@ def evaluate_few_shot(
 
 
 def run_demo(steps: int | None = None, seed: int = 0, demos_per_task: int = 30) -> dict[str, list[FewShotResult]]:
-    """`dmil demo` (until the closed loop exists): DMIL against two baselines on held-out synthetic tasks."""
+    """`dmil demo`: DMIL against two baselines on held-out synthetic tasks (no simulator; the closed loop on
+    simulated arms is `make demo`)."""
     import time
 
     from dmil_deploy.train.trainer import Trainer
