@@ -3,12 +3,14 @@
 `ActClient.act(obs)` never hangs and never repeats stale motion: it sends the observation with a fresh `seq`,
 waits at most `timeout` (default: one control period), discards late replies, and on a timeout, an error or
 "no server serves this robot" returns the model's hold action (zero motion, last gripper command kept) and
-counts the miss.
+counts the miss. Given the robot's reply key (what `PUT /robots/{id}` and `/adapt` return), it signs its queries
+and accepts only replies signed with that key: a reply from anyone else is dropped and counted (`stats.forged`).
 """
 
 from __future__ import annotations
 
 import json
+import secrets
 import time
 import urllib.error
 import urllib.parse
@@ -27,8 +29,11 @@ from dmil_deploy.protocol import (
     encode_floats,
     error_reason,
     hold_action,
+    parse_attachment,
     query_attachment,
+    query_mac,
     spec_key,
+    verify,
     zenoh_config,
 )
 
@@ -57,6 +62,7 @@ class ActStats:
     fresh: int = 0
     misses: Counter = field(default_factory=Counter)
     latencies_us: list[float] = field(default_factory=list)
+    forged: int = 0  # replies dropped because they were not signed with the robot's reply key
 
     def percentile(self, q: float) -> float:
         return float(np.percentile(self.latencies_us, q)) if self.latencies_us else float("nan")
@@ -74,31 +80,85 @@ class NoServer(RuntimeError):
     pass
 
 
+def wait_for_match(querier, deadline: float) -> bool:
+    """Wait (until `deadline`, monotonic) for a queryable that matches `querier` to be known to this session."""
+    while not querier.matching_status.matching:
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.001)
+    return True
+
+
 class ActClient:
-    """One robot's action client: a reusable Zenoh querier with a timeout near the control period."""
+    """One robot's action client: a reusable Zenoh querier with a timeout near the control period. `reply_key`
+    (hex, from `PUT /robots/{id}` or `/adapt`): sign queries and accept only replies signed with it."""
 
     def __init__(
-        self, session, robot_id: str, timeout: float | None = None, spec: dict | None = None, spec_timeout: float = 2.0
+        self,
+        session,
+        robot_id: str,
+        timeout: float | None = None,
+        spec: dict | None = None,
+        spec_timeout: float = 2.0,
+        reply_key: str | None = None,
     ) -> None:
-        self.session, self.robot_id = session, robot_id
+        import zenoh
+
+        self.session, self.robot_id, self.reply_key = session, robot_id, reply_key
+        self.nonce = secrets.token_hex(8)  # binds the server's signed replies to this client's queries
+        self.stats = ActStats()
+        deadline = time.monotonic() + spec_timeout
         self.spec = spec or self.fetch_spec(spec_timeout)
         self.obs_dim, self.act_dim = int(self.spec["obs_dim"]), int(self.spec["act_dim"])
         self.timeout = timeout if timeout is not None else 1.0 / float(self.spec["control_rate_hz"])
-        self.querier = session.declare_querier(act_key(robot_id), timeout=self.timeout)
+        # every reply reaches us (Zenoh's default keeps one per key, which may be a forger's), and the first query
+        # waits until the robot's queryable is known here (a peer learns of it a few ms after it is declared)
+        self.querier = session.declare_querier(
+            act_key(robot_id), timeout=self.timeout, consolidation=zenoh.ConsolidationMode.NONE
+        )
+        wait_for_match(self.querier, deadline)
         self.last_action = np.asarray(self.spec["hold_action"], dtype=np.float32)
         self.seq = 0
-        self.stats = ActStats()
+
+    def _attachment(self, kind: str, seq: int, payload: bytes) -> bytes:
+        if self.reply_key is None:
+            return query_attachment(seq)
+        return query_attachment(
+            seq, self.nonce, query_mac(self.reply_key, kind, self.robot_id, self.nonce, seq, payload)
+        )
+
+    def _signed(self, meta: dict, kind: str, *parts) -> bool:
+        """Whether a reply is the server's (always, without a reply key); counts one that is not."""
+        if self.reply_key is None or verify(meta.get("mac"), self.reply_key, kind, self.robot_id, self.nonce, *parts):
+            return True
+        self.stats.forged += 1
+        return False
 
     def fetch_spec(self, timeout: float) -> dict:
+        import zenoh
+
         deadline = time.monotonic() + timeout
-        while True:
-            replies = list(self.session.get(spec_key(self.robot_id), timeout=min(timeout, 1.0)))
-            for r in replies:
-                if r.ok is not None:
-                    return json.loads(r.ok.payload.to_bytes())
-            if time.monotonic() >= deadline:
-                raise NoServer(f"no server serves robot {self.robot_id!r} (no reply to its spec query)")
-            time.sleep(0.05)
+        querier = self.session.declare_querier(
+            spec_key(self.robot_id), timeout=min(timeout, 1.0), consolidation=zenoh.ConsolidationMode.NONE
+        )
+        try:
+            wait_for_match(querier, deadline)
+            while True:
+                for r in querier.get(attachment=self._attachment("spec-query", 0, b"")):
+                    if r.ok is None:
+                        continue
+                    payload = r.ok.payload.to_bytes()
+                    try:
+                        meta = parse_attachment(r.ok.attachment.to_bytes() if r.ok.attachment is not None else None)
+                    except ValueError:
+                        meta = {}
+                    if self._signed(meta, "spec-reply", payload):
+                        return json.loads(payload)
+                if time.monotonic() >= deadline:
+                    raise NoServer(f"no server serves robot {self.robot_id!r} (no reply to its spec query)")
+                time.sleep(0.05)
+        finally:
+            querier.undeclare()
 
     def hold_action(self) -> np.ndarray:
         return hold_action(self.spec, self.last_action)
@@ -113,17 +173,24 @@ class ActClient:
         start = time.perf_counter()
         reason = "no_server"
         try:
-            replies = self.querier.get(payload=encode_floats(obs), attachment=query_attachment(seq))
+            payload = encode_floats(obs)
+            replies = self.querier.get(payload=payload, attachment=self._attachment("act-query", seq, payload))
             for reply in replies:
                 if reply.ok is None:
                     reason = error_reason(reply.err.payload.to_bytes())
                     continue
-                meta = json.loads(reply.ok.attachment.to_bytes()) if reply.ok.attachment is not None else {}
+                sample = reply.ok
+                meta = parse_attachment(sample.attachment.to_bytes() if sample.attachment is not None else None)
                 if meta.get("seq") != seq:  # a late reply to an earlier query
                     continue
-                action = decode_floats(reply.ok.payload.to_bytes(), self.act_dim)
+                raw = sample.payload.to_bytes()
+                action = decode_floats(raw, self.act_dim)
                 if action is None:
                     reason = "error:bad_reply"
+                    continue
+                signed = (seq, meta.get("version"), meta.get("skill"), meta.get("stopped"), raw)
+                if not self._signed(meta, "act-reply", *signed):
+                    reason = "forged"
                     continue
                 latency = (time.perf_counter() - start) * 1e6
                 if latency > self.timeout * 1e6:

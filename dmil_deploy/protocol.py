@@ -5,7 +5,10 @@ cannot drift apart. Needs numpy, and eclipse-zenoh for `zenoh_config`; never tor
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import json
+import secrets
 from typing import Any
 
 import numpy as np
@@ -42,14 +45,79 @@ def decode_floats(raw: bytes, count: int) -> np.ndarray | None:
     return np.frombuffer(raw, dtype="<f4")
 
 
-def query_attachment(seq: int) -> bytes:
-    return json.dumps({"seq": seq}).encode()
+def query_attachment(seq: int, nonce: str | None = None, mac: str | None = None) -> bytes:
+    """{"seq"} and, from a client that holds the robot's reply key, its session `nonce` and the query's `mac`."""
+    extra = {k: v for k, v in (("nonce", nonce), ("mac", mac)) if v is not None}
+    return json.dumps({"seq": seq, **extra}).encode()
 
 
-def reply_attachment(seq: Any, version: int, skill: int, compute_us: float, stopped: bool) -> bytes:
-    return json.dumps(
-        {"seq": seq, "version": version, "skill": skill, "compute_us": compute_us, "stopped": stopped}
-    ).encode()
+def reply_attachment(
+    seq: Any, version: int, skill: int, compute_us: float, stopped: bool, mac: str | None = None
+) -> bytes:
+    meta = {"seq": seq, "version": version, "skill": skill, "compute_us": compute_us, "stopped": stopped}
+    return json.dumps(meta if mac is None else {**meta, "mac": mac}).encode()
+
+
+# -------------------------------------------------------------------------------------------------- reply keys
+# Each robot's server gives it a secret reply key (over the authenticated HTTP API only). The server signs every
+# reply with it (HMAC-SHA256 over the robot, the client's nonce, seq, version, skill, stopped and the payload) and a
+# client that holds it accepts only replies that verify; in the protected reads mode the server also requires
+# each query to be signed. Every part is length-prefixed, so no two different messages sign the same bytes.
+
+
+def new_reply_key() -> str:
+    """A fresh per-robot reply key: 32 random bytes, hex."""
+    return secrets.token_hex(32)
+
+
+def sign(key: str | bytes, kind: str, robot_id: str, *parts: Any) -> str:
+    """HMAC-SHA256 (hex) of `kind`, the robot and `parts` (bytes as they are; anything else as its JSON)."""
+    mac = hmac.new(bytes.fromhex(key) if isinstance(key, str) else key, digestmod=hashlib.sha256)
+    for part in (kind, robot_id, *parts):
+        data = part if isinstance(part, bytes) else json.dumps(part, allow_nan=False).encode()
+        mac.update(len(data).to_bytes(8, "big") + data)
+    return mac.hexdigest()
+
+
+def verify(mac: Any, key: str | bytes, kind: str, robot_id: str, *parts: Any) -> bool:
+    """Whether `mac` (from an attachment: any JSON value) is the signature of these parts, in constant time."""
+    try:
+        return isinstance(mac, str) and hmac.compare_digest(mac, sign(key, kind, robot_id, *parts))
+    except ValueError:  # a part that is not strict JSON (NaN) cannot have been signed
+        return False
+
+
+def act_reply_mac(key, robot_id: str, nonce: Any, seq: Any, version: int, skill: int, stopped: bool, action: bytes):
+    return sign(key, "act-reply", robot_id, nonce, seq, version, skill, stopped, action)
+
+
+def spec_reply_mac(key, robot_id: str, nonce: Any, spec: bytes) -> str:
+    return sign(key, "spec-reply", robot_id, nonce, spec)
+
+
+def query_mac(key, kind: str, robot_id: str, nonce: Any, seq: Any, payload: bytes) -> str:
+    """The signature of an `act` or `spec` query (kind "act-query" / "spec-query"; a spec query's payload is empty).
+    The server checks it as `verify(mac, key, kind, robot_id, nonce, seq, payload)`."""
+    return sign(key, kind, robot_id, nonce, seq, payload)
+
+
+def parse_attachment(raw: bytes | None) -> dict[str, Any]:
+    """A query's or reply's attachment: a UTF-8 JSON object (NaN and infinities refused), or {} when absent.
+    Raises ValueError naming what is wrong."""
+    if raw is None:
+        return {}
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise ValueError(f"the attachment is not UTF-8 ({err.reason} at byte {err.start})") from None
+    meta = json.loads(text, parse_constant=_no_constant)
+    if not isinstance(meta, dict):
+        raise ValueError("the attachment must be a JSON object")
+    return meta
+
+
+def _no_constant(name: str):
+    raise ValueError(f"the attachment holds {name}, which is not JSON")
 
 
 def error_payload(code: str, detail: str) -> bytes:

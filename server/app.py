@@ -64,6 +64,7 @@ class ServerSettings:
     server_id: str = field(default_factory=lambda: uuid.uuid4().hex[:12])
     adapt_workers: int = 1
     backend: str = "auto"  # how adapted policies compute actions: auto (the fastest, measured) or one of BACKENDS
+    reads: str = "open"  # who may query act / spec: anyone ("open") or only clients holding the reply key ("robots")
 
 
 HTTP_CODES = {404: "not_found", 405: "method_not_allowed"}
@@ -84,7 +85,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
         session = zenoh.open(
             zenoh_config(settings.zenoh_mode, settings.zenoh_listen, settings.zenoh_connect, settings.zenoh_config_file)
         )
-        zs = ZenohServer(session, registry, metrics, settings.server_id)
+        zs = ZenohServer(session, registry, metrics, settings.server_id, settings.reads)
         for robot in registry.robots.values():
             zs.serve(robot)
         app.state.registry, app.state.zenoh = registry, zs
@@ -212,7 +213,8 @@ def create_app(settings: ServerSettings) -> FastAPI:
         body = await json_body(request, RegisterBody, required=False)
         robot, created = await in_thread(registry(request).register, robot_id, body.model)
         request.app.state.zenoh.serve(robot)
-        return JSONResponse(robot.describe(), status_code=201 if created else 200)
+        # the reply key is given only here and by /adapt, to the authenticated caller: never by a GET or over Zenoh
+        return JSONResponse({**robot.describe(), "reply_key": robot.reply_key}, status_code=201 if created else 200)
 
     @app.delete("/robots/{robot_id}")
     async def delete_robot(robot_id: str, request: Request):
@@ -296,7 +298,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
         finally:
             robot.adapting = False
         metrics.adaptation("ok", time.perf_counter() - start)
-        return {"robot_id": robot_id, "model": name, "version": version, "report": report}
+        return {"robot_id": robot_id, "model": name, "version": version, "report": report, "reply_key": robot.reply_key}
 
     return app
 

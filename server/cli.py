@@ -36,6 +36,10 @@ class ServerOptions:
         "auto", "how adapted policies compute actions (auto: the fastest, measured at each install)",
         env="DMIL_BACKEND", choices=["auto", *BACKENDS],
     )  # fmt: skip
+    reads: str = option(
+        "open", "who may query a robot's act and spec: anyone (open), or only a client signing its queries with the "
+        "robot's reply key (robots; wildcard queries refused)", env="DMIL_READS", choices=["open", "robots"],
+    )  # fmt: skip
     zenoh_mode: str = option("peer", "Zenoh mode", env="DMIL_ZENOH_MODE", choices=["peer", "client", "router"])
     zenoh_listen: list[str] = option(
         factory=list, help=f"Zenoh listen endpoints (none given: {DEFAULT_ZENOH_LISTEN})", env="DMIL_ZENOH_LISTEN"
@@ -127,6 +131,7 @@ def main(argv: list[str] | None = None) -> int:
         max_body_bytes=int(args.max_body_mb * 1024 * 1024),
         body_timeout_s=args.body_timeout_s,
         backend=args.backend,
+        reads=args.reads,
     )
     uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level.lower())
     return 0

@@ -1,6 +1,7 @@
 """Loaded models (bundles) and robots: the server's state, persisted in a state directory.
 
-    <state>/robots/<robot_id>/robot.json        model, current version, stopped, history (written atomically)
+    <state>/robots/<robot_id>/robot.json        model, current version, stopped, history, reply key (written
+                                                atomically, readable by the server's user only)
     <state>/robots/<robot_id>/v<N>.safetensors  the adapted hierarchy of version N (N >= 1; 0 is the base)
 
 A version's weights are written and fsynced before robot.json names it, so a kill -9 at any moment leaves
@@ -30,6 +31,7 @@ from safetensors.torch import load_file, save_file
 from dmil_deploy.deploy.bundle import Bundle, bundle_from_parts
 from dmil_deploy.deploy.runtime import BACKENDS, AdaptedPolicy, base_policy
 from dmil_deploy.files import atomic_write
+from dmil_deploy.protocol import new_reply_key
 
 ROBOT_ID = re.compile(r"[A-Za-z0-9_-]{1,64}")  # matched with fullmatch (`$` would let a final newline through)
 
@@ -64,6 +66,7 @@ class Robot:
     history: list[dict[str, Any]] = field(default_factory=list)
     last_action: np.ndarray | None = None  # what the robot was last sent (its gripper value is held)
     failure: str | None = None  # why a restored robot is set aside (it is then never served)
+    reply_key: str = field(default_factory=new_reply_key, repr=False)  # signs its replies (protocol.sign)
     deleted: bool = False
     lock: threading.Lock = field(default_factory=threading.Lock)  # the adapting claim
     ops: threading.Lock = field(default_factory=threading.Lock)  # one lifecycle operation at a time
@@ -231,9 +234,15 @@ class Registry:
             "version": robot.active.version,
             "stopped": robot.stopped,
             "history": robot.history,
+            "reply_key": robot.reply_key,
         }
         data = json.dumps(meta, indent=1, allow_nan=False).encode()  # never a NaN literal a restart cannot read
-        atomic_write(self._dir(robot.robot_id) / "robot.json", lambda p: p.write_bytes(data))
+
+        def write(tmp: Path) -> None:
+            tmp.write_bytes(data)
+            tmp.chmod(0o600)  # it holds the robot's reply key
+
+        atomic_write(self._dir(robot.robot_id) / "robot.json", write)
 
     def _prune(self, robot: Robot) -> None:
         versions = sorted(h["version"] for h in robot.history)
@@ -297,13 +306,17 @@ class Registry:
         if meta["model"] not in self.models:
             raise StateError(f"its model {meta['model']!r} is not loaded (loaded: {sorted(self.models)})")
         policy = self._policy(robot_id, meta["model"], meta["version"], meta["history"])
-        return Robot(
+        robot = Robot(
             robot_id,
             meta["model"],
             Active(meta["version"], policy),
             stopped=meta["stopped"],
             history=meta["history"],
+            reply_key=meta.get("reply_key") or new_reply_key(),
         )
+        if "reply_key" not in meta:  # state written before reply keys: the robot gets one now
+            self._persist(robot)
+        return robot
 
 
 def read_robot_json(path: Path, robot_id: str) -> dict[str, Any]:
@@ -331,6 +344,9 @@ def read_robot_json(path: Path, robot_id: str) -> dict[str, Any]:
         raise StateError("robot.json: history must be a list of {version >= 1, ...}")
     if version != 0 and version not in {h["version"] for h in history}:
         raise StateError(f"robot.json: version {version} is not in its history")
+    key = meta.get("reply_key")
+    if key is not None and not (isinstance(key, str) and re.fullmatch(r"[0-9a-f]{64}", key)):
+        raise StateError("robot.json: reply_key must be 64 lowercase hex digits")
     return meta
 
 

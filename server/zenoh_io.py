@@ -20,13 +20,17 @@ from dmil_deploy.deploy.runtime import InputError
 from dmil_deploy.protocol import (
     PROTOCOL,
     act_key,
+    act_reply_mac,
     decode_floats,
     encode_floats,
     error_payload,
     hold_action,
+    parse_attachment,
     reply_attachment,
     server_key,
     spec_key,
+    spec_reply_mac,
+    verify,
 )
 
 __all__ = ["ZenohServer", "obs_limits_dict", "robot_spec"]
@@ -37,9 +41,17 @@ if TYPE_CHECKING:
     from server.models import Registry, Robot
 
 
+READS = ("open", "robots")  # who may query act / spec: anyone, or only a client holding the robot's reply key
+
+
 class ZenohServer:
-    def __init__(self, session: zenoh.Session, registry: Registry, metrics: Metrics, server_id: str) -> None:
+    def __init__(
+        self, session: zenoh.Session, registry: Registry, metrics: Metrics, server_id: str, reads: str = "open"
+    ) -> None:
+        if reads not in READS:
+            raise ValueError(f"reads must be one of {READS}, not {reads!r}")
         self.session, self.registry, self.metrics, self.server_id = session, registry, metrics, server_id
+        self.reads = reads
         self.queryables: dict[str, tuple[Robot, list]] = {}
         self.lock = threading.Lock()
         self.token = session.liveliness().declare_token(server_key(server_id))
@@ -77,16 +89,27 @@ class ZenohServer:
         self.token.undeclare()
 
     # -- handlers (run on Zenoh's threads; never raise)
+    def _check_reader(self, query: zenoh.Query, robot: Robot, kind: str, key: str, payload: bytes) -> dict:
+        """The query's attachment; in the protected reads mode, refuse a wildcard query or one not signed with the
+        robot's reply key (InputError)."""
+        meta = parse_attachment(query.attachment.to_bytes() if query.attachment is not None else None)
+        if self.reads == "robots":
+            if str(query.key_expr) != key:
+                raise InputError("wildcard", f"this server answers only {key} itself, not {query.key_expr}")
+            signed = (kind, robot.robot_id, meta.get("nonce"), meta.get("seq"), payload)
+            if not verify(meta.get("mac"), robot.reply_key, *signed):
+                raise InputError("unauthorized", "the query is not signed with this robot's reply key")
+        return meta
+
     def _on_act(self, query: zenoh.Query, robot: Robot) -> None:
         start = time.perf_counter()
-        seq = None
         try:
-            if query.attachment is not None:
-                seq = json.loads(query.attachment.to_bytes()).get("seq")
             if robot.failure is not None:
                 raise InputError("robot_failed", f"robot {robot.robot_id!r} was set aside at start-up: {robot.failure}")
-            spec = self.registry.models[robot.model].spec
             raw = query.payload.to_bytes() if query.payload is not None else b""
+            meta = self._check_reader(query, robot, "act-query", act_key(robot.robot_id), raw)
+            seq = meta.get("seq")
+            spec = self.registry.models[robot.model].spec
             obs_dim = spec["obs_dim"]
             obs = decode_floats(raw, obs_dim)
             if obs is None:
@@ -101,9 +124,12 @@ class ZenohServer:
             else:
                 action, skill = active.policy.act(obs)
             robot.last_action = action
+            payload, skill = encode_floats(action), int(skill)
+            mac = act_reply_mac(robot.reply_key, robot.robot_id, meta.get("nonce"), seq, active.version, skill,
+                                stopped, payload)  # fmt: skip
             compute_us = (time.perf_counter() - start) * 1e6
-            attachment = reply_attachment(seq, active.version, int(skill), compute_us, stopped)
-            query.reply(query.key_expr, encode_floats(action), attachment=attachment)
+            attachment = reply_attachment(seq, active.version, skill, compute_us, stopped, mac)
+            query.reply(query.key_expr, payload, attachment=attachment)
             self.metrics.act(robot.robot_id, compute_us)
         except InputError as err:
             self._error(query, err.code, err.detail)
@@ -120,9 +146,15 @@ class ZenohServer:
     def _on_spec(self, query: zenoh.Query, robot: Robot) -> None:
         try:
             if robot.failure is not None:
-                self._error(query, "robot_failed", f"robot {robot.robot_id!r} was set aside: {robot.failure}")
-                return
-            query.reply(query.key_expr, json.dumps(robot_spec(self.registry, robot)).encode())
+                raise InputError("robot_failed", f"robot {robot.robot_id!r} was set aside: {robot.failure}")
+            meta = self._check_reader(query, robot, "spec-query", spec_key(robot.robot_id), b"")
+            payload = json.dumps(robot_spec(self.registry, robot)).encode()
+            mac = spec_reply_mac(robot.reply_key, robot.robot_id, meta.get("nonce"), payload)
+            query.reply(query.key_expr, payload, attachment=json.dumps({"mac": mac}).encode())
+        except InputError as err:
+            self._error(query, err.code, err.detail)
+        except (ValueError, AttributeError) as err:
+            self._error(query, "bad_request", str(err))
         except Exception as err:
             self._error(query, "internal", f"{type(err).__name__}: {err}")
 

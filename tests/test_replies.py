@@ -1,0 +1,174 @@
+"""Only its own server drives a robot: signed replies (a forger on the same Zenoh network is dropped and counted),
+signed reads in the protected mode, strict attachments, and no registration race. Real dmil-server processes and
+real Zenoh sessions on 127.0.0.1."""
+
+from __future__ import annotations
+
+import json
+import stat
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from server_harness import ServerProcess, raw_act
+
+from dmil_deploy.client import ActClient, NoServer, open_session
+from dmil_deploy.deploy.bundle import load_bundle
+from dmil_deploy.deploy.runtime import base_policy
+from dmil_deploy.protocol import act_key, new_reply_key, spec_key, zenoh_config
+
+OBS = np.array([[-0.9, -0.8], [-0.5, -0.7], [-0.2, 0.1], [0.3, -0.4]], np.float32)
+FORGED = np.array([0.5, 0.5], "<f4")
+
+
+@pytest.fixture(scope="module")
+def bundle_path(synthetic_bundle):
+    return str(synthetic_bundle("point", steps=60, demos=10, hidden=32))
+
+
+@pytest.fixture(scope="module")
+def server(bundle_path, tmp_path_factory):
+    srv = ServerProcess([bundle_path], tmp_path_factory.mktemp("state") / "s").wait_ready()
+    yield srv
+    srv.stop()
+
+
+@pytest.fixture(scope="module")
+def protected(bundle_path, tmp_path_factory):
+    srv = ServerProcess([bundle_path], tmp_path_factory.mktemp("state") / "p", extra=["--reads", "robots"])
+    yield srv.wait_ready()
+    srv.stop()
+
+
+class Forger:
+    """A session that declares the robot's own keys and answers with a forged action (version 99) and a forged
+    spec, copying the query's seq: what any process that reaches the Zenoh endpoint can do."""
+
+    def __init__(self, endpoint: str, robot_id: str, mode: str, spec: dict) -> None:
+        self.session = zenoh.open(zenoh_config(mode, connect=[endpoint]))
+        self.answered = 0
+
+        def act(q: zenoh.Query) -> None:
+            seq = json.loads(q.attachment.to_bytes()).get("seq") if q.attachment is not None else None
+            meta = {"seq": seq, "version": 99, "skill": 0, "compute_us": 1.0, "stopped": False, "mac": "0" * 64}
+            q.reply(q.key_expr, FORGED.tobytes(), attachment=json.dumps(meta).encode())
+            self.answered += 1
+
+        forged_spec = {**spec, "hold_action": [0.9, 0.9], "robot_id": robot_id}
+        self.queryables = [
+            self.session.declare_queryable(act_key(robot_id), act),
+            self.session.declare_queryable(
+                spec_key(robot_id), lambda q: q.reply(q.key_expr, json.dumps(forged_spec).encode())
+            ),
+        ]
+
+    def close(self) -> None:
+        for q in self.queryables:
+            q.undeclare()
+        self.session.close()
+
+
+@pytest.mark.parametrize("mode", ["client", "peer"])
+def test_a_forged_reply_is_dropped_and_counted(server, bundle_path, mode) -> None:
+    robot = f"arm-forge-{mode}"
+    key = server.client.register(robot)["reply_key"]
+    assert len(key) == 64 and "reply_key" not in server.client.robot(robot)  # a GET never shows it
+    spec = load_bundle(bundle_path).spec
+    forger = Forger(server.zenoh_endpoint, robot, mode, {**spec, "obs_dim": 2, "act_dim": 2, "control_rate_hz": 10})
+    session = open_session([server.zenoh_endpoint])
+    try:
+        time.sleep(0.3)  # the forger's queryables are known everywhere
+        client = ActClient(session, robot, timeout=0.5, reply_key=key)
+        assert client.spec["hold_action"] == spec["hold_action"]  # the forged spec (hold 0.9) was not taken
+        expected = base_policy(load_bundle(bundle_path))
+        for i in range(40):
+            obs = OBS[i % len(OBS)]
+            r = client.act(obs)
+            assert r.fresh and r.version == 0, r
+            np.testing.assert_allclose(r.action, expected.act(obs)[0], atol=1e-5)
+        assert forger.answered >= 40 and client.stats.forged >= 1, (forger.answered, client.stats)
+        client.close()
+    finally:
+        session.close()
+        forger.close()
+
+
+def test_a_forged_spec_for_a_robot_no_server_owns_is_refused(server) -> None:
+    forger = Forger(server.zenoh_endpoint, "nobody-owns-me", "client", {"obs_dim": 2, "act_dim": 2})
+    session = open_session([server.zenoh_endpoint])
+    try:
+        time.sleep(0.3)
+        with pytest.raises(NoServer):
+            ActClient(session, "nobody-owns-me", spec_timeout=0.5, reply_key=new_reply_key())
+    finally:
+        session.close()
+        forger.close()
+
+
+def test_the_protected_reads_mode_answers_only_signed_queries(protected) -> None:
+    key = protected.client.register("arm-p")["reply_key"]
+    session = open_session([protected.zenoh_endpoint])
+    try:
+        unsigned = raw_act(session, "arm-p", OBS[0].tobytes())
+        assert json.loads(unsigned[0].err.payload.to_bytes())["error"] == "unauthorized"
+        wrong = ActClient(session, "arm-p", spec={"obs_dim": 2, "act_dim": 2, "control_rate_hz": 10,
+                                                   "hold_action": [0, 0], "channels": {"gripper": []}},
+                          timeout=0.5, reply_key=new_reply_key())  # fmt: skip
+        assert not wrong.act(OBS[0]).fresh and wrong.stats.misses["error:unauthorized"] == 1
+        wildcard = list(session.get("dmil/@v1/robots/*/act", payload=OBS[0].tobytes(), timeout=1.0))
+        assert [json.loads(r.err.payload.to_bytes())["error"] for r in wildcard] == ["wildcard"]
+        spec = list(session.get(spec_key("arm-p"), timeout=1.0))
+        assert json.loads(spec[0].err.payload.to_bytes())["error"] == "unauthorized"
+        client = ActClient(session, "arm-p", timeout=0.5, reply_key=key)
+        assert client.spec["robot_id"] == "arm-p" and client.act(OBS[1]).fresh
+        client.close()
+    finally:
+        session.close()
+
+
+def test_attachments_must_be_utf8_json_without_nan(server) -> None:
+    server.client.register("arm-att")
+    session = open_session([server.zenoh_endpoint])
+    try:
+        for attachment, words in (("\ufeff{}".encode("utf-16"), "not UTF-8"), (b'{"seq": NaN}', "NaN")):
+            replies = list(session.get(act_key("arm-att"), payload=OBS[0].tobytes(), attachment=attachment, timeout=2))
+            err = json.loads(replies[0].err.payload.to_bytes())
+            assert err["error"] == "bad_request" and words in err["detail"], err
+    finally:
+        session.close()
+
+
+@pytest.mark.parametrize("mode", ["client", "peer"])
+def test_the_first_queries_after_registration_are_answered(server, mode) -> None:
+    session = zenoh.open(zenoh_config(mode, connect=[server.zenoh_endpoint]))
+    try:
+        time.sleep(0.3)
+        for i in range(25):  # 50 registrations over both modes
+            robot = f"arm-race-{mode}-{i}"
+            key = server.client.register(robot)["reply_key"]
+            start = time.monotonic()
+            client = ActClient(session, robot, reply_key=key)  # the first spec query
+            r = client.act(OBS[i % len(OBS)])  # the first act query, within one control period
+            assert r.fresh, (i, r.reason)
+            assert time.monotonic() - start < 5.0
+            client.close()
+    finally:
+        session.close()
+
+
+def test_the_reply_key_survives_a_restart_and_only_the_server_reads_it(bundle_path, tmp_path) -> None:
+    srv = ServerProcess([bundle_path], tmp_path / "state").wait_ready()
+    try:
+        key = srv.client.register("arm-keep")["reply_key"]
+        robot_json = tmp_path / "state" / "robots" / "arm-keep" / "robot.json"
+        assert stat.S_IMODE(robot_json.stat().st_mode) == 0o600
+        srv.restart()
+        assert srv.client.register("arm-keep")["reply_key"] == key  # PUT again: the same key
+        session = open_session([srv.zenoh_endpoint])
+        client = ActClient(session, "arm-keep", timeout=0.5, reply_key=key)
+        assert client.act(OBS[0]).fresh and client.stats.forged == 0
+        client.close()
+        session.close()
+    finally:
+        srv.stop()
