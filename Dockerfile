@@ -56,6 +56,7 @@ ENV DMIL_BUNDLES=/opt/dmil/bundles/metaworld-ml45,/opt/dmil/bundles/panda \
     DMIL_PORT=8000 \
     DMIL_ZENOH_LISTEN=tcp/0.0.0.0:7447 \
     DMIL_STATE_DIR=/var/lib/dmil \
+    DMIL_READS=robots \
     OMP_NUM_THREADS=1
 
 VOLUME ["/var/lib/dmil"]
