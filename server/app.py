@@ -15,7 +15,6 @@ import logging
 import time
 import uuid
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,8 +28,9 @@ from fastapi.responses import JSONResponse, PlainTextResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from dmil_deploy.deploy.bundle import Bundle
-from dmil_deploy.deploy.runtime import InputError, adapt, clips_actions, validate_demos
+from dmil_deploy.deploy.runtime import InputError, clips_actions, validate_demos
 from dmil_deploy.protocol import zenoh_config
+from server.adaptation import AdaptationPool
 from server.bodies import (
     ADAPT_MULTIPART_SCHEMA,
     AdaptBody,
@@ -63,7 +63,7 @@ class ServerSettings:
     body_timeout_s: float = 10.0  # the longest wait for the next chunk of a request body
     server_id: str = field(default_factory=lambda: uuid.uuid4().hex[:12])
     adapt_workers: int = 1
-    backend: str = "auto"  # how adapted policies compute actions: auto (the fastest, measured) or one of BACKENDS
+    backend: str = "numpy"  # how policies compute actions: one of BACKENDS (the same after a restart), or auto
     reads: str = "open"  # who may query act / spec: anyone ("open") or only clients holding the reply key ("robots")
 
 
@@ -79,7 +79,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        registry = Registry(settings.bundles, settings.state_dir, settings.keep_versions)
+        registry = Registry(settings.bundles, settings.state_dir, settings.keep_versions, settings.backend)
         for warning in registry.restore():
             log.warning(warning)
         session = zenoh.open(
@@ -89,7 +89,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
         for robot in registry.robots.values():
             zs.serve(robot)
         app.state.registry, app.state.zenoh = registry, zs
-        app.state.executor = ThreadPoolExecutor(settings.adapt_workers, thread_name_prefix="adapt")
+        app.state.adaptations = AdaptationPool(settings.adapt_workers)
         failed = sum(r.failure is not None for r in registry.robots.values())
         log.info(
             "serving models %s, %d robots restored (%d set aside as failed), server id %s",
@@ -103,7 +103,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
         finally:
             zs.close()
             session.close()
-            app.state.executor.shutdown(wait=False, cancel_futures=True)
+            app.state.adaptations.close()
 
     app = FastAPI(
         title="dmil-server",
@@ -277,12 +277,9 @@ def create_app(settings: ServerSettings) -> FastAPI:
         claim(robot)
         start = time.perf_counter()
         try:
-            loop = asyncio.get_running_loop()
-            policy = await loop.run_in_executor(
-                request.app.state.executor, adapt, bundle, demos, opts, settings.backend
-            )
+            policy = await request.app.state.adaptations.adapt(bundle, demos, opts, settings.backend)
             report = policy.report.to_dict()  # install persists it as strict JSON (no NaN), or installs nothing
-            version = await loop.run_in_executor(request.app.state.executor, reg.install, robot, policy, report)
+            version = await in_thread(reg.install, robot, policy, report)  # never behind another's adaptation
         except InputError as err:
             metrics.adaptation("refused" if err.code == "diverged" else "rejected")
             raise ServerError(422, err.code, err.detail) from err

@@ -33,7 +33,8 @@ class ServerOptions:
         10.0, "longest wait for the next chunk of a request body before answering 408", env="DMIL_BODY_TIMEOUT_S"
     )
     backend: str = option(
-        "auto", "how adapted policies compute actions (auto: the fastest, measured at each install)",
+        "numpy", "how policies compute actions (the same backend for every robot and after a restart; auto: the "
+        "fastest, measured at each install)",
         env="DMIL_BACKEND", choices=["auto", *BACKENDS],
     )  # fmt: skip
     reads: str = option(

@@ -95,9 +95,11 @@ class Robot:
 class Registry:
     """Models by name and robots by id; every change to a robot is persisted before it is acknowledged."""
 
-    def __init__(self, models: dict[str, Bundle], state_dir: str | Path, keep_versions: int = 5) -> None:
+    def __init__(
+        self, models: dict[str, Bundle], state_dir: str | Path, keep_versions: int = 5, backend: str = "numpy"
+    ) -> None:
         self.models = models
-        self.base = {name: base_policy(b) for name, b in models.items()}
+        self.base = {name: base_policy(b, backend) for name, b in models.items()}
         self.state_dir = Path(state_dir)
         self.keep_versions = max(1, keep_versions)
         self.robots: dict[str, Robot] = {}

@@ -25,6 +25,9 @@ class InputError(ValueError):
         super().__init__(detail)
         self.code, self.detail = code, detail
 
+    def __reduce__(self):  # raised in an adaptation worker, it crosses back to the server as it was
+        return (InputError, (self.code, self.detail))
+
 
 def _f(help: str, **meta: Any) -> Any:
     return option(None, help, **meta)
