@@ -6,10 +6,16 @@ the reply. A reply later than 10 ms, or none, is a deadline miss. Runs 1 and 8 r
 at the `cpu` preset's network size (the default bundle's) and at the paper's size. Bundles are exported through
 the real code path with initialised weights (latency does not depend on their values).
 
+Two more measurements at the cpu size, each right after the plain one it is compared with: 1 robot whose client
+signs its queries and checks the signature of every reply with the robot's reply key (`signed_1`: the cost of
+the reply check), and 8 robots while another robot adapts (50 HI+LI steps on one 150-step demonstration) every
+10 s through `POST /adapt` (`cpu_8_adapting`).
+
     python benchmarks/act_latency.py [--seconds 60]
 
 Last line: one JSON object with the figures; "ratio_p50" / "ratio_p99" are ours over the echo's (cpu size),
-"miss_rate_8" our deadline-miss rate with 8 robots.
+"miss_rate_8" our deadline-miss rate with 8 robots, "miss_rate_8_adapting" the same while adapting,
+"ratio_p50_signed" the signed client's p50 over the echo's.
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 from server_harness import ServerProcess, free_port
 
 from dmil_deploy.client import open_session
+from dmil_deploy.protocol import act_key, query_mac, verify
 
 OBS_DIM, ACT_DIM, PERIOD, DEADLINE = 39, 4, 0.010, 0.010
 
@@ -58,13 +65,17 @@ def echo_server(endpoint: str) -> None:
     session.close()
 
 
-def drive(session, keys: list[str], seconds: float, states: np.ndarray) -> dict:
-    """One thread per robot, paced at 100 Hz; returns latency percentiles and misses over all robots."""
+def drive(session, keys: list[str], seconds: float, states: np.ndarray, reply_keys: list[str] | None = None) -> dict:
+    """One thread per robot, paced at 100 Hz; returns latency percentiles and misses over all robots. With
+    `reply_keys`, each query is signed and each reply's signature checked, as `ActClient` does."""
     results: list[list[float]] = [[] for _ in keys]
     misses, sent = [0] * len(keys), [0] * len(keys)
 
     def robot(i: int) -> None:
-        querier = session.declare_querier(keys[i], timeout=DEADLINE)
+        import zenoh
+
+        querier = session.declare_querier(keys[i], timeout=DEADLINE, consolidation=zenoh.ConsolidationMode.NONE)
+        robot_id, key, nonce = keys[i].split("/")[-2], reply_keys[i] if reply_keys else None, "bench-nonce"
         next_t, seq, end = time.perf_counter(), 0, time.perf_counter() + seconds
         while next_t < end:
             seq += 1
@@ -72,9 +83,16 @@ def drive(session, keys: list[str], seconds: float, states: np.ndarray) -> dict:
             payload = states[seq % len(states)].astype("<f4").tobytes()
             t = time.perf_counter()
             ok = False
-            for r in querier.get(payload=payload, attachment=json.dumps({"seq": seq}).encode()):
-                if r.ok is not None and json.loads(r.ok.attachment.to_bytes()).get("seq") == seq:
-                    ok = len(r.ok.payload.to_bytes()) == 4 * ACT_DIM
+            att = {"seq": seq}
+            if key:
+                att = {"seq": seq, "nonce": nonce, "mac": query_mac(key, "act-query", robot_id, nonce, seq, payload)}
+            for r in querier.get(payload=payload, attachment=json.dumps(att).encode()):
+                meta = json.loads(r.ok.attachment.to_bytes()) if r.ok is not None else {}
+                if meta.get("seq") == seq:
+                    action = r.ok.payload.to_bytes()
+                    signed = (robot_id, nonce, seq, meta["version"], meta["skill"], meta["stopped"], action)
+                    ok = len(action) == 4 * ACT_DIM and (not key or verify(meta["mac"], key, "act-reply", *signed))
+                    break
             dt = time.perf_counter() - t
             if ok:
                 results[i].append(dt * 1e6)
@@ -103,6 +121,32 @@ def drive(session, keys: list[str], seconds: float, states: np.ndarray) -> dict:
         "queries": int(sent),
         "miss_rate": float(sum(misses) / max(sent, 1)),
     }
+
+
+class Adapting:
+    """While inside: one `POST /adapt` of robot "cpu-adapting" every `period_s` (a 150-step demonstration within
+    the bundle's limits, 50 steps), from a thread of this process, as a second computer would."""
+
+    def __init__(self, server: ServerProcess, states: np.ndarray, period_s: float) -> None:
+        rng = np.random.default_rng(1)
+        obs = np.clip(states[:150], -1, 1)
+        self.demo = (obs, rng.uniform(-1, 1, (150, ACT_DIM)).astype(np.float32))
+        self.server, self.period_s, self.count = server, period_s, 0
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run)
+
+    def _run(self) -> None:
+        while not self.stop.wait(self.period_s if self.count else 1.0):
+            self.server.client.adapt("cpu-adapting", [self.demo], model="cpu", settings={"steps": 50, "seed": 0})
+            self.count += 1
+
+    def __enter__(self) -> Adapting:
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop.set()
+        self.thread.join()
 
 
 def make_bundles(root: Path) -> list[str]:
@@ -140,19 +184,28 @@ def main() -> None:
         assert echo.stdout.readline().strip() == "ready"
         server = ServerProcess(make_bundles(tmp), tmp / "state", token=None, extra=["--insecure"]).wait_ready()
         try:
+            reply_keys = {}
             for preset in ("cpu", "paper"):
                 for i in range(8):
-                    server.client.register(f"{preset}{i}", preset)
+                    reply_keys[f"{preset}{i}"] = server.client.register(f"{preset}{i}", preset)["reply_key"]
             session = open_session([server.zenoh_endpoint, echo_endpoint], mode="peer")
             time.sleep(1.0)
             for n in (1, 8):
                 echo_r = drive(session, [f"bench/echo/robots/r{i}/act" for i in range(n)], args.seconds, states)
                 out[f"echo_{n}"] = echo_r
                 for preset in ("cpu", "paper"):
-                    ours = drive(session, [f"dmil/@v1/robots/{preset}{i}/act" for i in range(n)], args.seconds, states)
+                    ours = drive(session, [act_key(f"{preset}{i}") for i in range(n)], args.seconds, states)
                     out[f"{preset}_{n}"] = ours
-                for name in ("echo", "cpu", "paper"):
-                    r = out[f"{name}_{n}"]
+                    if preset == "cpu" and n == 1:  # right after the unsigned run it is compared with
+                        out["signed_1"] = drive(session, [act_key("cpu0")], args.seconds, states, [reply_keys["cpu0"]])
+                    if preset == "cpu" and n == 8:
+                        with Adapting(server, states, period_s=10.0) as adapting:
+                            robots = [act_key(f"cpu{i}") for i in range(8)]
+                            out["cpu_8_adapting"] = drive(session, robots, args.seconds, states)
+                        out["adaptations_during_cpu_8"] = adapting.count
+                names = ("echo", "cpu", "signed", "paper") if n == 1 else ("echo", "cpu", "cpu_8_adapting", "paper")
+                for name in names:
+                    r = out[name if name.endswith("adapting") else f"{name}_{n}"]
                     print(
                         f"{n} robot(s) {name:<6} p50 {r['p50_us']:7.0f} us  p99 {r['p99_us']:7.0f} us  "
                         f"max {r['max_us']:7.0f} us  misses {r['misses']}/{r['queries']} ({r['miss_rate']:.4%})",
@@ -168,6 +221,9 @@ def main() -> None:
     out["miss_rate_8"] = out["cpu_8"]["miss_rate"]
     out["ratio_p50_paper"] = out["paper_1"]["p50_us"] / out["echo_1"]["p50_us"]
     out["miss_rate_8_paper"] = out["paper_8"]["miss_rate"]
+    out["miss_rate_8_adapting"] = out["cpu_8_adapting"]["miss_rate"]
+    out["ratio_p50_signed"] = out["signed_1"]["p50_us"] / out["echo_1"]["p50_us"]
+    out["signed_over_unsigned_p50"] = out["signed_1"]["p50_us"] / out["cpu_1"]["p50_us"]
     print(json.dumps(out))
 
 
