@@ -277,13 +277,15 @@ def test_real_demo_states_batch_helper_matches(bundle) -> None:
 
 
 def test_a_spec_with_keys_this_version_does_not_know_still_loads(bundle_dir, tmp_path) -> None:
-    """A bundle written by a newer version: unknown keys at the top level, in training_config and in
-    adaptation are ignored. The shipped bundles (written before soft_temperature was recorded in adaptation) load."""
+    """A bundle written by a newer version: unknown keys at the top level, in training_config (its adaptation
+    settings too) and in adaptation are ignored. The shipped bundles (written before soft_temperature was recorded
+    in adaptation) load."""
     newer = tmp_path / "newer"
     shutil.copytree(bundle_dir, newer)
     spec = json.loads((newer / "spec.json").read_text())
     spec["a_future_field"] = {"x": 1}
     spec["training_config"]["a_future_option"] = 3
+    spec["training_config"]["adapt"]["a_future_adapt_option"] = 1
     spec["adaptation"]["a_future_setting"] = "on"
     (newer / "spec.json").write_text(json.dumps(spec))
     demo = held_out_demos(1)[0]

@@ -159,7 +159,9 @@ class TrainConfig:
         return self.meta_low or not self.is_meta
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        # the adaptation settings left at None are left out: a bundle's training config then reads as it did before
+        # they existed, for servers of earlier versions
+        return {**dataclasses.asdict(self), "adapt": self.adapt.given()}
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], ignore_unknown: bool = False) -> TrainConfig:
@@ -170,7 +172,11 @@ class TrainConfig:
         unknown = set(data) - known
         if unknown and not ignore_unknown:
             raise ValueError(f"unknown config keys: {sorted(unknown)}")
-        return cls(**{k: v for k, v in data.items() if k in known})
+        values = {k: v for k, v in data.items() if k in known}
+        if ignore_unknown and isinstance(values.get("adapt"), dict):  # and inside the adaptation settings
+            names = {f.name for f in dataclasses.fields(AdaptSettings)}
+            values["adapt"] = {k: v for k, v in values["adapt"].items() if k in names}
+        return cls(**values)
 
 
 PRESETS: dict[str, dict[str, Any]] = {
