@@ -5,9 +5,9 @@ cannot drift apart. Needs numpy, and eclipse-zenoh for `zenoh_config`; never tor
 
 from __future__ import annotations
 
-import hashlib
 import hmac
 import json
+import re
 import secrets
 from typing import Any
 
@@ -70,13 +70,37 @@ def new_reply_key() -> str:
     return secrets.token_hex(32)
 
 
+_KEYS: dict[str, bytes] = {}  # hex key -> its bytes (a server signs with a few keys, many times a second)
+_LITERALS = {True: b"true", False: b"false", None: b"null"}
+_PLAIN = re.compile(r"[A-Za-z0-9_.@/-]*")
+
+
+def _json_bytes(part: Any) -> bytes:
+    """`json.dumps(part)` as bytes, without its cost for the usual parts (ints, booleans, null)."""
+    if part is None or part is True or part is False:
+        return _LITERALS[part]
+    if type(part) is int:
+        return str(part).encode()
+    if type(part) is str and _PLAIN.fullmatch(part):  # robot ids, nonces, kinds: nothing to escape
+        return b'"' + part.encode() + b'"'
+    return json.dumps(part, allow_nan=False).encode()
+
+
 def sign(key: str | bytes, kind: str, robot_id: str, *parts: Any) -> str:
-    """HMAC-SHA256 (hex) of `kind`, the robot and `parts` (bytes as they are; anything else as its JSON)."""
-    mac = hmac.new(bytes.fromhex(key) if isinstance(key, str) else key, digestmod=hashlib.sha256)
+    """HMAC-SHA256 (hex) of `kind`, the robot and `parts` (bytes as they are; anything else as its JSON text)."""
+    if isinstance(key, str):
+        raw = _KEYS.get(key)
+        if raw is None:
+            raw = _KEYS[key] = bytes.fromhex(key)
+            if len(_KEYS) > 4096:  # bounded: keys of deleted robots do not pile up
+                _KEYS.clear()
+        key = raw
+    message = bytearray()
     for part in (kind, robot_id, *parts):
-        data = part if isinstance(part, bytes) else json.dumps(part, allow_nan=False).encode()
-        mac.update(len(data).to_bytes(8, "big") + data)
-    return mac.hexdigest()
+        data = part if isinstance(part, bytes) else _json_bytes(part)
+        message += len(data).to_bytes(8, "big")
+        message += data
+    return hmac.digest(key, bytes(message), "sha256").hex()
 
 
 def verify(mac: Any, key: str | bytes, kind: str, robot_id: str, *parts: Any) -> bool:

@@ -16,7 +16,7 @@ from server_harness import ServerProcess, raw_act
 from dmil_deploy.client import ActClient, NoServer, open_session
 from dmil_deploy.deploy.bundle import load_bundle
 from dmil_deploy.deploy.runtime import base_policy
-from dmil_deploy.protocol import act_key, new_reply_key, spec_key, zenoh_config
+from dmil_deploy.protocol import act_key, act_reply_mac, new_reply_key, spec_key, verify, zenoh_config
 
 OBS = np.array([[-0.9, -0.8], [-0.5, -0.7], [-0.2, 0.1], [0.3, -0.4]], np.float32)
 FORGED = np.array([0.5, 0.5], "<f4")
@@ -172,3 +172,19 @@ def test_the_reply_key_survives_a_restart_and_only_the_server_reads_it(bundle_pa
         session.close()
     finally:
         srv.stop()
+
+
+def test_the_signature_is_the_documented_hmac() -> None:
+    """docs/protocol.md: HMAC-SHA256 over the parts, each an 8-byte big-endian length then its bytes (JSON text
+    for what is not bytes). A client in another language computes exactly this."""
+    import hashlib
+    import hmac
+
+    key = new_reply_key()
+    parts = [b'"act-reply"', b'"arm-1"', b'"n0nce"', b"7", b"2", b"-1", b"false", FORGED.tobytes()]
+    message = b"".join(len(p).to_bytes(8, "big") + p for p in parts)
+    expected = hmac.new(bytes.fromhex(key), message, hashlib.sha256).hexdigest()
+    assert act_reply_mac(key, "arm-1", "n0nce", 7, 2, -1, False, FORGED.tobytes()) == expected
+    assert verify(expected, key, "act-reply", "arm-1", "n0nce", 7, 2, -1, False, FORGED.tobytes())
+    assert not verify(expected, key, "act-reply", "arm-1", "n0nce", 8, 2, -1, False, FORGED.tobytes())
+    assert not verify(float("nan"), key, "act-reply", "arm-1") and not verify(None, key, "act-reply", "arm-1")
