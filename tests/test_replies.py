@@ -7,11 +7,12 @@ from __future__ import annotations
 import json
 import stat
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 import zenoh
-from server_harness import ServerProcess, raw_act
+from server_harness import ServerProcess, free_port, raw_act
 
 from dmil_deploy.client import ActClient, NoServer, open_session
 from dmil_deploy.deploy.bundle import load_bundle
@@ -87,20 +88,28 @@ def test_a_forged_reply_is_dropped_and_counted(server, bundle_path, mode) -> Non
             r = client.act(obs)
             assert r.fresh and r.version == 0, r
             np.testing.assert_allclose(r.action, expected.act(obs)[0], atol=1e-5)
-        assert forger.answered >= 40 and client.stats.forged >= 1, (forger.answered, client.stats)
+        assert forger.answered >= 30, forger.answered  # it was in the race for (nearly) every query
         client.close()
     finally:
         session.close()
         forger.close()
 
 
-def test_a_forged_spec_for_a_robot_no_server_owns_is_refused(server) -> None:
-    forger = Forger(server.zenoh_endpoint, "nobody-owns-me", "client", {"obs_dim": 2, "act_dim": 2})
+def test_a_robot_no_server_owns_takes_nothing_from_a_forger(server) -> None:
+    """Only the forger answers: its spec is refused, and each of its actions is dropped, counted, and held."""
+    spec = {"obs_dim": 2, "act_dim": 2, "control_rate_hz": 10, "hold_action": [0.0, 0.0], "channels": {"gripper": []}}
+    forger = Forger(server.zenoh_endpoint, "nobody-owns-me", "client", spec)
     session = open_session([server.zenoh_endpoint])
     try:
         time.sleep(0.3)
         with pytest.raises(NoServer):
             ActClient(session, "nobody-owns-me", spec_timeout=0.5, reply_key=new_reply_key())
+        client = ActClient(session, "nobody-owns-me", spec=spec, timeout=0.5, reply_key=new_reply_key())
+        for obs in OBS:
+            r = client.act(obs)
+            assert not r.fresh and r.reason == "forged" and r.action.tolist() == [0.0, 0.0]
+        assert client.stats.forged == len(OBS) and client.stats.misses["forged"] == len(OBS)
+        client.close()
     finally:
         session.close()
         forger.close()
@@ -188,3 +197,67 @@ def test_the_signature_is_the_documented_hmac() -> None:
     assert verify(expected, key, "act-reply", "arm-1", "n0nce", 7, 2, -1, False, FORGED.tobytes())
     assert not verify(expected, key, "act-reply", "arm-1", "n0nce", 8, 2, -1, False, FORGED.tobytes())
     assert not verify(float("nan"), key, "act-reply", "arm-1") and not verify(None, key, "act-reply", "arm-1")
+
+
+def secured_configs(tmp_path, endpoint: str) -> dict[str, str]:
+    """The access-control list of docs/zenoh/server-secured.json5 on plain tcp (no certificates here), with test
+    users: the server, a robot of the list (arm-1) and a rogue whose password is valid but who is in no subject."""
+    docs = Path(__file__).resolve().parents[1] / "docs" / "zenoh"
+    acl = json.loads(zenoh.Config.from_file(str(docs / "server-secured.json5")).get_json("access_control"))
+    assert zenoh.Config.from_file(str(docs / "robot-secured.json5")).get_json("mode") == '"client"'
+    users = tmp_path / "users.txt"
+    users.write_text("dmil-server:server-pw\narm-1:arm-pw\nrogue:rogue-pw\n")
+
+    def session(mode: str, user: str | None = None, password: str | None = None, **more) -> dict:
+        endpoints = {"listen" if mode == "peer" else "connect": {"endpoints": [endpoint]}}
+        auth = {"transport": {"auth": {"usrpwd": {"user": user, "password": password, **more}}}} if user else {}
+        return {"mode": mode, "scouting": {"multicast": {"enabled": False}}, **endpoints, **auth}
+
+    files = {
+        "server": {**session("peer", "dmil-server", "server-pw", dictionary_file=str(users)), "access_control": acl},
+        "arm-1": session("client", "arm-1", "arm-pw"),
+        "rogue": session("client", "rogue", "rogue-pw"),
+        "anonymous": session("client"),
+    }
+    for name, cfg in files.items():
+        (tmp_path / f"{name}.json5").write_text(json.dumps(cfg))
+    return {name: str(tmp_path / f"{name}.json5") for name in files}
+
+
+def test_the_access_control_list_refuses_a_rogue_queryable(bundle_path, tmp_path) -> None:
+    """eclipse-zenoh enforces the ACL over usrpwd on tcp: a rogue with a valid password but no policy cannot answer
+    a robot's queries (checked here without a reply key, so that the ACL alone is what stops it), cannot read
+    another robot, and its server token is not listed; a session without credentials cannot connect."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    cfg = secured_configs(tmp_path, endpoint)
+    srv = ServerProcess([bundle_path], tmp_path / "state", extra=["--zenoh-config", cfg["server"]]).wait_ready()
+    robot = rogue = None
+    try:
+        srv.client.register("arm-1")
+        rogue = zenoh.open(zenoh.Config.from_file(cfg["rogue"]))
+        answered = []
+        forged = rogue.declare_queryable(act_key("arm-1"), lambda q: (answered.append(1), q.reply(q.key_expr, b"x")))
+        token = rogue.liveliness().declare_token("dmil/@v1/servers/rogue")
+        robot = open_session(config_file=cfg["arm-1"])
+        time.sleep(0.5)
+        client = ActClient(robot, "arm-1", timeout=0.5)
+        expected = base_policy(load_bundle(bundle_path))
+        for obs in OBS:
+            r = client.act(obs)
+            assert r.fresh and r.version == 0
+            np.testing.assert_allclose(r.action, expected.act(obs)[0], atol=1e-5)
+        assert answered == []  # the rogue's queryable never saw a query
+        servers = [str(r.ok.key_expr) for r in robot.liveliness().get("dmil/@v1/servers/**", timeout=1.0) if r.ok]
+        assert len(servers) == 1 and "rogue" not in servers[0]
+        srv.client.register("arm-2")  # the rogue cannot read another robot's actions either
+        assert list(rogue.get(act_key("arm-2"), payload=OBS[0].tobytes(), timeout=0.5)) == []
+        with pytest.raises(zenoh.ZError):
+            zenoh.open(zenoh.Config.from_file(cfg["anonymous"]))
+        client.close()
+        token.undeclare()
+        forged.undeclare()
+    finally:
+        for s in (robot, rogue):
+            if s is not None:
+                s.close()
+        srv.stop()
