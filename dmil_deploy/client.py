@@ -120,12 +120,11 @@ class ActClient:
         self.last_action = np.asarray(self.spec["hold_action"], dtype=np.float32)
         self.seq = 0
 
-    def _attachment(self, kind: str, seq: int, payload: bytes) -> bytes:
+    def _attachment(self, kind: str, seq: int, payload: bytes, budget_us: float | None = None) -> bytes:
         if self.reply_key is None:
-            return query_attachment(seq)
-        return query_attachment(
-            seq, self.nonce, query_mac(self.reply_key, kind, self.robot_id, self.nonce, seq, payload)
-        )
+            return query_attachment(seq, self.nonce, budget_us=budget_us)
+        mac = query_mac(self.reply_key, kind, self.robot_id, self.nonce, seq, payload)
+        return query_attachment(seq, self.nonce, mac, budget_us)
 
     def _signed(self, meta: dict, kind: str, *parts) -> bool:
         """Whether a reply is the server's (always, without a reply key); counts one that is not."""
@@ -174,7 +173,8 @@ class ActClient:
         reason = "no_server"
         try:
             payload = encode_floats(obs)
-            replies = self.querier.get(payload=payload, attachment=self._attachment("act-query", seq, payload))
+            attachment = self._attachment("act-query", seq, payload, self.timeout * 1e6)
+            replies = self.querier.get(payload=payload, attachment=attachment)
             for reply in replies:
                 if reply.ok is None:
                     reason = error_reason(reply.err.payload.to_bytes())

@@ -37,11 +37,16 @@ class Metrics:
         self.errors: dict[str, int] = defaultdict(int)  # by code
         self.adaptations: dict[str, int] = defaultdict(int)  # by outcome
         self.adapt_seconds = Histogram(ADAPT_BUCKETS_S)
+        self.dropped: dict[str, int] = defaultdict(int)  # stale act queries not computed, by robot
 
     def act(self, robot_id: str, compute_us: float) -> None:
         with self.lock:
             self.acts[robot_id] += 1
             self.act_latency.observe(compute_us)
+
+    def drop(self, robot_id: str) -> None:
+        with self.lock:
+            self.dropped[robot_id] += 1
 
     def error(self, code: str) -> None:
         with self.lock:
@@ -62,6 +67,11 @@ class Metrics:
                 "# TYPE dmil_act_compute_us histogram",
                 *self.act_latency.lines("dmil_act_compute_us"),
             ]
+            lines += [
+                "# HELP dmil_act_dropped_total act queries dropped unanswered: they waited past the client's budget",
+                "# TYPE dmil_act_dropped_total counter",
+            ]
+            lines += [f'dmil_act_dropped_total{{robot="{r}"}} {n}' for r, n in sorted(self.dropped.items())]
             lines += [
                 "# HELP dmil_errors_total rejected requests and queries by error code",
                 "# TYPE dmil_errors_total counter",

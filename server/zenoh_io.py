@@ -19,6 +19,7 @@ import zenoh
 from dmil_deploy.deploy.runtime import InputError
 from dmil_deploy.protocol import (
     PROTOCOL,
+    Staleness,
     act_key,
     act_reply_mac,
     decode_floats,
@@ -52,6 +53,7 @@ class ZenohServer:
             raise ValueError(f"reads must be one of {READS}, not {reads!r}")
         self.session, self.registry, self.metrics, self.server_id = session, registry, metrics, server_id
         self.reads = reads
+        self.staleness = Staleness()
         self.queryables: dict[str, tuple[Robot, list]] = {}
         self.lock = threading.Lock()
         self.token = session.liveliness().declare_token(server_key(server_id))
@@ -108,6 +110,12 @@ class ZenohServer:
                 raise InputError("robot_failed", f"robot {robot.robot_id!r} was set aside at start-up: {robot.failure}")
             raw = query.payload.to_bytes() if query.payload is not None else b""
             meta = self._check_reader(query, robot, "act-query", act_key(robot.robot_id), raw)
+            budget = meta.get("budget_us")
+            if isinstance(budget, int | float) and not isinstance(budget, bool):
+                waited = self.staleness.waited_us((robot.robot_id, meta.get("nonce")), meta.get("sent_us"))
+                if waited > budget:  # the client has given up on it: computing it would only delay the next
+                    self.metrics.drop(robot.robot_id)
+                    return
             seq = meta.get("seq")
             spec = self.registry.models[robot.model].spec
             obs_dim = spec["obs_dim"]

@@ -261,3 +261,26 @@ def test_the_access_control_list_refuses_a_rogue_queryable(bundle_path, tmp_path
             if s is not None:
                 s.close()
         srv.stop()
+
+
+def test_a_query_that_waited_past_its_budget_is_dropped(server) -> None:
+    """The client says how long it waits (budget_us) and when it sent the query on its clock (sent_us); a query
+    that waited past its budget (beyond this client's fastest) is not computed, and the metrics count it."""
+    import urllib.request
+
+    server.client.register("arm-stale")
+    session = open_session([server.zenoh_endpoint])
+
+    def ask(sent_us: float, budget_us: float = 10_000) -> list:
+        meta = {"seq": 1, "nonce": "stale-test", "sent_us": sent_us, "budget_us": budget_us}
+        payload, attachment = OBS[0].tobytes(), json.dumps(meta).encode()
+        return list(session.get(act_key("arm-stale"), payload=payload, attachment=attachment, timeout=0.5))
+
+    try:
+        assert ask(time.time() * 1e6)[0].ok is not None  # on time (and this client's fastest so far)
+        assert ask(time.time() * 1e6 - 1e6) == []  # sent a second ago: past its 10 ms budget, dropped unanswered
+        assert ask(time.time() * 1e6 - 1e6, budget_us=5e6)[0].ok is not None  # within a 5 s budget: answered
+        metrics = urllib.request.urlopen(server.url + "/metrics", timeout=5).read().decode()
+        assert 'dmil_act_dropped_total{robot="arm-stale"} 1' in metrics
+    finally:
+        session.close()
