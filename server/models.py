@@ -32,6 +32,7 @@ from dmil_deploy.deploy.bundle import Bundle, bundle_from_parts
 from dmil_deploy.deploy.runtime import BACKENDS, AdaptedPolicy, base_policy
 from dmil_deploy.files import atomic_write
 from dmil_deploy.protocol import new_reply_key
+from server.robot_json import StateError, read_json_quietly, read_robot_json
 
 ROBOT_ID = re.compile(r"[A-Za-z0-9_-]{1,64}")  # matched with fullmatch (`$` would let a final newline through)
 
@@ -42,10 +43,6 @@ class ServerError(Exception):
     def __init__(self, status: int, code: str, detail: str) -> None:
         super().__init__(detail)
         self.status, self.code, self.detail = status, code, detail
-
-
-class StateError(ValueError):
-    """A robot's persisted state that cannot be served; the message says why."""
 
 
 @dataclass
@@ -293,7 +290,7 @@ class Registry:
             try:
                 robot = self._restore_one(robot_id)
             except StateError as err:
-                meta = _read_json_quietly(robot_dir / "robot.json")
+                meta = read_json_quietly(robot_dir / "robot.json")
                 model = meta.get("model") if isinstance(meta.get("model"), str) else None
                 robot = Robot(robot_id, model, None, failure=str(err))
                 warnings.append(f"robot {robot_id!r} set aside (state: failed): {err}")
@@ -319,45 +316,6 @@ class Registry:
         if "reply_key" not in meta:  # state written before reply keys: the robot gets one now
             self._persist(robot)
         return robot
-
-
-def read_robot_json(path: Path, robot_id: str) -> dict[str, Any]:
-    """robot.json, checked field by field (raises StateError)."""
-    if not path.is_file():
-        raise StateError("robot.json is missing")
-    try:
-        meta = json.loads(path.read_bytes())
-    except (ValueError, UnicodeDecodeError, RecursionError) as err:
-        raise StateError(f"robot.json is not valid JSON ({err})") from err
-    if not isinstance(meta, dict):
-        raise StateError("robot.json is not a JSON object")
-    if meta.get("robot_id") != robot_id:
-        raise StateError(f"robot.json names robot {meta.get('robot_id')!r:.80} but lies in robots/{robot_id}")
-    if not isinstance(meta.get("model"), str):
-        raise StateError("robot.json has no model name")
-    version, history = meta.get("version"), meta.get("history")
-    if not isinstance(version, int) or isinstance(version, bool) or version < 0:
-        raise StateError(f"robot.json: version must be an integer >= 0 (got {version!r:.40})")
-    if not isinstance(meta.get("stopped"), bool):
-        raise StateError("robot.json: stopped must be true or false")
-    if not isinstance(history, list) or not all(
-        isinstance(h, dict) and isinstance(h.get("version"), int) and h["version"] >= 1 for h in history
-    ):
-        raise StateError("robot.json: history must be a list of {version >= 1, ...}")
-    if version != 0 and version not in {h["version"] for h in history}:
-        raise StateError(f"robot.json: version {version} is not in its history")
-    key = meta.get("reply_key")
-    if key is not None and not (isinstance(key, str) and re.fullmatch(r"[0-9a-f]{64}", key)):
-        raise StateError("robot.json: reply_key must be 64 lowercase hex digits")
-    return meta
-
-
-def _read_json_quietly(path: Path) -> dict:
-    try:
-        meta = json.loads(path.read_bytes())
-    except (OSError, ValueError, UnicodeDecodeError, RecursionError):
-        return {}
-    return meta if isinstance(meta, dict) else {}
 
 
 def usable(robot: Robot) -> Robot:
