@@ -101,6 +101,6 @@ class AdaptationPool:
 
     def close(self) -> None:
         processes = list(getattr(self.pool, "_processes", {}).values())  # an adaptation under way is abandoned
-        self.pool.shutdown(wait=False, cancel_futures=True)
         for process in processes:
             process.terminate()
+        self.pool.shutdown(wait=True, cancel_futures=True)  # joins them, and frees the pool's queues
