@@ -2,7 +2,8 @@
 # Build the dmil-server image and drive it from the host, end to end:
 #   1. without a token the container exits at once with the server's own message;
 #   2. with one it is ready within 120 s;
-#   3. `dmil-sim metaworld` adapts a robot and runs a closed-loop episode through the container;
+#   3. `dmil-sim metaworld` adapts a robot and runs a closed-loop episode through the container; a query
+#      not signed with the robot's reply key is refused (the image's protected reads mode);
 #   4. the robot's adapted version survives `stop` + `start` of the container (the state volume);
 # then removes everything it created (containers, volume, the image tag if it built it), also on failure.
 #
@@ -115,6 +116,16 @@ robot() { python3 -c "import json, urllib.request as u; r = json.load(u.urlopen(
 before=$(robot)
 [ "${before%% *}" -ge 1 ] || { log "robot not adapted: $before"; exit 1; }
 log "   robot smoke-arm: version and state $before"
+# the image serves in the protected reads mode: a query not signed with the robot's reply key is refused
+refused=$(.venv/bin/python -c "
+import json, zenoh
+from dmil_deploy.protocol import zenoh_config
+s = zenoh.open(zenoh_config('client', connect=['tcp/127.0.0.1:$ZENOH_PORT']))
+r = list(s.get('dmil/@v1/robots/smoke-arm/act', payload=bytes(4 * 39), timeout=2.0))
+print(json.loads(r[0].err.payload.to_bytes())['error'] if r and r[0].err is not None else 'answered')
+s.close()")
+[ "$refused" = "unauthorized" ] || { log "an unsigned query got: $refused (expected unauthorized)"; exit 1; }
+log "   an unsigned act query: $refused (DMIL_READS=robots)"
 
 # ---------------------------------------------------------------------------------------------- 4. restart
 log "4. the adapted version survives stop + start (the state volume)"
