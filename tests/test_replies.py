@@ -284,3 +284,30 @@ def test_a_query_that_waited_past_its_budget_is_dropped(server) -> None:
         assert 'dmil_act_dropped_total{robot="arm-stale"} 1' in metrics
     finally:
         session.close()
+
+
+def test_a_robot_moving_to_another_server_takes_that_servers_key(bundle_path, tmp_path) -> None:
+    """Two servers on one Zenoh network: a robot registered on the first, deleted there and registered on the second,
+    is served by the second under the key the second gave it; the first server's key no longer verifies."""
+    first = ServerProcess([bundle_path], tmp_path / "a").wait_ready()
+    second = ServerProcess([bundle_path], tmp_path / "b").wait_ready()
+    session = zenoh.open(zenoh_config("peer", connect=[first.zenoh_endpoint, second.zenoh_endpoint]))
+    try:
+        old_key = first.client.register("arm-move")["reply_key"]
+        client = ActClient(session, "arm-move", timeout=0.5, reply_key=old_key)
+        assert client.act(OBS[0]).fresh
+        client.close()
+        first.client.delete("arm-move")
+        new_key = second.client.register("arm-move")["reply_key"]
+        assert new_key != old_key
+        moved = ActClient(session, "arm-move", timeout=0.5, reply_key=new_key)
+        assert all(moved.act(obs).fresh for obs in OBS) and moved.stats.forged == 0
+        moved.close()
+        stale = ActClient(session, "arm-move", timeout=0.5, spec=moved.spec, reply_key=old_key)
+        r = stale.act(OBS[1])
+        assert not r.fresh and r.reason == "forged"  # the new server's replies are not the old one's
+        stale.close()
+    finally:
+        session.close()
+        first.stop()
+        second.stop()
