@@ -55,9 +55,7 @@ def _adapt_in_worker(path: str, name: str, demos: list[tuple[Any, Any]], setting
         bundle = _BUNDLES[(path, name)] = load_bundle(path)
         bundle.spec["name"] = name
     policy = adapt(bundle, [Demo(o, a) for o, a in demos], AdaptSettings(**settings), backend="numpy")
-    tensors = {f"high.{k}": v.contiguous() for k, v in policy.params.high.items()}
-    tensors |= {f"skills.{k}": v.contiguous() for k, v in policy.params.skills.items()}
-    return save(tensors), policy.report.to_dict()
+    return save(policy.params.flat()), policy.report.to_dict()
 
 
 def _ping() -> int:
@@ -92,11 +90,7 @@ class AdaptationPool:
         except BrokenProcessPool:  # a worker died (killed, out of memory): the next adaptation gets a new one
             self.pool = self._start()
             raise
-        tensors = load(raw)
-        params = LevelParams(
-            {k[len("high.") :]: v for k, v in tensors.items() if k.startswith("high.")},
-            {k[len("skills.") :]: v for k, v in tensors.items() if k.startswith("skills.")},
-        )
+        params = LevelParams.from_flat(load(raw))
         return await loop.run_in_executor(None, AdaptedPolicy, bundle, params, AdaptationReport(**report), backend)
 
     def close(self) -> None:

@@ -161,8 +161,7 @@ class Registry:
         with robot.ops:
             self._alive(robot)
             version = max([h["version"] for h in robot.history], default=0) + 1
-            tensors = {f"high.{k}": v.contiguous() for k, v in policy.params.high.items()}
-            tensors |= {f"skills.{k}": v.contiguous() for k, v in policy.params.skills.items()}
+            tensors = policy.params.flat()
             atomic_write(self._dir(robot.robot_id) / f"v{version}.safetensors", lambda p: save_file(tensors, str(p)))
             # the backend is kept, so that a restart serves this version bit for bit as it was served
             entry = {"version": version, "created": time.time(), "backend": policy.backend, "report": report}

@@ -39,6 +39,18 @@ class LevelParams:
     high: Params
     skills: Params
 
+    def flat(self) -> dict[str, torch.Tensor]:
+        """Both levels as one dict, "high.<name>" and "skills.<name>", detached and contiguous: the layout of every
+        weights file (a bundle's, a robot's version, an adaptation worker's reply)."""
+        out = {f"high.{k}": v.detach().cpu().contiguous() for k, v in self.high.items()}
+        return out | {f"skills.{k}": v.detach().cpu().contiguous() for k, v in self.skills.items()}
+
+    @classmethod
+    def from_flat(cls, tensors: dict[str, torch.Tensor]) -> LevelParams:
+        """The inverse of `flat`."""
+        level = lambda prefix: {n[len(prefix) :]: t for n, t in tensors.items() if n.startswith(prefix)}  # noqa: E731
+        return cls(level("high."), level("skills."))
+
 
 # --------------------------------------------------------------------------------------------------------------
 # Labels and assignments: outside the graph (the other level is frozen in each step).

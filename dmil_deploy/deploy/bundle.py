@@ -174,8 +174,7 @@ def write_bundle(out: str | Path, spec: dict[str, Any], model: Hierarchy, params
         raise BundleError(f"{out} exists and is not empty; choose another --out or remove it")
     norm = Normalizer.from_dict(spec["normalization"])
     limits = spec_limits(spec)
-    tensors = {f"high.{k}": v.detach().cpu().contiguous() for k, v in params.high.items()}
-    tensors |= {f"skills.{k}": v.detach().cpu().contiguous() for k, v in params.skills.items()}
+    tensors = params.flat()
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
@@ -295,9 +294,6 @@ def bundle_from_parts(spec: dict[str, Any], tensors: dict[str, torch.Tensor], pa
     bad = [n for n, t in tensors.items() if not bool(torch.isfinite(t).all())]
     if bad:
         raise BundleError(f"{where}: NaN or inf in {bad}")
-    params = LevelParams(
-        {n[len("high.") :]: t.float() for n, t in tensors.items() if n.startswith("high.")},
-        {n[len("skills.") :]: t.float() for n, t in tensors.items() if n.startswith("skills.")},
-    )
+    params = LevelParams.from_flat({n: t.float() for n, t in tensors.items()})
     model.load_split_params(params.high, params.skills)
     return Bundle(path, spec, cfg, model, LevelParams(*model.split_params()), norm, low, high, limits)

@@ -56,9 +56,7 @@ def spec_from_checkpoint(
 def bundle_from_checkpoint(checkpoint: str | Path, name: str | None = None) -> Bundle:
     """A checkpoint as an in-memory bundle (what `dmil evaluate` adapts and acts with)."""
     spec, model = spec_from_checkpoint(checkpoint, name or Path(checkpoint).name)
-    tensors = {f"high.{k}": v for k, v in model.high.state_dict().items()}
-    tensors |= {f"skills.{k}": v for k, v in model.skills.state_dict().items()}
-    return bundle_from_parts(spec, tensors)
+    return bundle_from_parts(spec, LevelParams(*model.split_params()).flat())
 
 
 def export_checkpoint(
