@@ -80,6 +80,15 @@ class NoServer(RuntimeError):
     pass
 
 
+def reply_meta(sample) -> dict | None:
+    """A reply's attachment; None when it is malformed (a forger's, say), so that the reply is passed over and the
+    others are still read."""
+    try:
+        return parse_attachment(sample.attachment)
+    except ValueError:
+        return None
+
+
 def wait_for_match(querier, deadline: float) -> bool:
     """Wait (until `deadline`, monotonic) for a queryable that matches `querier` to be known to this session."""
     while not querier.matching_status.matching:
@@ -147,11 +156,7 @@ class ActClient:
                     if r.ok is None:
                         continue
                     payload = r.ok.payload.to_bytes()
-                    try:
-                        meta = parse_attachment(r.ok.attachment.to_bytes() if r.ok.attachment is not None else None)
-                    except ValueError:
-                        meta = {}
-                    if self._signed(meta, "spec-reply", payload):
+                    if self._signed(reply_meta(r.ok) or {}, "spec-reply", payload):
                         return json.loads(payload)
                 if time.monotonic() >= deadline:
                     raise NoServer(f"no server serves robot {self.robot_id!r} (no reply to its spec query)")
@@ -179,11 +184,13 @@ class ActClient:
                 if reply.ok is None:
                     reason = error_reason(reply.err.payload.to_bytes())
                     continue
-                sample = reply.ok
-                meta = parse_attachment(sample.attachment.to_bytes() if sample.attachment is not None else None)
+                meta = reply_meta(reply.ok)
+                if meta is None:
+                    reason = "error:bad_reply"
+                    continue
                 if meta.get("seq") != seq:  # a late reply to an earlier query
                     continue
-                raw = sample.payload.to_bytes()
+                raw = reply.ok.payload.to_bytes()
                 action = decode_floats(raw, self.act_dim)
                 if action is None:
                     reason = "error:bad_reply"

@@ -156,11 +156,13 @@ def query_mac(key, kind: str, robot_id: str, nonce: Any, seq: Any, payload: byte
     return sign(key, kind, robot_id, nonce, seq, payload)
 
 
-def parse_attachment(raw: bytes | None) -> dict[str, Any]:
-    """A query's or reply's attachment: a UTF-8 JSON object (NaN and infinities refused), or {} when absent.
-    Raises ValueError naming what is wrong."""
+def parse_attachment(raw: Any) -> dict[str, Any]:
+    """A query's or reply's attachment (bytes, or Zenoh's ZBytes): a UTF-8 JSON object (NaN and infinities
+    refused), or {} when absent. Raises ValueError naming what is wrong."""
     if raw is None:
         return {}
+    if not isinstance(raw, bytes):
+        raw = raw.to_bytes()
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as err:

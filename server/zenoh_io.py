@@ -94,7 +94,7 @@ class ZenohServer:
     def _check_reader(self, query: zenoh.Query, robot: Robot, kind: str, key: str, payload: bytes) -> dict:
         """The query's attachment; in the protected reads mode, refuse a wildcard query or one not signed with the
         robot's reply key (InputError)."""
-        meta = parse_attachment(query.attachment.to_bytes() if query.attachment is not None else None)
+        meta = parse_attachment(query.attachment)
         if self.reads == "robots":
             if str(query.key_expr) != key:
                 raise InputError("wildcard", f"this server answers only {key} itself, not {query.key_expr}")
