@@ -30,7 +30,7 @@ TRUE, FALSE = ("1", "true", "yes", "on"), ("0", "false", "no", "off", "")
 
 def option(default: Any = dataclasses.MISSING, help: str = "", *, factory: Any = dataclasses.MISSING, **meta: Any):
     """A dataclass field with its command-line metadata: help, and optionally env (a variable read when the flag
-    is not given), choices, positional (an argument, not a --flag) and aliases (more flag spellings)."""
+    is not given), choices and positional (an argument, not a --flag)."""
     return dataclasses.field(default=default, default_factory=factory, metadata={"help": help, **meta})
 
 
@@ -135,7 +135,7 @@ def _add_field(group, f: dataclasses.Field, kind: Any, is_list: bool, prefix: st
     if meta.get("positional"):
         group.add_argument(dest, type=kind, choices=choices, help=text)
         return
-    names = [f"--{prefix}{f.name}".replace("_", "-"), *meta.get("aliases", ())]
+    names = [f"--{prefix}{f.name}".replace("_", "-")]
     need = {"required": default is dataclasses.MISSING}
     if is_list:
         list_argument(group, *names, kind=kind, help=text, dest=dest, **need)
