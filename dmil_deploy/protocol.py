@@ -51,35 +51,11 @@ def query_attachment(
 ) -> bytes:
     """{"seq"}; from a client that holds the robot's reply key, its session `nonce` and the query's `mac`; with a
     `budget_us` (how long the client waits for this reply), also `sent_us` (its clock, now) so that the server can
-    drop the query unanswered once it has waited past the budget (`Staleness`)."""
+    drop the query unanswered once it has waited past the budget (`server.zenoh_io.Staleness`)."""
     extra = {k: v for k, v in (("nonce", nonce), ("mac", mac)) if v is not None}
     if budget_us is not None:
         extra |= {"budget_us": round(budget_us, 1), "sent_us": round(time.time() * 1e6)}
     return json.dumps({"seq": seq, **extra}).encode()
-
-
-class Staleness:
-    """How long a query waited before the server got to it, without synchronised clocks: per client (robot and
-    nonce), the delay `now - sent_us` minus the smallest delay seen from that client (the clocks' offset plus the
-    transport's floor). The smallest is forgotten every `window_s`, so that clock drift cannot accumulate."""
-
-    def __init__(self, window_s: float = 60.0, max_clients: int = 4096) -> None:
-        self.window_us, self.max_clients = window_s * 1e6, max_clients
-        self.floor: dict[tuple, tuple[float, float]] = {}  # client -> (smallest delay, when it was set)
-
-    def waited_us(self, client: tuple, sent_us: Any) -> float:
-        """How long past its fastest this client's query waited (0 when unknown)."""
-        if not isinstance(sent_us, int | float) or isinstance(sent_us, bool):
-            return 0.0
-        now = time.time() * 1e6
-        delay = now - sent_us
-        floor, since = self.floor.get(client, (None, now))
-        if floor is None or delay < floor or now - since > self.window_us:
-            if len(self.floor) >= self.max_clients:
-                self.floor.clear()
-            self.floor[client] = (delay, now)
-            return 0.0
-        return delay - floor
 
 
 def reply_attachment(

@@ -12,14 +12,13 @@ import contextlib
 import json
 import threading
 import time
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 
 from dmil_deploy.deploy.runtime import InputError
 from dmil_deploy.protocol import (
     PROTOCOL,
-    Staleness,
     act_key,
     act_reply_mac,
     decode_floats,
@@ -40,6 +39,30 @@ if TYPE_CHECKING:
     from dmil_deploy.deploy.bundle import Bundle
     from server.metrics import Metrics
     from server.models import Registry, Robot
+
+
+class Staleness:
+    """How long a query waited before the server got to it, without synchronised clocks: per client (robot and
+    nonce), the delay `now - sent_us` minus the smallest delay seen from that client (the clocks' offset plus the
+    transport's floor). The smallest is forgotten every `window_s`, so that clock drift cannot accumulate."""
+
+    def __init__(self, window_s: float = 60.0, max_clients: int = 4096) -> None:
+        self.window_us, self.max_clients = window_s * 1e6, max_clients
+        self.floor: dict[tuple, tuple[float, float]] = {}  # client -> (smallest delay, when it was set)
+
+    def waited_us(self, client: tuple, sent_us: Any) -> float:
+        """How long past its fastest this client's query waited (0 when unknown)."""
+        if not isinstance(sent_us, int | float) or isinstance(sent_us, bool):
+            return 0.0
+        now = time.time() * 1e6
+        delay = now - sent_us
+        floor, since = self.floor.get(client, (None, now))
+        if floor is None or delay < floor or now - since > self.window_us:
+            if len(self.floor) >= self.max_clients:
+                self.floor.clear()
+            self.floor[client] = (delay, now)
+            return 0.0
+        return delay - floor
 
 
 READS = ("open", "robots")  # who may query act / spec: anyone, or only a client holding the robot's reply key
