@@ -5,6 +5,7 @@ cannot drift apart. Needs numpy, and eclipse-zenoh for `zenoh_config`; never tor
 
 from __future__ import annotations
 
+import hashlib
 import hmac
 import json
 import re
@@ -61,8 +62,15 @@ def query_attachment(
 def reply_attachment(
     seq: Any, version: int, skill: int, compute_us: float, stopped: bool, mac: str | None = None
 ) -> bytes:
-    meta = {"seq": seq, "version": version, "skill": skill, "compute_us": compute_us, "stopped": stopped}
-    return json.dumps(meta if mac is None else {**meta, "mac": mac}).encode()
+    """{"seq", "version", "skill", "compute_us", "stopped"[, "mac"]}: the JSON that `json.dumps` writes, built
+    directly because it is on every act reply's path (a third of json.dumps's cost)."""
+    head = (
+        b'{"seq": '
+        + _json_bytes(seq)
+        + b', "version": %d, "skill": %d, "compute_us": %s, "stopped": %s'
+        % (version, skill, repr(float(compute_us)).encode(), _LITERALS[bool(stopped)])
+    )
+    return head + (b"}" if mac is None else b', "mac": "' + mac.encode("ascii") + b'"}')
 
 
 # -------------------------------------------------------------------------------------------------- reply keys
@@ -77,7 +85,7 @@ def new_reply_key() -> str:
     return secrets.token_hex(32)
 
 
-_KEYS: dict[str, bytes] = {}  # hex key -> its bytes (a server signs with a few keys, many times a second)
+_KEYS: dict[str | bytes, Any] = {}  # key -> its keyed HMAC-SHA256 (a server signs with a few keys, many times a second)
 _LITERALS = {True: b"true", False: b"false", None: b"null"}
 _PLAIN = re.compile(r"[A-Za-z0-9_.@/-]*")
 
@@ -95,19 +103,19 @@ def _json_bytes(part: Any) -> bytes:
 
 def sign(key: str | bytes, kind: str, robot_id: str, *parts: Any) -> str:
     """HMAC-SHA256 (hex) of `kind`, the robot and `parts` (bytes as they are; anything else as its JSON text)."""
-    if isinstance(key, str):
-        raw = _KEYS.get(key)
-        if raw is None:
-            raw = _KEYS[key] = bytes.fromhex(key)
-            if len(_KEYS) > 4096:  # bounded: keys of deleted robots do not pile up
-                _KEYS.clear()
-        key = raw
+    keyed = _KEYS.get(key)
+    if keyed is None:  # keying once and copying the state is twice as fast as hmac.digest, which keys each time
+        if len(_KEYS) >= 4096:  # bounded: keys of deleted robots do not pile up
+            _KEYS.clear()
+        keyed = _KEYS[key] = hmac.new(bytes.fromhex(key) if isinstance(key, str) else key, digestmod=hashlib.sha256)
     message = bytearray()
     for part in (kind, robot_id, *parts):
         data = part if isinstance(part, bytes) else _json_bytes(part)
         message += len(data).to_bytes(8, "big")
         message += data
-    return hmac.digest(key, bytes(message), "sha256").hex()
+    mac = keyed.copy()
+    mac.update(message)
+    return mac.hexdigest()
 
 
 def verify(mac: Any, key: str | bytes, kind: str, robot_id: str, *parts: Any) -> bool:
@@ -143,7 +151,7 @@ def parse_attachment(raw: Any) -> dict[str, Any]:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as err:
         raise ValueError(f"the attachment is not UTF-8 ({err.reason} at byte {err.start})") from None
-    meta = json.loads(text, parse_constant=_no_constant)
+    meta = _STRICT_JSON.decode(text)
     if not isinstance(meta, dict):
         raise ValueError("the attachment must be a JSON object")
     return meta
@@ -151,6 +159,10 @@ def parse_attachment(raw: Any) -> dict[str, Any]:
 
 def _no_constant(name: str):
     raise ValueError(f"the attachment holds {name}, which is not JSON")
+
+
+# One decoder for every attachment: json.loads(parse_constant=...) builds a new one per call.
+_STRICT_JSON = json.JSONDecoder(parse_constant=_no_constant)
 
 
 def error_payload(code: str, detail: str) -> bytes:

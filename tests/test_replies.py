@@ -17,7 +17,15 @@ from server_harness import ServerProcess, free_port, raw_act
 from dmil_deploy.client import ActClient, NoServer, open_session
 from dmil_deploy.deploy.bundle import load_bundle
 from dmil_deploy.deploy.runtime import base_policy
-from dmil_deploy.protocol import act_key, act_reply_mac, new_reply_key, spec_key, verify, zenoh_config
+from dmil_deploy.protocol import (
+    act_key,
+    act_reply_mac,
+    new_reply_key,
+    reply_attachment,
+    spec_key,
+    verify,
+    zenoh_config,
+)
 
 OBS = np.array([[-0.9, -0.8], [-0.5, -0.7], [-0.2, 0.1], [0.3, -0.4]], np.float32)
 FORGED = np.array([0.5, 0.5], "<f4")
@@ -197,6 +205,16 @@ def test_the_signature_is_the_documented_hmac() -> None:
     assert verify(expected, key, "act-reply", "arm-1", "n0nce", 7, 2, -1, False, FORGED.tobytes())
     assert not verify(expected, key, "act-reply", "arm-1", "n0nce", 8, 2, -1, False, FORGED.tobytes())
     assert not verify(float("nan"), key, "act-reply", "arm-1") and not verify(None, key, "act-reply", "arm-1")
+
+
+def test_the_reply_attachment_is_the_json_it_documents() -> None:
+    """reply_attachment builds its bytes by hand (it is on every act reply's path): they must be what json.dumps
+    writes, for any seq a client may send (seq is echoed as it came)."""
+    for seq in (7, -3, None, "s-1", 'quo"te', 2.5, [1, {"a": True}], 10**20):
+        for mac in (None, "ab" * 32):
+            meta = {"seq": seq, "version": 3, "skill": -1, "compute_us": 231.47, "stopped": seq is None}
+            expected = json.dumps(meta if mac is None else {**meta, "mac": mac}).encode()
+            assert reply_attachment(seq, 3, -1, 231.47, seq is None, mac) == expected
 
 
 def secured_configs(tmp_path, endpoint: str) -> dict[str, str]:

@@ -41,7 +41,11 @@ class AdaptedPolicy:
             raise InputError("diverged", "the weights overflow float32 once the normalisation is folded in")
         self._np_high = high[:-1]
         self._np_logits = high[-1]
-        self._np_skills = skills
+        # per skill, its layers as separate contiguous arrays: indexing [K, in, out] costs a numpy call per layer
+        self._np_skills = [
+            [(np.ascontiguousarray(w[z]), np.ascontiguousarray(b[z])) for w, b in skills]
+            for z in range(len(skills[0][0]))
+        ]
         self._torch = InferenceHierarchy(params, bundle.normalizer, self.limits).eval()
         self._ort = None
         self.backend_timings_us: dict[str, float] = {}
@@ -79,12 +83,11 @@ class AdaptedPolicy:
             h = np.maximum(h @ w + b, 0.0)
         w, b = self._np_logits
         z = int(np.argmax(h @ w + b))
+        *hidden, (w, b) = self._np_skills[z]  # only the chosen skill runs
         a = obs
-        last = len(self._np_skills) - 1
-        for i, (w, b) in enumerate(self._np_skills):  # only the chosen skill runs
-            a = a @ w[z] + b[z]
-            if i < last:
-                a = np.maximum(a, 0.0)
+        for w_i, b_i in hidden:
+            a = np.maximum(a @ w_i + b_i, 0.0)
+        a = a @ w + b
         return np.minimum(np.maximum(a, self._low), self._high), z
 
     def _onnx(self, obs: np.ndarray) -> tuple[np.ndarray, int]:
