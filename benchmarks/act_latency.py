@@ -15,7 +15,9 @@ the reply check), and 8 robots while another robot adapts (50 HI+LI steps on one
 
 Last line: one JSON object with the figures; "ratio_p50" / "ratio_p99" are ours over the echo's (cpu size),
 "miss_rate_8" our deadline-miss rate with 8 robots, "miss_rate_8_adapting" the same while adapting,
-"ratio_p50_signed" the signed client's p50 over the echo's.
+"ratio_p50_signed" the signed client's p50 over the echo's, "ratio_p50_over_forward" ours over the echo that also
+runs the model's forward pass (`echo_forward_1`, right after the plain echo: what is left once the model's own
+compute is paid, i.e. what serving adds: validation, signing, metrics).
 """
 
 from __future__ import annotations
@@ -41,9 +43,15 @@ from dmil_deploy.protocol import act_key, query_mac, verify
 OBS_DIM, ACT_DIM, PERIOD, DEADLINE = 39, 4, 0.010, 0.010
 
 
-def echo_server(endpoint: str) -> None:
-    """A Zenoh queryable per robot that answers with act_dim float32 and a like-sized attachment."""
+def echo_server(endpoint: str, bundle: str) -> None:
+    """A Zenoh queryable per robot that answers with act_dim float32 and a like-sized attachment (bench/echo), and
+    one that first runs the bundle's policy on the observation (bench/echo-forward: the floor for this model)."""
     import zenoh
+
+    from dmil_deploy.deploy.bundle import load_bundle
+    from dmil_deploy.deploy.policy import base_policy
+
+    policy = base_policy(load_bundle(bundle), "numpy")
 
     cfg = zenoh.Config()
     cfg.insert_json5("mode", '"peer"')
@@ -52,12 +60,17 @@ def echo_server(endpoint: str) -> None:
     session = zenoh.open(cfg)
     reply = np.zeros(ACT_DIM, "<f4").tobytes()
 
-    def on_query(q) -> None:
+    def on_query(q, forward: bool = False) -> None:
         seq = json.loads(q.attachment.to_bytes()).get("seq") if q.attachment is not None else None
-        att = {"seq": seq, "version": 0, "skill": 0, "compute_us": 0.0, "stopped": False}
-        q.reply(q.key_expr, reply, attachment=json.dumps(att).encode())
+        skill, payload = 0, reply
+        if forward:
+            action, skill = policy.act(np.frombuffer(q.payload.to_bytes(), "<f4"))
+            payload = action.tobytes()
+        att = {"seq": seq, "version": 0, "skill": int(skill), "compute_us": 0.0, "stopped": False}
+        q.reply(q.key_expr, payload, attachment=json.dumps(att).encode())
 
     queryables = [session.declare_queryable(f"bench/echo/robots/r{i}/act", on_query) for i in range(8)]
+    queryables.append(session.declare_queryable("bench/echo-forward/robots/r0/act", lambda q: on_query(q, True)))
     print("ready", flush=True)
     sys.stdin.read()  # until the parent closes our stdin
     for q in queryables:
@@ -163,26 +176,27 @@ def make_bundles(root: Path) -> list[str]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=float, default=60.0, help="per measurement (default: 60)")
-    parser.add_argument("--echo-server", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--echo-server", nargs=2, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.echo_server:
-        echo_server(args.echo_server)
+        echo_server(*args.echo_server)
         return
     rng = np.random.default_rng(0)
     states = rng.standard_normal((1000, OBS_DIM)).astype(np.float32)
     out: dict = {"seconds": args.seconds, "period_ms": PERIOD * 1e3, "deadline_ms": DEADLINE * 1e3}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
+        bundles = make_bundles(tmp)
         echo_endpoint = f"tcp/127.0.0.1:{free_port()}"
         echo = subprocess.Popen(
-            [sys.executable, __file__, "--echo-server", echo_endpoint],
+            [sys.executable, __file__, "--echo-server", echo_endpoint, bundles[0].split("=", 1)[1]],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             text=True,
             env={**os.environ, "OMP_NUM_THREADS": "1"},
         )
         assert echo.stdout.readline().strip() == "ready"
-        server = ServerProcess(make_bundles(tmp), tmp / "state", token=None, extra=["--insecure"]).wait_ready()
+        server = ServerProcess(bundles, tmp / "state", token=None, extra=["--insecure"]).wait_ready()
         try:
             reply_keys = {}
             for preset in ("cpu", "paper"):
@@ -193,6 +207,8 @@ def main() -> None:
             for n in (1, 8):
                 echo_r = drive(session, [f"bench/echo/robots/r{i}/act" for i in range(n)], args.seconds, states)
                 out[f"echo_{n}"] = echo_r
+                if n == 1:
+                    out["echo_forward_1"] = drive(session, ["bench/echo-forward/robots/r0/act"], args.seconds, states)
                 for preset in ("cpu", "paper"):
                     ours = drive(session, [act_key(f"{preset}{i}") for i in range(n)], args.seconds, states)
                     out[f"{preset}_{n}"] = ours
@@ -203,11 +219,15 @@ def main() -> None:
                             robots = [act_key(f"cpu{i}") for i in range(8)]
                             out["cpu_8_adapting"] = drive(session, robots, args.seconds, states)
                         out["adaptations_during_cpu_8"] = adapting.count
-                names = ("echo", "cpu", "signed", "paper") if n == 1 else ("echo", "cpu", "cpu_8_adapting", "paper")
+                names = (
+                    ("echo", "echo_forward", "cpu", "signed", "paper")
+                    if n == 1
+                    else ("echo", "cpu", "cpu_8_adapting", "paper")
+                )
                 for name in names:
                     r = out[name if name.endswith("adapting") else f"{name}_{n}"]
                     print(
-                        f"{n} robot(s) {name:<6} p50 {r['p50_us']:7.0f} us  p99 {r['p99_us']:7.0f} us  "
+                        f"{n} robot(s) {name:<14} p50 {r['p50_us']:7.0f} us  p99 {r['p99_us']:7.0f} us  "
                         f"max {r['max_us']:7.0f} us  misses {r['misses']}/{r['queries']} ({r['miss_rate']:.4%})",
                         flush=True,
                     )
@@ -224,6 +244,7 @@ def main() -> None:
     out["miss_rate_8_adapting"] = out["cpu_8_adapting"]["miss_rate"]
     out["ratio_p50_signed"] = out["signed_1"]["p50_us"] / out["echo_1"]["p50_us"]
     out["signed_over_unsigned_p50"] = out["signed_1"]["p50_us"] / out["cpu_1"]["p50_us"]
+    out["ratio_p50_over_forward"] = out["cpu_1"]["p50_us"] / out["echo_forward_1"]["p50_us"]
     print(json.dumps(out))
 
 
