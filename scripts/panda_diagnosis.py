@@ -16,6 +16,8 @@ action at the first step):
     no-vel-acc     without the joint velocities, joint accelerations and finger velocities (50-d)
     relative       no-vel-acc + each object slot's position relative to the grip site (56-d)
     prev-action    relative + the previous action (63-d)
+    no-joints      prev-action without the joint positions and their cosines and sines (42-d: robomimic's choice
+                   of end-effector pose, fingers and objects, plus the previous action)
 
     python scripts/panda_diagnosis.py --data data/Panda5 --out docs/results/panda-diagnosis.json
 
@@ -40,6 +42,8 @@ from dmil_deploy.deploy.embodiments import PANDA_ROBOSUITE
 S = PANDA_ROBOSUITE.slices
 VEL_ACC = np.r_[S["robot0_joint_vel"], S["robot0_joint_acc"], S["robot0_gripper_qvel"]]
 KEEP = np.setdiff1d(np.arange(PANDA_ROBOSUITE.obs_dim), VEL_ACC)
+JOINTS = np.r_[S["robot0_joint_pos"], S["robot0_joint_pos_cos"], S["robot0_joint_pos_sin"]]
+NO_JOINTS = np.setdiff1d(KEEP, JOINTS)
 START_ACTION = np.array(PANDA_ROBOSUITE.hold_action, dtype=np.float32)  # the hand starts open, at rest
 
 
@@ -54,6 +58,7 @@ CHOICES: dict[str, Callable[[np.ndarray, np.ndarray], np.ndarray]] = {
     "no-vel-acc": lambda obs, prev: obs[:, KEEP],
     "relative": lambda obs, prev: np.concatenate([obs[:, KEEP], _relative(obs)], axis=1),
     "prev-action": lambda obs, prev: np.concatenate([obs[:, KEEP], _relative(obs), prev], axis=1),
+    "no-joints": lambda obs, prev: np.concatenate([obs[:, NO_JOINTS], _relative(obs), prev], axis=1),
 }
 
 
