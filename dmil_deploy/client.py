@@ -100,7 +100,9 @@ def wait_for_match(querier, deadline: float) -> bool:
 
 class ActClient:
     """One robot's action client: a reusable Zenoh querier with a timeout near the control period. `reply_key`
-    (hex, from `PUT /robots/{id}` or `/adapt`): sign queries and accept only replies signed with it."""
+    (hex, from `PUT /robots/{id}` or `/adapt`): sign queries and accept only replies signed with it. `embodiment`
+    (name/version, e.g. "panda-robosuite/2": what this robot's observations are): refuse (EmbodimentMismatch) a
+    robot whose model was made for another."""
 
     def __init__(
         self,
@@ -110,14 +112,19 @@ class ActClient:
         spec: dict | None = None,
         spec_timeout: float = 2.0,
         reply_key: str | None = None,
+        embodiment: str | None = None,
     ) -> None:
         import zenoh
+
+        from dmil_deploy.deploy.embodiments import check_robot
 
         self.session, self.robot_id, self.reply_key = session, robot_id, reply_key
         self.nonce = secrets.token_hex(8)  # binds the server's signed replies to this client's queries
         self.stats = ActStats()
         deadline = time.monotonic() + spec_timeout
         self.spec = spec or self.fetch_spec(spec_timeout)
+        if embodiment is not None:
+            check_robot(self.spec, embodiment)
         self.obs_dim, self.act_dim = int(self.spec["obs_dim"]), int(self.spec["act_dim"])
         self.timeout = timeout if timeout is not None else 1.0 / float(self.spec["control_rate_hz"])
         # every reply reaches us (Zenoh's default keeps one per key, which may be a forger's), and the first query
@@ -301,6 +308,20 @@ class ServerClient:
 
     def robot(self, robot_id: str) -> dict:
         return self._call("GET", self._robot(robot_id))
+
+    def models(self) -> list[dict]:
+        """The served models' metadata (KServe v2 style; `parameters` holds the embodiment, layout and bounds)."""
+        return self._call("GET", "/v2/models")["models"]
+
+    def check_embodiment(self, embodiment: str, model: str | None = None) -> None:
+        """Refuse (EmbodimentMismatch) to drive this robot with a model made for other observations: `model`
+        (default: the only one served) must be for `embodiment` (name/version, what the robot produces)."""
+        from dmil_deploy.deploy.embodiments import check_robot
+
+        models = self.models()
+        chosen = [m for m in models if m["name"] == model] if model else models
+        if len(chosen) == 1:
+            check_robot(chosen[0]["parameters"], embodiment)
 
     def robots(self) -> list[dict]:
         """Every robot this server holds, those set aside at start-up (state "failed") included."""

@@ -7,12 +7,13 @@ seed range, the task's step limit). Single-task BC is the ceiling that meta-lear
 so this separates "the arm cannot imitate from this observation and these demonstrations" from "meta-learning
 does not transfer".
 
-Observation choices, all computed from what a collected demonstration holds (the shipped 66-d layout,
-dmil_deploy/envs/robosuite/adapter.py) and, for the previous action, from its recorded actions (the previous
-step's clean expert action in a demonstration; the policy's own previous action in a rollout; the open-hand hold
-action at the first step):
+Observation choices, all computed from what a demonstration collected with the first Panda layout holds
+(`panda-robosuite/1`, 66-d: robosuite's proprio-state, then the object slots) and, for the previous action, from
+its recorded actions (the previous step's clean expert action in a demonstration; the policy's own previous
+action in a rollout; the open-hand hold action at the first step):
 
-    as-collected   the 66-d observation as collected
+    as-collected   the observation as collected (any layout: data collected with panda-robosuite/2 takes only
+                   this choice)
     no-vel-acc     without the joint velocities, joint accelerations and finger velocities (50-d)
     relative       no-vel-acc + each object slot's position relative to the grip site (56-d)
     prev-action    relative + the previous action (63-d)
@@ -37,14 +38,14 @@ from pathlib import Path
 
 import numpy as np
 
-from dmil_deploy.deploy.embodiments import PANDA_ROBOSUITE
+from dmil_deploy.deploy.embodiments import PANDA_ROBOSUITE_V1 as V1
 
-S = PANDA_ROBOSUITE.slices
+S = V1.slices  # the choices are made from the first layout, which data/Panda5 was collected with
 VEL_ACC = np.r_[S["robot0_joint_vel"], S["robot0_joint_acc"], S["robot0_gripper_qvel"]]
-KEEP = np.setdiff1d(np.arange(PANDA_ROBOSUITE.obs_dim), VEL_ACC)
+KEEP = np.setdiff1d(np.arange(V1.obs_dim), VEL_ACC)
 JOINTS = np.r_[S["robot0_joint_pos"], S["robot0_joint_pos_cos"], S["robot0_joint_pos_sin"]]
 NO_JOINTS = np.setdiff1d(KEEP, JOINTS)
-START_ACTION = np.array(PANDA_ROBOSUITE.hold_action, dtype=np.float32)  # the hand starts open, at rest
+START_ACTION = np.array(V1.hold_action, dtype=np.float32)  # the hand starts open, at rest
 
 
 def _relative(obs: np.ndarray) -> np.ndarray:

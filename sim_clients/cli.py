@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 from dmil_deploy.cli_args import add_options, build
+from dmil_deploy.deploy.embodiments import EmbodimentMismatch
 from dmil_deploy.envs.registry import SIMULATORS, simulator
 
 from .runner import SimConfig, run
@@ -40,7 +41,11 @@ def parse_config(argv: list[str] | None = None) -> SimConfig:
 
 def main(argv: list[str] | None = None) -> int:
     cfg = parse_config(argv)
-    report = run(cfg, simulator(cfg.env).make_adapter)
+    try:
+        report = run(cfg, simulator(cfg.env).make_adapter)
+    except EmbodimentMismatch as err:
+        print(f"dmil-sim: {err}", file=sys.stderr)
+        return 2
     print(report.summary())
     return 0
 

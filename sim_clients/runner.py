@@ -16,6 +16,7 @@ import numpy as np
 
 from dmil_deploy.cli_args import option
 from dmil_deploy.client import ActClient, RemotePolicy, ServerClient, open_session
+from dmil_deploy.deploy.embodiments import EMBODIMENTS
 from dmil_deploy.envs.registry import SIMULATORS
 from dmil_deploy.envs.rollout import eval_seed, fewshot_demos, run_episode
 
@@ -72,9 +73,11 @@ def run(cfg: SimConfig, make_adapter, progress=print) -> SimReport:
     adapter = make_adapter(cfg.task)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
+    embodiment = EMBODIMENTS[SIMULATORS[cfg.env].embodiment].key  # what this arm's observations are
+    http = ServerClient(cfg.server, cfg.token)
+    http.check_embodiment(embodiment, cfg.model)
     # 1. The demonstration: the scripted expert stands in for a person teleoperating the robot.
     demos = fewshot_demos(adapter, cfg.shots, block=cfg.seed)
-    http = ServerClient(cfg.server, cfg.token)
     start = time.perf_counter()
     result = http.adapt(cfg.robot_id, demos, model=cfg.model)
     adapt_s = time.perf_counter() - start
@@ -84,7 +87,7 @@ def run(cfg: SimConfig, make_adapter, progress=print) -> SimReport:
     )
     # 2. Closed loop over Zenoh.
     session = open_session([cfg.zenoh])
-    client = ActClient(session, cfg.robot_id, reply_key=result.get("reply_key"))
+    client = ActClient(session, cfg.robot_id, reply_key=result.get("reply_key"), embodiment=embodiment)
     period = 1.0 / client.spec["control_rate_hz"]
     policy = RemotePolicy(client, deadline_us=period * 1e6)
     successes, steps, files = 0, [], []

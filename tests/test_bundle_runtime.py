@@ -2,7 +2,11 @@
 
 import json
 import pickle
+import re
 import shutil
+import subprocess
+import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +19,7 @@ from dmil_deploy.algo.config import make_config
 from dmil_deploy.algo.dmil import hierarchy_actions
 from dmil_deploy.data.demos import Demo, demos_to_batch
 from dmil_deploy.deploy.bundle import BundleError, initialised_bundle, load_bundle
-from dmil_deploy.deploy.embodiments import PANDA_ROBOSUITE
+from dmil_deploy.deploy.embodiments import PANDA_ROBOSUITE, PANDA_ROBOSUITE_V1
 from dmil_deploy.deploy.runtime import AdaptSettings, InputError, adapt, base_policy
 from dmil_deploy.envs import synthetic
 from dmil_deploy.train.export import export_checkpoint
@@ -48,7 +52,7 @@ def copy_bundle(src, tmp_path):
 def test_spec_carries_what_the_protocol_needs(bundle) -> None:
     spec = bundle.spec
     assert spec["format"] == "dmil-bundle/1" and spec["name"] == "syn-model"
-    assert spec["embodiment"] == "point-mass-synthetic" and (spec["obs_dim"], spec["act_dim"]) == (2, 2)
+    assert spec["embodiment"] == "point-mass-synthetic/1" and (spec["obs_dim"], spec["act_dim"]) == (2, 2)
     assert spec["obs_keys"] == [{"key": "pos", "dim": 2}] and spec["channels"] == {"motion": [0, 1], "gripper": []}
     assert spec["hold_action"] == [0.0, 0.0] and spec["num_skills"] == 3
     for key in ("normalization", "control_rate_hz", "adaptation", "training_config", "architecture"):
@@ -134,6 +138,28 @@ def test_initialised_bundle_loads_and_says_it_is_untrained(tmp_path) -> None:
     assert (loaded.spec["obs_dim"], loaded.spec["act_dim"]) == (PANDA_ROBOSUITE.obs_dim, len(PANDA_ROBOSUITE.act_names))
     action, _ = base_policy(loaded).act(np.zeros(PANDA_ROBOSUITE.obs_dim, np.float32))
     assert action.shape == (len(PANDA_ROBOSUITE.act_names),) and np.all(np.abs(action) <= 1.0)
+
+
+def test_a_bundle_for_another_layout_of_its_embodiment_is_refused(tmp_path) -> None:
+    """A bundle with the old Panda layout (unversioned, as bundles were written before) is refused by the loader and
+    by the server, naming both versions; one naming the current version with other obs_keys names the slot."""
+    old = PANDA_ROBOSUITE_V1
+    path = initialised_bundle(tmp_path / "panda-v1", make_config("cpu", hidden=16, depth=1), old)
+    spec = json.loads((path / "spec.json").read_text())
+    (path / "spec.json").write_text(json.dumps({**spec, "embodiment": "panda-robosuite"}))
+    mismatch = rf"made for panda-robosuite/1 \(66-d observation\), but this package's .* is {PANDA_ROBOSUITE.key}"
+    with pytest.raises(BundleError, match=mismatch):
+        load_bundle(path)
+    server = subprocess.run(
+        [sys.executable, "-m", "server.cli", "--bundle", str(path), "--state-dir", str(tmp_path / "state")],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert server.returncode != 0 and re.search(mismatch, server.stderr), server.stderr[-2000:]
+    swapped = list(PANDA_ROBOSUITE.obs_keys)
+    swapped[0], swapped[1] = swapped[1], swapped[0]
+    relabelled = replace(PANDA_ROBOSUITE, obs_keys=tuple(swapped))
+    with pytest.raises(BundleError, match=f"names {PANDA_ROBOSUITE.key} but its obs_keys disagree .* from slot 0"):
+        load_bundle(initialised_bundle(tmp_path / "swapped", make_config("cpu", hidden=16, depth=1), relabelled))
 
 
 def test_export_refuses_a_non_empty_directory(bundle_dir, tmp_path) -> None:

@@ -7,6 +7,7 @@ import pytest
 
 pytest.importorskip("robosuite")
 
+from dmil_deploy.deploy.embodiments import PANDA_ROBOSUITE
 from dmil_deploy.envs.robosuite.adapter import OBS_DIM, TASKS, RobosuiteAdapter
 from dmil_deploy.envs.rollout import ExpertPolicy, run_episode
 
@@ -31,34 +32,70 @@ def _rollout(ad: RobosuiteAdapter, seed: int) -> tuple[bool, int]:
     return episode.success, episode.steps
 
 
+# Each task's object A / B as robosuite's own observables name them (None: a fixed target or no object B).
+OBJECT_OBSERVABLES = {
+    "Lift": ("cube", None),
+    "Stack": ("cubeA", "cubeB"),
+    "PickPlaceCan": ("Can", None),
+    "Door": ("latch", "door"),  # the lever's body (robosuite observes the handle's site, not the body)
+    "NutAssemblySquare": ("SquareNut", None),
+}
+
+
+def _slots(obs: np.ndarray) -> dict[str, np.ndarray]:
+    return {key: obs[s] for key, s in PANDA_ROBOSUITE.slices.items()}
+
+
+def _check_slots(ad: RobosuiteAdapter, obs: np.ndarray, prev_action: np.ndarray) -> None:
+    """Every slot of the embodiment's layout equals the simulator quantity it names, read through robosuite's own
+    observables (not the adapter's code path)."""
+    raw = ad.env._get_observations(force_update=True)
+    if ad.task == "Door":
+        raw["latch_pos"] = ad.sim.data.body_xpos[ad.env.object_body_ids["latch"]]
+    got = _slots(obs)
+    for key in ("robot0_joint_pos", "robot0_eef_pos", "robot0_gripper_qpos", "robot0_gripper_qvel"):
+        np.testing.assert_allclose(got[key], raw[key], atol=1e-5, err_msg=key)
+    w_last = raw["robot0_eef_quat_site"]  # x, y, z, w
+    x, y, z, w = w_last
+    rot = np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])  # fmt: skip
+    np.testing.assert_allclose(got["robot0_eef_rot"].reshape(3, 3), rot, atol=1e-5)
+    a, b = OBJECT_OBSERVABLES[ad.task]
+    np.testing.assert_allclose(got["object_a_pos"], raw[f"{a}_pos"], atol=1e-5)
+    if f"{a}_quat" in raw:
+        np.testing.assert_allclose(got["object_a_quat"], raw[f"{a}_quat"], atol=1e-5)
+    np.testing.assert_allclose(got["object_a_to_eef_pos"], raw["robot0_eef_pos"] - raw[f"{a}_pos"], atol=1e-5)
+    if b is not None:
+        np.testing.assert_allclose(got["object_b_pos"], raw[f"{b}_pos"], atol=1e-5)
+        np.testing.assert_allclose(got["object_b_to_eef_pos"], raw["robot0_eef_pos"] - raw[f"{b}_pos"], atol=1e-5)
+    elif ad.task == "Lift":
+        assert not np.concatenate([got["object_b_pos"], got["object_b_quat"], got["object_b_to_eef_pos"]]).any()
+    if ad.task == "Door":
+        np.testing.assert_allclose(got["articulation"], [raw["hinge_qpos"], raw["handle_qpos"]], atol=1e-5)
+    else:
+        assert not got["articulation"].any()
+    np.testing.assert_allclose(got["prev_action"], prev_action, atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(got["object_a_quat"]), 1.0, atol=1e-5)
+
+
 def test_interface_and_layout(adapter):
-    assert adapter.obs_dim == OBS_DIM == 66
+    assert adapter.obs_dim == OBS_DIM == PANDA_ROBOSUITE.obs_dim and PANDA_ROBOSUITE.key == "panda-robosuite/2"
     assert adapter.act_dim == 7
     assert adapter.control_rate_hz == 20.0
     assert adapter.act_low.dtype == adapter.act_high.dtype == np.float32
     np.testing.assert_array_equal(adapter.act_low, -np.ones(7, dtype=np.float32))
     np.testing.assert_array_equal(adapter.act_high, np.ones(7, dtype=np.float32))
     obs = adapter.reset(0)
-    assert obs.shape == (66,) and obs.dtype == np.float32
-    raw = adapter.env._get_observations(force_update=True)
-    np.testing.assert_allclose(obs[:50], raw["robot0_proprio-state"], atol=1e-6)
-    np.testing.assert_allclose(obs[35:38], raw["robot0_eef_pos"], atol=1e-6)
-    np.testing.assert_allclose(np.linalg.norm(obs[53:57]), 1.0, atol=1e-5)  # object A's quaternion
-    task = adapter.task
-    if task == "Lift":
-        np.testing.assert_allclose(obs[50:53], raw["cube_pos"], atol=1e-6)
-        assert not obs[57:66].any()
-    elif task == "Stack":
-        np.testing.assert_allclose(obs[50:53], raw["cubeA_pos"], atol=1e-6)
-        np.testing.assert_allclose(obs[57:60], raw["cubeB_pos"], atol=1e-6)
-    elif task == "PickPlaceCan":
-        np.testing.assert_allclose(obs[50:53], raw["Can_pos"], atol=1e-6)
-    elif task == "NutAssemblySquare":
-        np.testing.assert_allclose(obs[50:53], raw["SquareNut_pos"], atol=1e-6)
-    if task != "Door":
-        assert not obs[64:66].any()
-    if task != "Lift":
-        np.testing.assert_allclose(np.linalg.norm(obs[60:64]), 1.0, atol=1e-5)  # object B's quaternion
+    assert obs.shape == (OBS_DIM,) and obs.dtype == np.float32
+    _check_slots(adapter, obs, np.array(PANDA_ROBOSUITE.hold_action))
+    for _ in range(4):  # a few steps in: the fingers, the arm and (when touched) the objects have moved
+        action = adapter.expert_action(obs)
+        action[:3] = np.clip(action[:3] + 1.5, -1, 1)  # out of bounds on purpose: the previous action is clipped
+        obs, _ = adapter.step(action)
+    _check_slots(adapter, obs, np.clip(action, -1, 1))
 
 
 def test_seeded_placements(adapter):
@@ -68,8 +105,9 @@ def test_seeded_placements(adapter):
     other = adapter.reset(8)
     again = adapter.reset(7)
     np.testing.assert_array_equal(first, again)
-    # The Door's placement range is small (2 cm, 0.25 rad), so compare the whole object part of the observation.
-    assert np.abs(first[50:64] - other[50:64]).max() > 1e-3
+    # The Door's placement range is small (2 cm, 0.25 rad), so compare every object slot of the observation.
+    objects = np.r_[tuple(PANDA_ROBOSUITE.slices[k] for k in PANDA_ROBOSUITE.slices if k.startswith("object_"))]
+    assert np.abs(first[objects] - other[objects]).max() > 1e-3
 
 
 def test_expert_succeeds(adapter):

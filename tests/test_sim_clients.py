@@ -15,7 +15,7 @@ from server_harness import TOKEN, ServerProcess
 from dmil_deploy.algo.config import make_config
 from dmil_deploy.client import ActClient, open_session
 from dmil_deploy.deploy.bundle import initialised_bundle
-from dmil_deploy.deploy.embodiments import PANDA_ROBOSUITE, SAWYER_METAWORLD
+from dmil_deploy.deploy.embodiments import PANDA_ROBOSUITE, SAWYER_METAWORLD, EmbodimentMismatch
 
 pytest.importorskip("metaworld")
 
@@ -78,6 +78,10 @@ def test_dmil_sim_end_to_end(sawyer_bundle, panda_bundle, tmp_path, sim, task, m
         assert report["episodes"] == 2 and report["version"] == 1 and report["model"] == model
         assert all(1 <= s <= 40 for s in report["steps"]) and 0 <= report["successes"] <= 2
         assert 0 < report["act_p50_us"] <= report["act_p99_us"] < 100_000
+        # the arm refuses a model made for another embodiment, naming both (before it posts a demonstration)
+        emb, other = (PANDA_ROBOSUITE, "sawyer") if model == "panda" else (SAWYER_METAWORLD, "panda")
+        with pytest.raises(EmbodimentMismatch, match=f"for (sawyer-metaworld|panda-robosuite)/.*produces {emb.key}"):
+            srv.client.check_embodiment(emb.key, model=other)
         assert report["hold_actions"] == {}  # every action came from the server
         for png in report["skill_files"]:
             skills = json.loads(Path(png.replace(".png", ".json")).read_text())

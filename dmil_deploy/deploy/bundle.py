@@ -34,7 +34,7 @@ from dmil_deploy.algo.config import TrainConfig
 from dmil_deploy.algo.dmil import LevelParams
 from dmil_deploy.algo.networks import Hierarchy
 from dmil_deploy.data.demos import Normalizer
-from dmil_deploy.deploy.embodiments import Embodiment
+from dmil_deploy.deploy.embodiments import Embodiment, EmbodimentMismatch, check_spec
 from dmil_deploy.deploy.graph import Limits
 from dmil_deploy.deploy.settings import ADAPT_LEVELS
 
@@ -274,6 +274,10 @@ def bundle_from_parts(spec: dict[str, Any], tensors: dict[str, torch.Tensor], pa
         or (limits.obs_low > limits.obs_high).any()
     ):
         raise BundleError(f"spec.json: obs_limits must be {obs_dim} values low <= high on each side")
+    try:
+        check_spec(spec)
+    except EmbodimentMismatch as err:
+        raise BundleError(f"{path or 'the bundle'}: {err}") from None
     if len(spec.get("hold_action", [])) != act_dim:
         raise BundleError(f"spec.json: hold_action must have act_dim={act_dim} values")
     model = Hierarchy(

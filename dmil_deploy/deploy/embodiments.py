@@ -1,5 +1,9 @@
 """What a bundle's spec says about the robot: observation layout, action channels, and the hold action.
 
+An embodiment has a version (`key`: "panda-robosuite/2"): its observation layout changes only with a new version.
+A bundle records the key it was trained for; `check_spec` refuses one whose key or layout disagrees with this
+package's embodiment of that name (a name without a version is version 1, as bundles wrote it before).
+
 `hold_action` is what a robot does with no fresh action (server late, stopped or gone): zero on the motion
 channels, and on each gripper channel the last gripper command kept (a zero there could open the hand and drop
 what it holds). `hold_action` below is the value before any command was sent.
@@ -7,7 +11,7 @@ what it holds). `hold_action` below is the value before any command was sent.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 
 @dataclass(frozen=True)
@@ -18,6 +22,12 @@ class Embodiment:
     motion_channels: tuple[int, ...]
     gripper_channels: tuple[int, ...]
     hold_action: tuple[float, ...]
+    version: int = 1
+
+    @property
+    def key(self) -> str:
+        """name/version, as bundle specs record it."""
+        return f"{self.name}/{self.version}"
 
     @property
     def obs_dim(self) -> int:
@@ -36,9 +46,8 @@ class Embodiment:
         return [f"{key}[{i}]" if dim > 1 else key for key, dim in self.obs_keys for i in range(dim)]
 
     def to_spec(self) -> dict:
-        d = asdict(self)
         return {
-            "embodiment": d["name"],
+            "embodiment": self.key,
             "obs_keys": [{"key": k, "dim": n} for k, n in self.obs_keys],
             "obs_names": self.obs_names,
             "act_names": list(self.act_names),
@@ -73,8 +82,38 @@ SAWYER_METAWORLD = Embodiment(
 
 PANDA_ROBOSUITE = Embodiment(
     name="panda-robosuite",
-    # robosuite 1.5 Panda, OSC_POSE: the 50-d proprioception, then canonical object slots (envs/robosuite/adapter.py
-    # says which object is A and B in each task), then articulation scalars.
+    # robosuite 1.5 Panda, OSC_POSE, made for imitation (docs/results.md, the Panda diagnosis): the arm's joint
+    # angles, the grip site's pose (its rotation matrix: a quaternion of the top-down hand flips sign), the fingers,
+    # then per object slot its pose and its position relative to the grip site (envs/robosuite/adapter.py says which
+    # object is A and B in each task; an absent slot is zeros), articulation scalars, and the action the robot
+    # executed last (the hold action before the first), which shows the phase a scripted expert is in.
+    obs_keys=(
+        ("robot0_joint_pos", 7),
+        ("robot0_eef_pos", 3),
+        ("robot0_eef_rot", 9),
+        ("robot0_gripper_qpos", 2),
+        ("robot0_gripper_qvel", 2),
+        ("object_a_pos", 3),
+        ("object_a_quat", 4),
+        ("object_a_to_eef_pos", 3),
+        ("object_b_pos", 3),
+        ("object_b_quat", 4),
+        ("object_b_to_eef_pos", 3),
+        ("articulation", 2),
+        ("prev_action", 7),
+    ),
+    act_names=("dx", "dy", "dz", "drx", "dry", "drz", "grip"),  # grip: +1 closes, -1 opens
+    motion_channels=(0, 1, 2, 3, 4, 5),
+    gripper_channels=(6,),
+    hold_action=(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0),
+    version=2,  # 1: the 66-d layout of robosuite's proprio-state (joint velocities and accelerations) + object poses
+)
+
+# Retired: the first Panda layout (robosuite's 50-d proprio-state, then the object slots), which bundles named
+# "panda-robosuite" before embodiments had versions. Kept to read the data collected with it; bundles naming it
+# are refused.
+PANDA_ROBOSUITE_V1 = Embodiment(
+    name="panda-robosuite",
     obs_keys=(
         ("robot0_joint_pos", 7),
         ("robot0_joint_pos_cos", 7),
@@ -92,10 +131,11 @@ PANDA_ROBOSUITE = Embodiment(
         ("object_b_quat", 4),
         ("articulation", 2),
     ),
-    act_names=("dx", "dy", "dz", "drx", "dry", "drz", "grip"),  # grip: +1 closes, -1 opens
-    motion_channels=(0, 1, 2, 3, 4, 5),
-    gripper_channels=(6,),
-    hold_action=(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0),
+    act_names=PANDA_ROBOSUITE.act_names,
+    motion_channels=PANDA_ROBOSUITE.motion_channels,
+    gripper_channels=PANDA_ROBOSUITE.gripper_channels,
+    hold_action=PANDA_ROBOSUITE.hold_action,
+    version=1,
 )
 
 POINT_MASS = Embodiment(
@@ -108,6 +148,55 @@ POINT_MASS = Embodiment(
 )
 
 EMBODIMENTS = {e.name: e for e in (SAWYER_METAWORLD, PANDA_ROBOSUITE, POINT_MASS)}  # which simulator: envs/registry.py
+
+
+class EmbodimentMismatch(ValueError):
+    """Observations laid out for one embodiment version offered to a model or robot expecting another."""
+
+
+def parse_key(key: str) -> tuple[str, int]:
+    """ "panda-robosuite/2" -> ("panda-robosuite", 2); a name without a version is version 1."""
+    name, _, version = str(key).partition("/")
+    if version and not version.isdigit():
+        raise EmbodimentMismatch(f"embodiment {key!r}: the version after '/' must be a number")
+    return name, int(version or 1)
+
+
+def _layout(obs_keys) -> list[tuple[str, int]]:
+    return [(k["key"], int(k["dim"])) if isinstance(k, dict) else (k[0], int(k[1])) for k in obs_keys]
+
+
+def check_spec(spec: dict) -> None:
+    """A spec naming one of this package's embodiments must name its current version and carry its layout
+    (EmbodimentMismatch names both). Specs of other robots (generic, a user's own) are not checked."""
+    name, version = parse_key(spec.get("embodiment", "generic"))
+    ours = EMBODIMENTS.get(name)
+    if ours is None:
+        return
+    theirs = _layout(spec.get("obs_keys") or [])
+    if version != ours.version:
+        raise EmbodimentMismatch(
+            f"made for {name}/{version} ({sum(d for _, d in theirs)}-d observation), but this package's {name} is "
+            f"{ours.key} ({ours.obs_dim}-d: {', '.join(k for k, _ in ours.obs_keys)}): the observations differ; "
+            f"train on demonstrations collected for {ours.key}"
+        )
+    if theirs != list(ours.obs_keys):
+        pairs = enumerate(zip(theirs, ours.obs_keys, strict=False))
+        diff = next((i for i, (a, b) in pairs if a != b), min(len(theirs), len(ours.obs_keys)))
+        raise EmbodimentMismatch(
+            f"names {ours.key} but its obs_keys disagree with that version's from slot {diff} "
+            f"({theirs[diff : diff + 2]} against {list(ours.obs_keys[diff : diff + 2])})"
+        )
+
+
+def check_robot(spec: dict, expected: str) -> None:
+    """The robot produces observations for embodiment `expected` (name/version): refuse a spec naming another."""
+    served, produced = parse_key(spec.get("embodiment", "generic")), parse_key(expected)
+    if served != produced:
+        raise EmbodimentMismatch(
+            f"the server's model is for {served[0]}/{served[1]}, but this robot produces {produced[0]}/{produced[1]} "
+            "observations"
+        )
 
 
 def generic(obs_dim: int, act_dim: int, gripper_channels: tuple[int, ...] = ()) -> Embodiment:

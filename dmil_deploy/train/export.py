@@ -9,7 +9,7 @@ from typing import Any
 from dmil_deploy.algo.dmil import LevelParams
 from dmil_deploy.algo.networks import Hierarchy
 from dmil_deploy.deploy.bundle import Bundle, BundleError, build_spec, bundle_from_parts, code_version, write_bundle
-from dmil_deploy.deploy.embodiments import EMBODIMENTS, generic
+from dmil_deploy.deploy.embodiments import EMBODIMENTS, generic, parse_key
 from dmil_deploy.envs.registry import EMBODIMENT_OF
 from dmil_deploy.train.checkpoint import load_checkpoint
 
@@ -20,15 +20,17 @@ def spec_from_checkpoint(
     """The bundle spec for a checkpoint, and its hierarchy."""
     ckpt = load_checkpoint(checkpoint)
     if embodiment:
-        if embodiment not in EMBODIMENTS:
-            raise BundleError(f"unknown embodiment {embodiment!r}; known: {sorted(EMBODIMENTS)} (or leave it out)")
-        emb = EMBODIMENTS[embodiment]
+        name, version = parse_key(embodiment)
+        if name not in EMBODIMENTS or version != EMBODIMENTS[name].version:
+            known = sorted(e.key for e in EMBODIMENTS.values())
+            raise BundleError(f"unknown embodiment {embodiment!r}; known: {known} (or leave it out)")
+        emb = EMBODIMENTS[name]
     else:
         known = EMBODIMENT_OF.get(ckpt.extra.get("env") or ckpt.extra.get("suite", ""))
         emb = EMBODIMENTS[known] if known else generic(ckpt.obs_dim, ckpt.act_dim, gripper_channels)
     if emb.obs_dim != ckpt.obs_dim or len(emb.act_names) != ckpt.act_dim:
         raise BundleError(
-            f"embodiment {emb.name} has obs/act dims {emb.obs_dim}/{len(emb.act_names)} but the checkpoint "
+            f"embodiment {emb.key} has obs/act dims {emb.obs_dim}/{len(emb.act_names)} but the checkpoint "
             f"{ckpt.obs_dim}/{ckpt.act_dim}"
         )
     provenance = {

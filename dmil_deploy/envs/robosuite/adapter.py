@@ -8,26 +8,33 @@ reset share, so the same seed gives the same placement and different seeds diffe
 Actions (7-d, in [-1, 1]): [dx dy dz drx dry drz grip]. Position deltas are scaled by robosuite to 5 cm and
 rotation deltas (axis-angle, world/base frame) to 0.5 rad per unit; grip +1 closes the fingers, -1 opens them.
 
-Observation (66-d float32, the same layout for every task so one network serves the family):
+Observation (float32, one layout for every task so one network serves the family): the embodiment's
+(`PANDA_ROBOSUITE` in deploy/embodiments.py, version 2), every slot computed here from the simulator:
 
-    [0:50]   robot0_proprio-state, in robosuite's order:
-               [0:7] joint_pos  [7:14] joint_pos_cos  [14:21] joint_pos_sin  [21:28] joint_vel  [28:35] joint_acc
-               [35:38] eef_pos  [38:42] eef_quat  [42:46] eef_quat_site  [46:48] gripper_qpos  [48:50] gripper_qvel
-    [50:53]  object A position (world frame, m)
-    [53:57]  object A quaternion (x, y, z, w; robosuite's convention)
-    [57:60]  object B position
-    [60:64]  object B quaternion (x, y, z, w)
-    [64:66]  articulation scalars: [door hinge angle, door lever (latch) angle] in rad
+    robot0_joint_pos        the arm's 7 joint angles (rad)
+    robot0_eef_pos          the grip site's position (world frame, m)
+    robot0_eef_rot          the grip site's rotation matrix, row-major (a quaternion of the top-down hand sits at
+                            w = 0, where its sign flips from one step to the next)
+    robot0_gripper_qpos     the two finger joints (m); robot0_gripper_qvel their velocities (m/s)
+    object_a_pos / _quat    object A's position and quaternion (x, y, z, w; robosuite's convention)
+    object_a_to_eef_pos     the grip site's position minus object A's
+    object_b_*              the same for object B (zeros where a task has no object B)
+    articulation            [door hinge angle, door lever (latch) angle] in rad (zeros but in Door)
+    prev_action             the action executed at the previous step, clipped to [-1, 1] (the hold action, hand
+                            open, after a reset): it shows what the arm was doing, e.g. that the hand is closing
 
 Objects A / B per task (absolute poses read from the simulator: the `*_to_robot0_eef_*` observables are zeros
 in the first observation after a reset in PickPlace and NutAssembly, so they are not used):
 
-    Lift               A = the cube                  B = zeros                               articulation = zeros
-    Stack              A = cubeA (picked up)         B = cubeB (the base)                    articulation = zeros
-    PickPlaceCan       A = the can                   B = the can's target quadrant of bin 2  articulation = zeros
+    Lift               A = the cube                  B = none
+    Stack              A = cubeA (picked up)         B = cubeB (the base)
+    PickPlaceCan       A = the can                   B = the can's target quadrant of bin 2
                                                          (fixed; centre at bin height, quat identity)
-    Door               A = the lever (latch body)    B = the door panel (door body)          articulation = hinge, lever
-    NutAssemblySquare  A = the square nut            B = the square peg (fixed)              articulation = zeros
+    Door               A = the lever (latch body)    B = the door panel (door body)
+    NutAssemblySquare  A = the square nut            B = the square peg (fixed)
+
+Version 1 of the embodiment (66-d: robosuite's proprio-state with joint velocities and accelerations, then the
+object poses) is what the first Panda bundles were trained on; a bundle that names it is refused.
 
 Success is robosuite's own `_check_success()`. The scripted experts are in `experts.py` (one class per task).
 """
@@ -44,10 +51,9 @@ from dmil_deploy.envs.robosuite.experts import EXPERTS
 
 TASKS = ("Lift", "Stack", "PickPlaceCan", "Door", "NutAssemblySquare")
 
-# The observation layout is the embodiment's (one place); robosuite's proprio-state fills the keys before object A.
-LAYOUT = PANDA_ROBOSUITE.slices
-PROPRIO_DIM = LAYOUT["object_a_pos"].start
+OBS_KEYS = PANDA_ROBOSUITE.obs_keys  # the layout is the embodiment's: `_obs` fills exactly these keys, in order
 OBS_DIM = PANDA_ROBOSUITE.obs_dim
+HOLD = np.array(PANDA_ROBOSUITE.hold_action)
 # The Panda family for meta-training: Lift held out (it shares reach / grasp / lift with the training tasks).
 SUITES = {"Panda5": {"train": ["Stack", "PickPlaceCan", "Door", "NutAssemblySquare"], "test": ["Lift"]}}
 
@@ -120,6 +126,11 @@ class RobosuiteAdapter:
         self.sim = self.env.sim
         self.site_id = self.env.robots[0].eef_site_id["right"]
         self.q7_addr = self.sim.model.get_joint_qpos_addr("robot0_joint7")
+        robot = self.env.robots[0]
+        self.joint_qpos_addrs = list(robot._ref_joint_pos_indexes)
+        self.finger_qpos_addrs = list(robot._ref_gripper_joint_pos_indexes["right"])
+        self.finger_qvel_addrs = list(robot._ref_gripper_joint_vel_indexes["right"])
+        self.prev_action = HOLD.copy()
         self._setup_task_refs()
         self.steps = 0
         self.expert = EXPERTS[task](self)
@@ -152,36 +163,56 @@ class RobosuiteAdapter:
         w, x, y, z = self.sim.data.body_xquat[body_id]
         return pos, np.array([x, y, z, w])
 
-    def _obs(self, raw: dict) -> np.ndarray:
-        out = np.zeros(self.obs_dim, dtype=np.float64)
-        out[:PROPRIO_DIM] = raw["robot0_proprio-state"]
-        out[LAYOUT["object_a_pos"]], out[LAYOUT["object_a_quat"]] = self.pose(self.a_id)
-        if self.b_id is not None:
-            out[LAYOUT["object_b_pos"]], out[LAYOUT["object_b_quat"]] = self.pose(self.b_id)
-        elif self.b_fixed is not None:
-            out[LAYOUT["object_b_pos"]], out[LAYOUT["object_b_quat"]] = self.b_fixed, (0.0, 0.0, 0.0, 1.0)
+    def slot_values(self) -> dict[str, np.ndarray]:
+        """Every observation slot, by key, from the simulator's current state."""
+        data = self.sim.data
+        eef = np.array(data.site_xpos[self.site_id])
+        values = {
+            "robot0_joint_pos": data.qpos[self.joint_qpos_addrs],
+            "robot0_eef_pos": eef,
+            "robot0_eef_rot": np.array(data.site_xmat[self.site_id]),
+            "robot0_gripper_qpos": data.qpos[self.finger_qpos_addrs],
+            "robot0_gripper_qvel": data.qvel[self.finger_qvel_addrs],
+            "articulation": np.zeros(2),
+            "prev_action": self.prev_action,
+        }
+        b_pose = self.pose(self.b_id) if self.b_id is not None else None
+        if self.b_fixed is not None:
+            b_pose = (self.b_fixed, np.array([0.0, 0.0, 0.0, 1.0]))
+        for slot, pose in (("a", self.pose(self.a_id)), ("b", b_pose)):
+            pos, quat = pose if pose is not None else (None, None)
+            values[f"object_{slot}_pos"] = pos if pos is not None else np.zeros(3)
+            values[f"object_{slot}_quat"] = quat if quat is not None else np.zeros(4)
+            values[f"object_{slot}_to_eef_pos"] = eef - pos if pos is not None else np.zeros(3)
         if self.task == "Door":
-            hinge, lever = self.env.hinge_qpos_addr, self.env.handle_qpos_addr
-            out[LAYOUT["articulation"]] = self.sim.data.qpos[hinge], self.sim.data.qpos[lever]
-        return out.astype(np.float32)
+            values["articulation"] = np.array(
+                [data.qpos[self.env.hinge_qpos_addr], data.qpos[self.env.handle_qpos_addr]]
+            )
+        return values
+
+    def _obs(self) -> np.ndarray:
+        values = self.slot_values()
+        return np.concatenate([np.asarray(values[key], np.float64).reshape(dim) for key, dim in OBS_KEYS]).astype(
+            np.float32
+        )
 
     # ------------------------------------------------------------------ EnvAdapter
 
     def reset(self, seed: int) -> np.ndarray:
         # The placement samplers and the robot's init noise hold a reference to `env.rng`: re-seed it in place.
         self.env.rng.bit_generator.state = np.random.default_rng(int(seed)).bit_generator.state
-        raw = self.env.reset()
-        self.steps = 0
+        self.env.reset()
+        self.steps, self.prev_action = 0, HOLD.copy()
         self.expert.reset()
-        return self._obs(raw)
+        return self._obs()
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, bool]:
         if self.steps >= self.max_steps:
             raise RuntimeError(f"{self.task}: episode is over ({self.max_steps} steps); reset first")
         act = np.clip(np.asarray(action, dtype=np.float64).reshape(self.act_dim), -1.0, 1.0)
-        raw, _, _, _ = self.env.step(act)
-        self.steps += 1
-        return self._obs(raw), bool(self.env._check_success())
+        self.env.step(act)
+        self.steps, self.prev_action = self.steps + 1, act
+        return self._obs(), bool(self.env._check_success())
 
     def expert_action(self, obs: np.ndarray) -> np.ndarray:
         del obs  # the scripted expert reads the simulator

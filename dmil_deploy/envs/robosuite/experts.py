@@ -1,13 +1,16 @@
 """The scripted experts of the Panda tasks, one class per task (`EXPERTS`), apart from the adapter they read.
 
 Each expert reads the simulator through its adapter (object poses, the grip site) and keeps a phase state machine,
-cleared by `reset()` (the adapter calls it on every episode reset). They P-control the grip site position,
+cleared by `reset()` (the adapter calls it on every episode reset). Every phase ends on a condition the
+observation shows (a position reached, the fingers settled), not on a count of steps the observation cannot
+show: closing ends when both fingers have stopped (closed on the object), opening when they have stopped open.
+A step count remains only as a fallback bound on each phase. They P-control the grip site position,
 `clip(10 * (target - eef))` (plus a small I term near fine targets: joint friction otherwise leaves a few-mm offset
 once the commanded delta gets small), and its orientation by the axis-angle error `log(R_target R_site^T)`; the
 fingers close along the x-axis of the grip site (`robot0_eef_quat_site`) and its z-axis is the approach direction.
 Recipes:
 
-    Lift               top-down over the cube (closing yaw along a cube face), descend, close 12 steps, lift 20 cm
+    Lift               top-down over the cube (closing yaw along a cube face), descend, close, lift 20 cm
     Stack              pick A as in Lift (fingers opened across A->B when B is close), lift, carry with the A->B
                        offset, lower A to 4 mm above B, open, back off
     PickPlaceCan       pick the can top-down, lift to z = 1.0, carry to 6 cm inside the quadrant's robot-side corner
@@ -37,6 +40,8 @@ NUT_MIN_YAW = np.radians(105.0)
 Q7_SAFE = 2.5  # rad; the Panda's wrist joint stops at +-2.9
 Q7_STOP = 2.75  # rad; the nut's carrying turn stops here
 Q7_PER_YAW = 1.2  # measured: q7 moves ~1.15 rad the other way per rad of top-down hand yaw
+SETTLED = 0.01  # rad/s: both finger joints slower than this have stopped (closed on the object, or fully open)
+GRIP_MIN, GRIP_MAX = 3, 25  # steps a closing or opening phase lasts at least (to start moving) and at most
 
 
 class PandaExpert:
@@ -62,6 +67,12 @@ class PandaExpert:
     def goto(self, phase: int) -> None:
         self.phase, self.phase_t = phase, 0
         self.ierr = np.zeros(3)
+
+    def fingers_settled(self) -> bool:
+        """The fingers have stopped moving since this phase began commanding them (the observation's finger
+        velocities show it), or the phase has lasted GRIP_MAX steps."""
+        qvel = self.sim.data.qvel[self.adapter.finger_qvel_addrs]
+        return (self.phase_t >= GRIP_MIN and float(np.abs(qvel).max()) < SETTLED) or self.phase_t >= GRIP_MAX
 
     def eef(self) -> np.ndarray:
         return np.array(self.sim.data.site_xpos[self.adapter.site_id])
@@ -117,7 +128,7 @@ class PandaExpert:
             else:
                 return self.act(target, r_grasp, OPEN, integ=True)
         if self.phase == 2:  # close in place
-            if self.phase_t >= 12:
+            if self.fingers_settled():
                 self.goto(3)
                 return None
             return self.act(self.hold, r_grasp, CLOSE)
@@ -175,7 +186,7 @@ class StackExpert(PandaExpert):
             else:
                 return self.act(eef + goal_a - a_pos, r, CLOSE)
         if self.phase == 5:  # release
-            if self.phase_t >= 10:
+            if self.fingers_settled():
                 self.goto(6)
             else:
                 return self.act(self.hold, r, OPEN)
@@ -204,7 +215,7 @@ class PickPlaceCanExpert(PandaExpert):
             else:
                 return self.act(drop, r, CLOSE)
         if self.phase == 4:  # release
-            if self.phase_t >= 10:
+            if self.fingers_settled():
                 self.goto(5)
             else:
                 return self.act(self.hold, r, OPEN)
@@ -251,7 +262,7 @@ class DoorExpert(PandaExpert):
                 return self.act(target, r, OPEN)
         if self.phase == 2:  # close
             target, r = pose(lever, np.zeros(3))
-            if self.phase_t >= 10:
+            if self.fingers_settled():
                 self.goto(3)
             else:
                 return self.act(target, r, CLOSE)
@@ -335,7 +346,7 @@ class NutAssemblySquareExpert(PandaExpert):
             else:
                 return self.act(eef + goal - n_pos, r, CLOSE, integ=True)
         if self.phase == 5:  # release
-            if self.phase_t >= 8:
+            if self.fingers_settled():
                 self.goto(6)
             else:
                 return self.act(self.hold, r, OPEN)
