@@ -148,6 +148,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         tasks = load_split(args.data, "train", names)
         act_bounds = (manifest["act_low"], manifest["act_high"]) if "act_low" in manifest else None
         extra = {"data": str(args.data), "suite": manifest.get("suite", "custom"), "env": manifest.get("env")}
+        extra["embodiment"] = manifest.get("embodiment")  # the layout the data was collected in (None before versions)
         trainer = Trainer(
             cfg,
             tasks,

@@ -23,6 +23,7 @@ from pathlib import Path
 
 from dmil_deploy.data.demos import Demo, Normalizer
 from dmil_deploy.data.format import read_task_file, write_task_file
+from dmil_deploy.deploy.embodiments import EMBODIMENTS
 from dmil_deploy.envs.registry import simulator
 from dmil_deploy.envs.rollout import DEMO_NOISE, DEMO_TRIM, SEED_BASE, SEED_BLOCK, SEED_RANGE, expert_demos
 
@@ -156,6 +157,7 @@ def merge_chunks(cfg: CollectConfig, root: Path, chunks: list[Chunk], split: dic
         "env": cfg.env,
         "suite": cfg.suite,
         "split": split,
+        "embodiment": EMBODIMENTS[simulator(cfg.env).embodiment].key,  # the observation layout it was collected in
         "obs_dim": int(sample.observations.shape[1]),
         "act_dim": int(sample.actions.shape[1]),
         **adapter_info,

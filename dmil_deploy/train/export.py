@@ -28,10 +28,13 @@ def spec_from_checkpoint(
     else:
         known = EMBODIMENT_OF.get(ckpt.extra.get("env") or ckpt.extra.get("suite", ""))
         emb = EMBODIMENTS[known] if known else generic(ckpt.obs_dim, ckpt.act_dim, gripper_channels)
+    collected_for = ckpt.extra.get("embodiment")
+    if collected_for and collected_for != emb.key and emb.name != "generic":
+        raise BundleError(f"{checkpoint} was trained on data collected for {collected_for}, not {emb.key}")
     if emb.obs_dim != ckpt.obs_dim or len(emb.act_names) != ckpt.act_dim:
         raise BundleError(
             f"embodiment {emb.key} has obs/act dims {emb.obs_dim}/{len(emb.act_names)} but the checkpoint "
-            f"{ckpt.obs_dim}/{ckpt.act_dim}"
+            f"{ckpt.obs_dim}/{ckpt.act_dim} (data collected with another version of its layout? collect it again)"
         )
     provenance = {
         "suite": ckpt.extra.get("suite"),
