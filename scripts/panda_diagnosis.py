@@ -67,6 +67,24 @@ def previous_actions(actions: np.ndarray) -> np.ndarray:
     return np.concatenate([START_ACTION[None], actions[:-1]], axis=0)
 
 
+def first_layout_adapter(task: str):
+    """The robosuite adapter, observing in the first layout (panda-robosuite/1) that data/Panda5 was collected in:
+    robosuite's 50-d proprio-state, then object A and B poses and the articulation scalars."""
+    from dmil_deploy.envs.robosuite.adapter import RobosuiteAdapter
+
+    class FirstLayout(RobosuiteAdapter):
+        obs_dim = V1.obs_dim
+
+        def _obs(self) -> np.ndarray:
+            values = self.slot_values()
+            values.update(self.env._get_observations(force_update=True))  # the proprio-state's parts, by key
+            return np.concatenate([np.asarray(values[k], np.float64).reshape(d) for k, d in V1.obs_keys]).astype(
+                np.float32
+            )
+
+    return FirstLayout(task)
+
+
 class FeatureAdapter:
     """A robosuite adapter whose observations are one choice's features (it remembers the last action)."""
 
@@ -94,7 +112,7 @@ class FeatureAdapter:
 
 def run_one(job: tuple) -> dict:
     """Train single-task BC on one task with one observation choice, then roll it out."""
-    data, task, choice, steps, episodes, out_dir = job
+    data, task, choice, steps, episodes, out_dir, first_layout = job
     os.environ["OMP_NUM_THREADS"] = "1"
     import torch
 
@@ -113,12 +131,13 @@ def run_one(job: tuple) -> dict:
         for d in read_task_file(Path(data) / "train" / f"{task}.npz")
     ]
     cfg = make_config("cpu", variant="bc", tasks_per_step=1, steps=steps, seed=0)
-    run = Path(out_dir) / f"{task}-{choice}"
+    run = Path(out_dir) / f"{task}-{choice}-{steps}"
     start = time.perf_counter()
     Trainer(cfg, {task: demos}, out_dir=run, control_rate_hz=20.0, progress=False).train()
     train_s = time.perf_counter() - start
     policy = base_policy(bundle_from_checkpoint(run), "numpy")
-    adapter = FeatureAdapter(SIMULATORS["robosuite"].make_adapter(task), choice)
+    env = first_layout_adapter(task) if first_layout else SIMULATORS["robosuite"].make_adapter(task)
+    adapter = FeatureAdapter(env, choice)
     rows = [run_episode(adapter, policy, eval_seed(i)) for i in range(episodes)]
     adapter.close()
     return {
@@ -153,7 +172,11 @@ def main() -> None:
     unknown = [c for c in choices if c not in CHOICES]
     if unknown:
         sys.exit(f"unknown choice(s) {unknown}; choose from {list(CHOICES)}")
-    jobs = [(args.data, t, c, args.steps, args.episodes, args.runs) for t in tasks for c in choices]
+    layout = manifest.get("embodiment", V1.key)  # data collected before embodiment versions is the first layout
+    first_layout = layout == V1.key
+    if not first_layout and choices != ["as-collected"]:
+        sys.exit(f"{args.data} was collected for {layout}: only --choices as-collected applies to it")
+    jobs = [(args.data, t, c, args.steps, args.episodes, args.runs, first_layout) for t in tasks for c in choices]
     results = []
     with ProcessPoolExecutor(args.workers) as pool:
         for r in pool.map(run_one, jobs):
@@ -162,6 +185,7 @@ def main() -> None:
                   f"({r['train_seconds']:.0f} s training, {r['seconds']:.0f} s in all)", flush=True)  # fmt: skip
     out = {
         "data": args.data,
+        "embodiment": layout,
         "protocol": {
             "method": "single-task BC (variant bc, cpu preset, one task per batch, no adaptation)",
             "steps": args.steps,
