@@ -319,4 +319,4 @@ def test_a_spec_with_keys_this_version_does_not_know_still_loads(bundle_dir, tmp
     np.testing.assert_array_equal(adapt(load_bundle(newer), [demo]).act_batch(demo.observations)[0], expected)
     for name in ("metaworld-ml10", "metaworld-ml45", "panda"):
         shipped = load_bundle(Path(__file__).resolve().parents[1] / "bundles" / name)
-        assert shipped.obs_dim in (39, 66) and shipped.limits.obs_low.shape == (shipped.obs_dim,)
+        assert shipped.obs_dim in (39, PANDA_ROBOSUITE.obs_dim) and shipped.limits.obs_low.shape == (shipped.obs_dim,)

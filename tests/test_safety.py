@@ -32,7 +32,7 @@ from server_harness import ServerProcess, act_err, act_ok, http, multipart, npz_
 from dmil_deploy.algo.config import make_config
 from dmil_deploy.client import open_session
 from dmil_deploy.deploy.bundle import initialised_bundle, load_bundle
-from dmil_deploy.deploy.embodiments import generic
+from dmil_deploy.deploy.embodiments import PANDA_ROBOSUITE, generic
 from dmil_deploy.deploy.runtime import AdaptSettings, InputError, adapt, base_policy
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -173,7 +173,7 @@ def test_a_spec_replies_carry_the_observation_range_and_limits(mw_server) -> Non
     session.close()
     for s in (spec, mw_server.client.spec("arm-spec-a")):
         low, high = np.array(s["obs_limits"]["low"]), np.array(s["obs_limits"]["high"])
-        assert len(low) == s["obs_dim"] == 66 and (low <= np.array(s["obs_bounds"]["low"])).all()
+        assert len(low) == s["obs_dim"] == PANDA_ROBOSUITE.obs_dim and (low <= np.array(s["obs_bounds"]["low"])).all()
         assert (high >= np.array(s["obs_bounds"]["high"])).all()
 
 
@@ -189,7 +189,9 @@ def random_finite_float32(rng: np.random.Generator, n: int, dim: int) -> np.ndar
     return bits
 
 
-@pytest.mark.parametrize(("model", "obs_dim", "act_dim"), [("metaworld-ml45", 39, 4), ("panda", 66, 7)])
+@pytest.mark.parametrize(
+    ("model", "obs_dim", "act_dim"), [("metaworld-ml45", 39, 4), ("panda", PANDA_ROBOSUITE.obs_dim, 7)]
+)
 def test_b_acts_are_finite_and_in_bounds_for_every_finite_observation(mw_server, model, obs_dim, act_dim) -> None:
     robot = f"arm-b-{model}"
     mw_server.client.register(robot, model=model)

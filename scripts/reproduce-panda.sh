@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# Every robosuite Panda number in docs/results.md, in the order it was produced (2 cores: each step fills both).
+# Usage: scripts/reproduce-panda.sh [section...]   sections: diagnosis data bc dmil bundle
+#   diagnosis  single-task BC per training task on the first Panda layout (data/Panda5, panda-robosuite/1),
+#              collected before the layout and the experts changed: at commit 79363c1,
+#              `dmil collect robosuite --suite Panda5 --out data/Panda5 --workers 1` collects it again
+#   data       Panda5 in panda-robosuite/2, with the experts whose grasp and release end on the fingers settling
+#   bc         single-task BC per training task on that data (the imitation ceiling)
+#   dmil       DMIL on it, evaluated with the paper's protocol (meta-train and held-out Lift, k = 1 and 3)
+#   bundle     the shipped bundles/panda from that run
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export OMP_NUM_THREADS=1
+DMIL=.venv/bin/dmil
+PY=.venv/bin/python
+
+diagnosis() {
+  $PY scripts/panda_diagnosis.py --data data/Panda5 --out docs/results/panda-diagnosis.json
+  $PY scripts/panda_diagnosis.py --data data/Panda5 --out docs/results/panda-diagnosis-budget.json \
+    --tasks Stack,NutAssemblySquare --choices prev-action --steps 15000
+}
+data() {
+  $DMIL collect robosuite --suite Panda5 --out data/Panda5-v2 --demos-per-task 200 --workers 2
+}
+bc() {
+  $PY scripts/panda_diagnosis.py --data data/Panda5-v2 --out docs/results/panda-v2-single-task-bc.json \
+    --choices as-collected
+}
+dmil() {
+  $DMIL train --data data/Panda5-v2 --out runs/panda5-v2-dmil --tasks-per-step 4
+  $DMIL evaluate runs/panda5-v2-dmil --data data/Panda5-v2 --out docs/results/panda5-v2-dmil.json --workers 2
+}
+bundle() {
+  $DMIL export runs/panda5-v2-dmil --out bundles/panda --name panda
+}
+
+for section in "${@:-diagnosis data bc dmil bundle}"; do
+  for s in $section; do "$s"; done
+done
