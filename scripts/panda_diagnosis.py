@@ -162,11 +162,16 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=3000, help="BC training steps per run (default: 3000)")
     parser.add_argument("--episodes", type=int, default=20, help="evaluation episodes per run (default: 20)")
     parser.add_argument("--workers", type=int, default=2, help="parallel runs, one thread each (default: 2)")
+    parser.add_argument(
+        "--measure-held-out",
+        action="store_true",
+        help="allow held-out tasks in --tasks: only to measure them once, after every choice is made",
+    )
     args = parser.parse_args()
     manifest = json.loads((Path(args.data) / "manifest.json").read_text())
     tasks = args.tasks.split(",") if args.tasks else manifest["split"]["train"]
     held_out = sorted(set(tasks) & set(manifest["split"].get("test", [])))
-    if held_out:
+    if held_out and not args.measure_held_out:
         sys.exit(f"{held_out} are held out in {args.data}: the diagnosis looks at training tasks only")
     choices = args.choices.split(",")
     unknown = [c for c in choices if c not in CHOICES]
@@ -192,6 +197,7 @@ def main() -> None:
             "episodes": args.episodes,
             "seeds": "evaluation range (envs/rollout.py eval_seed 0..episodes-1)",
             "tasks": tasks,
+            "held_out_measured": held_out,
         },
         "results": results,
     }

@@ -4,8 +4,6 @@ import json
 import pickle
 import re
 import shutil
-import subprocess
-import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -14,6 +12,7 @@ import onnxruntime as ort
 import pytest
 import torch
 from safetensors.torch import load_file, save_file
+from server_harness import ServerProcess
 
 from dmil_deploy.algo.config import make_config
 from dmil_deploy.algo.dmil import hierarchy_actions
@@ -150,11 +149,11 @@ def test_a_bundle_for_another_layout_of_its_embodiment_is_refused(tmp_path) -> N
     mismatch = rf"made for panda-robosuite/1 \(66-d observation\), but this package's .* is {PANDA_ROBOSUITE.key}"
     with pytest.raises(BundleError, match=mismatch):
         load_bundle(path)
-    server = subprocess.run(
-        [sys.executable, "-m", "server.cli", "--bundle", str(path), "--state-dir", str(tmp_path / "state")],
-        capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
-    assert server.returncode != 0 and re.search(mismatch, server.stderr), server.stderr[-2000:]
+    server = ServerProcess([str(path)], tmp_path / "state")  # loopback only
+    with pytest.raises(RuntimeError, match="dmil-server exited") as exited:
+        server.wait_ready(timeout=60)
+    server.log.close()
+    assert re.search(mismatch, str(exited.value)), str(exited.value)[-2000:]
     swapped = list(PANDA_ROBOSUITE.obs_keys)
     swapped[0], swapped[1] = swapped[1], swapped[0]
     relabelled = replace(PANDA_ROBOSUITE, obs_keys=tuple(swapped))
