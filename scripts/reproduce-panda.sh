@@ -15,16 +15,19 @@ DMIL=.venv/bin/dmil
 PY=.venv/bin/python
 
 diagnosis() {
-  $PY scripts/panda_diagnosis.py --data data/Panda5 --out docs/results/panda-diagnosis.json
-  $PY scripts/panda_diagnosis.py --data data/Panda5 --out docs/results/panda-diagnosis-budget.json \
+  $PY scripts/panda_diagnosis.py --data data/Panda5 --out docs/results/panda-diagnosis/v1-observation.json
+  $PY scripts/panda_diagnosis.py --data data/Panda5 --out docs/results/panda-diagnosis/v1-budget.json \
     --tasks Stack,NutAssemblySquare --choices prev-action --steps 15000
 }
 data() {
   $DMIL collect robosuite --suite Panda5 --out data/Panda5-v2 --demos-per-task 200 --workers 2
 }
 bc() {
-  $PY scripts/panda_diagnosis.py --data data/Panda5-v2 --out docs/results/panda-v2-single-task-bc.json \
+  $PY scripts/panda_diagnosis.py --data data/Panda5-v2 --out docs/results/panda-diagnosis/v2-single-task-bc.json \
     --choices as-collected
+  # the held-out task, measured once after the observation and the experts were fixed
+  $PY scripts/panda_diagnosis.py --data data/Panda5-v2 --out docs/results/panda-diagnosis/v2-single-task-bc-lift.json \
+    --choices as-collected --tasks Lift --measure-held-out --workers 1
 }
 dmil() {
   $DMIL train --data data/Panda5-v2 --out runs/panda5-v2-dmil --tasks-per-step 4
