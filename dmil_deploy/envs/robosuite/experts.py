@@ -5,9 +5,11 @@ cleared by `reset()` (the adapter calls it on every episode reset). Every phase 
 observation shows (a position reached, the fingers settled), not on a count of steps the observation cannot
 show: closing ends when both fingers have stopped (closed on the object), opening when they have stopped open.
 A step count remains only as a fallback bound on each phase. They P-control the grip site position,
-`clip(10 * (target - eef))` (plus a small I term near fine targets: joint friction otherwise leaves a few-mm offset
-once the commanded delta gets small), and its orientation by the axis-angle error `log(R_target R_site^T)`; the
-fingers close along the x-axis of the grip site (`robot0_eef_quat_site`) and its z-axis is the approach direction.
+`clip(10 * (target - eef))`, and its orientation by the axis-angle error `log(R_target R_site^T)`; the fingers
+close along the x-axis of the grip site (`robot0_eef_quat_site`) and its z-axis is the approach direction. There
+is no integral term: its accumulated error is a state the observation cannot show, and without it single-task BC
+imitated Stack better (0.65 against 0.40 of 20 episodes, docs/results.md) while every expert still solved seeds
+0-49.
 Recipes:
 
     Lift               top-down over the cube (closing yaw along a cube face), descend, close, lift 20 cm
@@ -34,7 +36,6 @@ if TYPE_CHECKING:
 
 POS_GAIN = 10.0
 ROT_GAIN = 2.0
-POS_I_GAIN = 1.0
 OPEN, CLOSE = -1.0, 1.0
 NUT_MIN_YAW = np.radians(105.0)
 Q7_SAFE = 2.5  # rad; the Panda's wrist joint stops at +-2.9
@@ -45,7 +46,7 @@ GRIP_MIN, GRIP_MAX = 3, 25  # steps a closing or opening phase lasts at least (t
 
 
 class PandaExpert:
-    """The shared machinery: phases, P(+I) control of the grip site, and the top-down pick."""
+    """The shared machinery: phases, P control of the grip site, and the top-down pick."""
 
     def __init__(self, adapter: RobosuiteAdapter) -> None:
         self.adapter, self.env, self.sim = adapter, adapter.env, adapter.sim
@@ -66,7 +67,6 @@ class PandaExpert:
 
     def goto(self, phase: int) -> None:
         self.phase, self.phase_t = phase, 0
-        self.ierr = np.zeros(3)
 
     def fingers_settled(self) -> bool:
         """The fingers have stopped moving since this phase began commanding them (the observation's finger
@@ -83,18 +83,10 @@ class PandaExpert:
     def rot_err(self, r_target: np.ndarray) -> float:
         return float(np.linalg.norm(log_rot(r_target @ self.eef_rot().T)))
 
-    def act(
-        self, target: np.ndarray, r_target: np.ndarray | None, grip: float, integ: bool = False, rot_max: float = 1.0
-    ) -> np.ndarray:
-        """P(+I) control of the grip site to `target` / `r_target`. The I term (reset on every phase change)
-        removes the few-mm offset joint friction leaves when the commanded delta gets small."""
-        err = target - self.eef()
+    def act(self, target: np.ndarray, r_target: np.ndarray | None, grip: float, rot_max: float = 1.0) -> np.ndarray:
+        """P control of the grip site to `target` / `r_target`."""
         a = np.zeros(7)
-        a[:3] = POS_GAIN * err
-        if integ and np.linalg.norm(err) < 0.02:
-            self.ierr = self.ierr + err
-            a[:3] += POS_I_GAIN * self.ierr
-        a[:3] = np.clip(a[:3], -1.0, 1.0)
+        a[:3] = np.clip(POS_GAIN * (target - self.eef()), -1.0, 1.0)
         if r_target is not None:
             a[3:6] = np.clip(ROT_GAIN * log_rot(r_target @ self.eef_rot().T), -rot_max, rot_max)
         a[6] = grip
@@ -119,14 +111,14 @@ class PandaExpert:
             ) or self.phase_t > 60:
                 self.goto(1)
             else:
-                return self.act(target, r_grasp, OPEN, integ=True)
+                return self.act(target, r_grasp, OPEN)
         if self.phase == 1:  # straight down
             target = np.array([obj_pos[0], obj_pos[1], z_grasp])
             if np.linalg.norm(target - eef) < 0.008 or self.phase_t > 40:
                 self.goto(2)
                 self.hold = eef.copy()
             else:
-                return self.act(target, r_grasp, OPEN, integ=True)
+                return self.act(target, r_grasp, OPEN)
         if self.phase == 2:  # close in place
             if self.fingers_settled():
                 self.goto(3)
@@ -334,9 +326,9 @@ class NutAssemblySquareExpert(PandaExpert):
                 self.lifted = True  # once clear, carry on even if the nut sags a little
             if not self.lifted:  # straight up (turning slowly)
                 up = np.array([self.hold[0], self.hold[1], eef[2] + table_z + 0.18 - n_pos[2]])
-                return self.act(up, r, CLOSE, integ=True, rot_max=0.3)
+                return self.act(up, r, CLOSE, rot_max=0.3)
             if np.linalg.norm((goal - n_pos)[:2]) > 0.005 or self.rot_err(r) > 0.1:
-                return self.act(eef + goal - n_pos, r, CLOSE, integ=True, rot_max=0.3)
+                return self.act(eef + goal - n_pos, r, CLOSE, rot_max=0.3)
             self.goto(4)
         if self.phase == 4:  # lower around the peg
             goal = np.array([peg[0], peg[1], table_z + 0.03])
@@ -344,7 +336,7 @@ class NutAssemblySquareExpert(PandaExpert):
                 self.goto(5)
                 self.hold = eef.copy()
             else:
-                return self.act(eef + goal - n_pos, r, CLOSE, integ=True)
+                return self.act(eef + goal - n_pos, r, CLOSE)
         if self.phase == 5:  # release
             if self.fingers_settled():
                 self.goto(6)
