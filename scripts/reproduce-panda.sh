@@ -5,6 +5,8 @@
 #              collected before the layout and the experts changed: at commit 79363c1,
 #              `dmil collect robosuite --suite Panda5 --out data/Panda5 --workers 1` collects it again
 #   data       Panda5 in panda-robosuite/2, with the experts whose grasp and release end on the fingers settling
+#              and that have no integral term (the results named v2-integral-term-* were measured on data collected
+#              with the integral term still in: `scripts/reproduce-panda.sh data bc dmil` at commit ea5ef96)
 #   bc         single-task BC per training task on that data (the imitation ceiling)
 #   dmil       DMIL on it, evaluated with the paper's protocol (meta-train and held-out Lift, k = 1 and 3)
 #   bundle     the shipped bundles/panda from that run
@@ -15,26 +17,28 @@ DMIL=.venv/bin/dmil
 PY=.venv/bin/python
 
 diagnosis() {
-  $PY scripts/panda_diagnosis.py --data data/Panda5 --out docs/results/panda-diagnosis/v1-observation.json
-  $PY scripts/panda_diagnosis.py --data data/Panda5 --out docs/results/panda-diagnosis/v1-budget.json \
-    --tasks Stack,NutAssemblySquare --choices prev-action --steps 15000
+  $PY scripts/panda_diagnosis.py --data data/Panda5 --runs runs/panda-v1-bc \
+    --out docs/results/panda-diagnosis/v1-observation.json
+  $PY scripts/panda_diagnosis.py --data data/Panda5 --runs runs/panda-v1-bc \
+    --out docs/results/panda-diagnosis/v1-budget.json --tasks Stack,NutAssemblySquare --choices prev-action --steps 15000
 }
 data() {
   $DMIL collect robosuite --suite Panda5 --out data/Panda5-v2 --demos-per-task 200 --workers 2
 }
 bc() {
-  $PY scripts/panda_diagnosis.py --data data/Panda5-v2 --out docs/results/panda-diagnosis/v2-single-task-bc.json \
-    --choices as-collected
+  $PY scripts/panda_diagnosis.py --data data/Panda5-v2 --runs runs/panda-v2-bc \
+    --out docs/results/panda-diagnosis/v2-single-task-bc.json --choices as-collected
   # the held-out task, measured once after the observation and the experts were fixed
-  $PY scripts/panda_diagnosis.py --data data/Panda5-v2 --out docs/results/panda-diagnosis/v2-single-task-bc-lift.json \
-    --choices as-collected --tasks Lift --measure-held-out --workers 1
+  $PY scripts/panda_diagnosis.py --data data/Panda5-v2 --runs runs/panda-v2-bc \
+    --out docs/results/panda-diagnosis/v2-single-task-bc-lift.json --choices as-collected --tasks Lift \
+    --measure-held-out --workers 1
 }
 dmil() {
-  $DMIL train --data data/Panda5-v2 --out runs/panda5-v2-dmil --tasks-per-step 4
-  $DMIL evaluate runs/panda5-v2-dmil --data data/Panda5-v2 --out docs/results/panda5-v2-dmil.json --workers 2
+  $DMIL train --data data/Panda5-v2 --out runs/panda5-v2-dmil-noI --tasks-per-step 4
+  $DMIL evaluate runs/panda5-v2-dmil-noI --data data/Panda5-v2 --out docs/results/panda5-v2-dmil.json --workers 2
 }
 bundle() {
-  $DMIL export runs/panda5-v2-dmil --out bundles/panda --name panda
+  $DMIL export runs/panda5-v2-dmil-noI --out bundles/panda --name panda
 }
 
 for section in "${@:-diagnosis data bc dmil bundle}"; do
