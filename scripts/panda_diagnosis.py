@@ -73,14 +73,12 @@ def first_layout_adapter(task: str):
     from dmil_deploy.envs.robosuite.adapter import RobosuiteAdapter
 
     class FirstLayout(RobosuiteAdapter):
-        obs_dim = V1.obs_dim
+        obs_keys, obs_dim = V1.obs_keys, V1.obs_dim
 
-        def _obs(self) -> np.ndarray:
-            values = self.slot_values()
+        def slot_values(self) -> dict[str, np.ndarray]:
+            values = super().slot_values()
             values.update(self.env._get_observations(force_update=True))  # the proprio-state's parts, by key
-            return np.concatenate([np.asarray(values[k], np.float64).reshape(d) for k, d in V1.obs_keys]).astype(
-                np.float32
-            )
+            return values
 
     return FirstLayout(task)
 

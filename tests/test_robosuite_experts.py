@@ -9,6 +9,7 @@ pytest.importorskip("robosuite")
 
 from dmil_deploy.deploy.embodiments import PANDA_ROBOSUITE
 from dmil_deploy.envs.robosuite.adapter import OBS_DIM, TASKS, RobosuiteAdapter
+from dmil_deploy.envs.robosuite.rotations import quat_xyzw_to_mat
 from dmil_deploy.envs.rollout import ExpertPolicy, run_episode
 
 # Seeds every expert solved when measured (seeds 0..49 all succeeded); the bound leaves one failure of slack.
@@ -55,13 +56,7 @@ def _check_slots(ad: RobosuiteAdapter, obs: np.ndarray, prev_action: np.ndarray)
     got = _slots(obs)
     for key in ("robot0_joint_pos", "robot0_eef_pos", "robot0_gripper_qpos", "robot0_gripper_qvel"):
         np.testing.assert_allclose(got[key], raw[key], atol=1e-5, err_msg=key)
-    w_last = raw["robot0_eef_quat_site"]  # x, y, z, w
-    x, y, z, w = w_last
-    rot = np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])  # fmt: skip
+    rot = quat_xyzw_to_mat(raw["robot0_eef_quat_site"])
     np.testing.assert_allclose(got["robot0_eef_rot"].reshape(3, 3), rot, atol=1e-5)
     a, b = OBJECT_OBSERVABLES[ad.task]
     np.testing.assert_allclose(got["object_a_pos"], raw[f"{a}_pos"], atol=1e-5)

@@ -51,7 +51,7 @@ from dmil_deploy.envs.robosuite.experts import EXPERTS
 
 TASKS = ("Lift", "Stack", "PickPlaceCan", "Door", "NutAssemblySquare")
 
-OBS_KEYS = PANDA_ROBOSUITE.obs_keys  # the layout is the embodiment's: `_obs` fills exactly these keys, in order
+OBS_KEYS = PANDA_ROBOSUITE.obs_keys  # the layout is the embodiment's
 OBS_DIM = PANDA_ROBOSUITE.obs_dim
 HOLD = np.array(PANDA_ROBOSUITE.hold_action)
 # The Panda family for meta-training: Lift held out (it shares reach / grasp / lift with the training tasks).
@@ -92,6 +92,7 @@ def _quiet_robosuite() -> None:
 class RobosuiteAdapter:
     """One robosuite Panda task, a seeded placement per episode, with its scripted expert."""
 
+    obs_keys = OBS_KEYS  # what `_obs` fills, in order
     obs_dim = OBS_DIM
     act_dim = 7
     control_rate_hz = 20.0
@@ -163,6 +164,14 @@ class RobosuiteAdapter:
         w, x, y, z = self.sim.data.body_xquat[body_id]
         return pos, np.array([x, y, z, w])
 
+    def _pose_b(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Object B's pose: a body's, a fixed target's (quaternion identity), or None where the task has none."""
+        if self.b_id is not None:
+            return self.pose(self.b_id)
+        if self.b_fixed is not None:
+            return self.b_fixed, np.array([0.0, 0.0, 0.0, 1.0])
+        return None
+
     def slot_values(self) -> dict[str, np.ndarray]:
         """Every observation slot, by key, from the simulator's current state."""
         data = self.sim.data
@@ -176,14 +185,10 @@ class RobosuiteAdapter:
             "articulation": np.zeros(2),
             "prev_action": self.prev_action,
         }
-        b_pose = self.pose(self.b_id) if self.b_id is not None else None
-        if self.b_fixed is not None:
-            b_pose = (self.b_fixed, np.array([0.0, 0.0, 0.0, 1.0]))
-        for slot, pose in (("a", self.pose(self.a_id)), ("b", b_pose)):
-            pos, quat = pose if pose is not None else (None, None)
-            values[f"object_{slot}_pos"] = pos if pos is not None else np.zeros(3)
-            values[f"object_{slot}_quat"] = quat if quat is not None else np.zeros(4)
-            values[f"object_{slot}_to_eef_pos"] = eef - pos if pos is not None else np.zeros(3)
+        for slot, pose in (("a", self.pose(self.a_id)), ("b", self._pose_b())):
+            pos, quat = pose if pose is not None else (np.zeros(3), np.zeros(4))
+            values[f"object_{slot}_pos"], values[f"object_{slot}_quat"] = pos, quat
+            values[f"object_{slot}_to_eef_pos"] = eef - pos if pose is not None else np.zeros(3)
         if self.task == "Door":
             values["articulation"] = np.array(
                 [data.qpos[self.env.hinge_qpos_addr], data.qpos[self.env.handle_qpos_addr]]
@@ -192,9 +197,8 @@ class RobosuiteAdapter:
 
     def _obs(self) -> np.ndarray:
         values = self.slot_values()
-        return np.concatenate([np.asarray(values[key], np.float64).reshape(dim) for key, dim in OBS_KEYS]).astype(
-            np.float32
-        )
+        parts = [np.asarray(values[key], np.float64).reshape(dim) for key, dim in self.obs_keys]
+        return np.concatenate(parts).astype(np.float32)
 
     # ------------------------------------------------------------------ EnvAdapter
 
