@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Every robosuite Panda number in docs/results.md, in the order it was produced (2 cores: each step fills both).
-# Usage: scripts/reproduce-panda.sh [section...]   sections: diagnosis data bc dmil bundle
+# Usage: scripts/reproduce-panda.sh [section...]   sections: diagnosis data bc dmil family methods bundle
 #   diagnosis  single-task BC per training task on the first Panda layout (data/Panda5, panda-robosuite/1),
 #              collected before the layout and the experts changed: at commit 79363c1,
 #              `dmil collect robosuite --suite Panda5 --out data/Panda5 --workers 1` collects it again
@@ -9,7 +9,12 @@
 #              with the integral term still in: `scripts/reproduce-panda.sh data bc dmil` at commit ea5ef96)
 #   bc         single-task BC per training task on that data (the imitation ceiling)
 #   dmil       DMIL on it, evaluated with the paper's protocol (meta-train and held-out Lift, k = 1 and 3)
-#   bundle     the shipped bundles/panda from that run
+#   family     Panda9: seven training tasks, Lift and PickPlaceCereal held out. The chunks of the four tasks whose
+#              experts did not change (Lift, Stack, Door, NutAssemblySquare) are reused from data/Panda5-v2 where
+#              present: the same expert, seeds and noise give the same demos; PickPlaceCan's expert changed
+#   methods    the four methods on Panda9 (DMIL, MAML-BC, multi-task BC + fine-tune, multi-task EM + fine-tune),
+#              each trained with one thread, evaluated with the paper's protocol into docs/results/panda9-<method>.json
+#   bundle     the shipped bundles/panda from the Panda9 DMIL run
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export OMP_NUM_THREADS=1
@@ -37,10 +42,31 @@ dmil() {
   $DMIL train --data data/Panda5-v2 --out runs/panda5-v2-dmil-noI --tasks-per-step 4
   $DMIL evaluate runs/panda5-v2-dmil-noI --data data/Panda5-v2 --out docs/results/panda5-v2-dmil.json --workers 2
 }
+family() {
+  for split in train fewshot; do
+    for task in Lift Stack Door NutAssemblySquare; do
+      if [ -d "data/Panda5-v2/.chunks/$split/$task" ] && [ ! -d "data/Panda9/.chunks/$split/$task" ]; then
+        mkdir -p "data/Panda9/.chunks/$split" && cp -r "data/Panda5-v2/.chunks/$split/$task" "data/Panda9/.chunks/$split/"
+      fi
+    done
+  done
+  $DMIL collect robosuite --suite Panda9 --out data/Panda9 --demos-per-task 200 --workers 2
+}
+method() {  # method NAME [train flags...]
+  local name=$1; shift
+  $DMIL train --data data/Panda9 --out "runs/panda9-$name" --tasks-per-step 4 "$@"
+  $DMIL evaluate "runs/panda9-$name" --data data/Panda9 --out "docs/results/panda9-$name.json" --workers 2
+}
+methods() {
+  method dmil
+  method maml-bc --variant maml-bc
+  method bc --variant bc
+  method em --variant em
+}
 bundle() {
-  $DMIL export runs/panda5-v2-dmil-noI --out bundles/panda --name panda
+  $DMIL export runs/panda9-dmil --out bundles/panda --name panda
 }
 
-for section in "${@:-diagnosis data bc dmil bundle}"; do
+for section in "${@:-diagnosis data bc dmil family methods bundle}"; do
   for s in $section; do "$s"; done
 done

@@ -12,7 +12,8 @@ from dmil_deploy.envs.robosuite.adapter import OBS_DIM, TASKS, RobosuiteAdapter
 from dmil_deploy.envs.robosuite.rotations import quat_xyzw_to_mat
 from dmil_deploy.envs.rollout import ExpertPolicy, run_episode
 
-# Seeds every expert solved when measured (seeds 0..49 all succeeded); the bound leaves one failure of slack.
+# Seeds every expert solved when measured (of seeds 0..49 the Panda5 experts and Milk solved all, Bread 49,
+# Cereal 48, the round nut 46, none failing on these five); the bound leaves one failure of slack.
 EXPERT_SEEDS = (0, 1, 2, 3, 4)
 MIN_SUCCESSES = 4
 
@@ -38,8 +39,12 @@ OBJECT_OBSERVABLES = {
     "Lift": ("cube", None),
     "Stack": ("cubeA", "cubeB"),
     "PickPlaceCan": ("Can", None),
+    "PickPlaceMilk": ("Milk", None),
+    "PickPlaceBread": ("Bread", None),
+    "PickPlaceCereal": ("Cereal", None),
     "Door": ("latch", "door"),  # the lever's body (robosuite observes the handle's site, not the body)
     "NutAssemblySquare": ("SquareNut", None),
+    "NutAssemblyRound": ("RoundNut", None),
 }
 
 
@@ -66,6 +71,13 @@ def _check_slots(ad: RobosuiteAdapter, obs: np.ndarray, prev_action: np.ndarray)
     if b is not None:
         np.testing.assert_allclose(got["object_b_pos"], raw[f"{b}_pos"], atol=1e-5)
         np.testing.assert_allclose(got["object_b_to_eef_pos"], raw["robot0_eef_pos"] - raw[f"{b}_pos"], atol=1e-5)
+    elif ad.task.startswith("PickPlace"):  # B: the object's target quadrant, robosuite's own table of them
+        target = ad.env.target_bin_placements[ad.env.object_to_id[a.lower()]]
+        np.testing.assert_allclose(got["object_b_pos"], target, atol=1e-5)
+        np.testing.assert_allclose(got["object_b_to_eef_pos"], raw["robot0_eef_pos"] - target, atol=1e-5)
+    elif ad.task.startswith("NutAssembly"):  # B: the nut's own peg (peg1 takes the square nut, peg2 the round)
+        peg = ad.sim.data.body_xpos[ad.sim.model.body_name2id({"SquareNut": "peg1", "RoundNut": "peg2"}[a])]
+        np.testing.assert_allclose(got["object_b_pos"], peg, atol=1e-5)
     elif ad.task == "Lift":
         assert not np.concatenate([got["object_b_pos"], got["object_b_quat"], got["object_b_to_eef_pos"]]).any()
     if ad.task == "Door":

@@ -36,7 +36,7 @@ class CollectConfig:
 
     env: str = field(default="metaworld", metadata={"help": "simulator: metaworld or robosuite"})
     suite: str = field(
-        default="ML10", metadata={"help": "metaworld: ML10, ML45; robosuite: Panda5; or a comma list of tasks"}
+        default="ML10", metadata={"help": "metaworld: ML10, ML45; robosuite: Panda5, Panda9; or a comma list of tasks"}
     )
     out: str = field(default="data/ML10", metadata={"help": "output directory"})
     demos_per_task: int = field(default=100, metadata={"help": "successful training demos per task"})

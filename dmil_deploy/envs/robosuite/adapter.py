@@ -28,10 +28,10 @@ in the first observation after a reset in PickPlace and NutAssembly, so they are
 
     Lift               A = the cube                  B = none
     Stack              A = cubeA (picked up)         B = cubeB (the base)
-    PickPlaceCan       A = the can                   B = the can's target quadrant of bin 2
-                                                         (fixed; centre at bin height, quat identity)
+    PickPlace<Object>  A = the object (Can, Milk,    B = the object's target quadrant of bin 2
+                       Bread or Cereal)                  (fixed; centre at bin height, quat identity)
     Door               A = the lever (latch body)    B = the door panel (door body)
-    NutAssemblySquare  A = the square nut            B = the square peg (fixed)
+    NutAssembly<Shape> A = the nut (Square, Round)   B = its peg (fixed; peg1 the square's, peg2 the round's)
 
 Version 1 of the embodiment (66-d: robosuite's proprio-state with joint velocities and accelerations, then the
 object poses) is what the first Panda bundles were trained on; a bundle that names it is refused.
@@ -49,13 +49,30 @@ import numpy as np
 from dmil_deploy.deploy.embodiments import PANDA_ROBOSUITE
 from dmil_deploy.envs.robosuite.experts import EXPERTS
 
-TASKS = ("Lift", "Stack", "PickPlaceCan", "Door", "NutAssemblySquare")
+TASKS = tuple(EXPERTS)
 
 OBS_KEYS = PANDA_ROBOSUITE.obs_keys  # the layout is the embodiment's
 OBS_DIM = PANDA_ROBOSUITE.obs_dim
 HOLD = np.array(PANDA_ROBOSUITE.hold_action)
-# The Panda family for meta-training: Lift held out (it shares reach / grasp / lift with the training tasks).
-SUITES = {"Panda5": {"train": ["Stack", "PickPlaceCan", "Door", "NutAssemblySquare"], "test": ["Lift"]}}
+# The Panda families for meta-training. Panda9 holds out two tasks made of the training tasks' sub-skills but not
+# among them: Lift (reach, top-down grasp, lift: the first half of every pick) and PickPlaceCereal (pick and place
+# into a bin quadrant, as three training objects do, with a new object shape and quadrant). The round nut trains:
+# the square nut is the family's weakest imitation (docs/results.md), so holding out its twin would measure that.
+SUITES = {
+    "Panda5": {"train": ["Stack", "PickPlaceCan", "Door", "NutAssemblySquare"], "test": ["Lift"]},
+    "Panda9": {
+        "train": [
+            "Stack",
+            "PickPlaceCan",
+            "PickPlaceMilk",
+            "PickPlaceBread",
+            "Door",
+            "NutAssemblySquare",
+            "NutAssemblyRound",
+        ],
+        "test": ["Lift", "PickPlaceCereal"],
+    },
+}
 
 
 def suite_tasks(suite: str) -> dict[str, list[str]]:
@@ -69,7 +86,7 @@ def suite_tasks(suite: str) -> dict[str, list[str]]:
     return {"train": names, "test": []}
 
 
-_MAX_STEPS = {"Lift": 300, "Stack": 300, "PickPlaceCan": 400, "Door": 300, "NutAssemblySquare": 400}
+_MAX_STEPS = {t: 400 if t.startswith(("PickPlace", "NutAssembly")) else 300 for t in TASKS}
 
 
 class _DropBelowError(logging.Filter):
@@ -127,6 +144,7 @@ class RobosuiteAdapter:
         self.sim = self.env.sim
         self.site_id = self.env.robots[0].eef_site_id["right"]
         self.q7_addr = self.sim.model.get_joint_qpos_addr("robot0_joint7")
+        self.base_id = self._body(self.env.robots[0].robot_model.root_body)
         robot = self.env.robots[0]
         self.joint_qpos_addrs = list(robot._ref_joint_pos_indexes)
         self.finger_qpos_addrs = list(robot._ref_gripper_joint_pos_indexes["right"])
@@ -150,14 +168,15 @@ class RobosuiteAdapter:
             self.a_id = self._body(env.cube.root_body)
         elif t == "Stack":
             self.a_id, self.b_id = self._body(env.cubeA.root_body), self._body(env.cubeB.root_body)
-        elif t == "PickPlaceCan":
-            idx = env.object_id  # single_object_mode 2: the Can
+        elif t.startswith("PickPlace"):
+            idx = env.object_id  # single_object_mode 2: the task's object
             self.a_id = env.obj_body_id[env.objects[idx].name]
             self.b_fixed = np.array(env.target_bin_placements[idx], dtype=np.float64)
         elif t == "Door":
             self.a_id, self.b_id = env.object_body_ids["latch"], env.object_body_ids["door"]
-        else:  # NutAssemblySquare
-            self.a_id, self.b_id = env.obj_body_id[env.nuts[0].name], self._body("peg1")
+        else:  # NutAssembly*: the task's nut and its peg (peg1 the square's, peg2 the round's)
+            idx = env.nut_id
+            self.a_id, self.b_id = env.obj_body_id[env.nuts[idx].name], self._body(f"peg{idx + 1}")
 
     def pose(self, body_id: int) -> tuple[np.ndarray, np.ndarray]:
         pos = np.array(self.sim.data.body_xpos[body_id])

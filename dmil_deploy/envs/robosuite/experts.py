@@ -15,17 +15,19 @@ Recipes:
     Lift               top-down over the cube (closing yaw along a cube face), descend, close, lift 20 cm
     Stack              pick A as in Lift (fingers opened across A->B when B is close), lift, carry with the A->B
                        offset, lower A to 4 mm above B, open, back off
-    PickPlaceCan       pick the can top-down, lift to z = 1.0, carry to 6 cm inside the quadrant's robot-side corner
-                       (its centre is out of reach at that height), open, back off
+    PickPlace*         (Can, Milk, Bread, Cereal) pick the object top-down, lift to z = 1.0, carry to 6 cm inside its
+                       bin quadrant's corner nearest the robot (a centre can be out of reach at that height), open,
+                       back off
     Door               hand horizontal pointing into the door, fingers closing across the lever; press the lever past
                        1.15 rad rolling the hand with it, then pull along the panel's outward normal (every step)
-    NutAssemblySquare  pick the handle top-down (fingers along the nut's y), lift, turn the nut so the handle does not
-                       point away from the robot (wrist-limit aware), carry the nut's centre over the peg, lower, open
+    NutAssembly*       (Square, Round) pick the handle top-down (fingers along the nut's y), lift, turn the nut so the
+                       handle does not point away from the robot (wrist-limit aware), carry the nut's centre over its
+                       peg, lower, open
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
@@ -43,6 +45,7 @@ Q7_STOP = 2.75  # rad; the nut's carrying turn stops here
 Q7_PER_YAW = 1.2  # measured: q7 moves ~1.15 rad the other way per rad of top-down hand yaw
 SETTLED = 0.01  # rad/s: both finger joints slower than this have stopped (closed on the object, or fully open)
 GRIP_MIN, GRIP_MAX = 3, 25  # steps a closing or opening phase lasts at least (to start moving) and at most
+STALL = 120  # steps after which a carry that the wrist's limits stop short of its target ends where it is
 
 
 class PandaExpert:
@@ -83,10 +86,12 @@ class PandaExpert:
     def rot_err(self, r_target: np.ndarray) -> float:
         return float(np.linalg.norm(log_rot(r_target @ self.eef_rot().T)))
 
-    def act(self, target: np.ndarray, r_target: np.ndarray | None, grip: float, rot_max: float = 1.0) -> np.ndarray:
+    def act(
+        self, target: np.ndarray, r_target: np.ndarray | None, grip: float, rot_max: float = 1.0, pos_max: float = 1.0
+    ) -> np.ndarray:
         """P control of the grip site to `target` / `r_target`."""
         a = np.zeros(7)
-        a[:3] = np.clip(POS_GAIN * (target - self.eef()), -1.0, 1.0)
+        a[:3] = np.clip(POS_GAIN * (target - self.eef()), -pos_max, pos_max)
         if r_target is not None:
             a[3:6] = np.clip(ROT_GAIN * log_rot(r_target @ self.eef_rot().T), -rot_max, rot_max)
         a[6] = grip
@@ -185,27 +190,73 @@ class StackExpert(PandaExpert):
         return self.act(self.hold + np.array([0, 0, 0.1]), r, OPEN)
 
 
-class PickPlaceCanExpert(PandaExpert):
+class PickPlaceExpert(PandaExpert):
+    """Pick the task's object top-down, lift to z = 1.0, carry it over its bin quadrant, open, back off.
+
+    Per object (`GRASP`): the grasp yaw, the grasp height and the carrying speed. A cylinder keeps the hand's
+    current closing yaw; a box closes across its faces along `axis` (mod `period`), and of a square box's two ways
+    the one whose open hand lies along the nearest bin wall, not into it. The tall boxes are grasped 2.8 cm below
+    their top (the palm touches it higher up), carried at half speed (or they slip out of the fingers) and 8 cm
+    higher (or they catch on the bins' walls). Each
+    quadrant's centre can be out of reach at carrying height, so the hand aims at the reachable corner: 6 cm inside
+    the quadrant's edges, on the side nearest the robot's base; where the wrist's limits stop the hand short of
+    it, the carry ends over the quadrant after STALL steps.
+    """
+
+    # object: (closing axis in its frame or None for a cylinder, its period, grasp z above its centre, carrying
+    # speed, carrying height of the grip site)
+    GRASP: ClassVar[dict[str, tuple[int | None, float, float, float, float]]] = {
+        "Can": (None, np.pi, 0.01, 1.0, 1.0),
+        "Milk": (0, np.pi / 2, 0.048, 0.5, 1.08),
+        "Bread": (0, np.pi / 2, 0.0, 0.5, 1.0),
+        "Cereal": (1, np.pi, 0.047, 0.5, 1.08),
+    }
+    INSET = 0.06
+
+    def drop_point(self, height: float = 1.0) -> np.ndarray:
+        env = self.env
+        centre = env.target_bin_placements[env.object_id][:2]  # the quadrant spans centre +- bin_size / 4
+        half = env.bin_size[:2] / 4 - self.INSET
+        base = np.array(self.sim.data.body_xpos[self.adapter.base_id])[:2]
+        return np.array([*np.clip(base, centre - half, centre + half), height])
+
+    def over_quadrant(self, pos: np.ndarray) -> bool:
+        """The object is over its quadrant, 2 cm inside its edges (where the wrist stops short of the drop point)."""
+        centre = self.env.target_bin_placements[self.env.object_id][:2]
+        return bool(np.all(np.abs(pos[:2] - centre) < self.env.bin_size[:2] / 4 - 0.02))
+
+    def grasp_rotation(self, pos: np.ndarray, quat: np.ndarray, axis: int | None, period: float) -> np.ndarray:
+        if axis is None:
+            return top_down(yaw_of(self.eef_rot()))
+        yaw = self.grasp_yaw(quat_xyzw_to_mat(quat), axis, period)
+        if period < np.pi:  # two ways to close: the open hand along the nearest wall of the start bin
+            off = pos[:2] - self.env.bin1_pos[:2]
+            gap = self.env.bin_size[:2] / 2 - np.abs(off)  # distance to the x walls, to the y walls
+            along = 0.0 if gap[1] < gap[0] else np.pi / 2  # yaw whose closing direction runs along that wall
+            yaw = min((yaw, yaw + np.pi / 2), key=lambda y: abs(np.sin(y - along)))
+            cur = yaw_of(self.eef_rot())
+            yaw = cur + wrap(yaw - cur, np.pi)  # the fingers are symmetric: the nearer of yaw, yaw + pi
+        return top_down(yaw)
+
     def policy(self) -> np.ndarray:
-        pos, _ = self.adapter.pose(self.adapter.a_id)
-        if self.r is None:  # a cylinder: keep the current closing yaw
-            self.r = top_down(yaw_of(self.eef_rot()))
+        pos, quat = self.adapter.pose(self.adapter.a_id)
+        axis, period, dz, speed, height = self.GRASP[self.env.objects[self.env.object_id].name]
+        if self.r is None:
+            self.r = self.grasp_rotation(pos, quat, axis, period)
         r = self.r
-        a = self.pick(pos, r, pos[2] + 0.01, above=0.1)
+        a = self.pick(pos, r, pos[2] + dz, above=0.1)
         if a is not None:
             return a
         eef = self.eef()
-        # The quadrant's centre is out of reach at carrying height: aim 6 cm inside its robot-side corner.
-        lo = self.env.bin2_pos[:2]  # the Can's quadrant spans [lo, lo + bin_size / 2]
-        drop = np.array([lo[0] + 0.06, lo[1] + 0.06, 1.0])
+        drop = self.drop_point(height)
         if self.phase == 3:  # lift straight up, then carry
-            if eef[2] < 0.95 and np.linalg.norm((drop - eef)[:2]) > 0.05:
-                return self.act(np.array([eef[0], eef[1], drop[2]]), r, CLOSE)
-            if np.linalg.norm(drop - eef) < 0.015:
+            if eef[2] < height - 0.05 and np.linalg.norm((drop - eef)[:2]) > 0.05:
+                return self.act(np.array([eef[0], eef[1], drop[2]]), r, CLOSE, pos_max=speed)
+            if np.linalg.norm(drop - eef) < 0.015 or (self.phase_t > STALL and self.over_quadrant(pos)):
                 self.goto(4)
                 self.hold = eef.copy()
             else:
-                return self.act(drop, r, CLOSE)
+                return self.act(drop, r, CLOSE, pos_max=speed)
         if self.phase == 4:  # release
             if self.fingers_settled():
                 self.goto(5)
@@ -270,10 +321,12 @@ class DoorExpert(PandaExpert):
         return self.act(target - d_rot[:, 1] * 0.1, r, CLOSE)
 
 
-class NutAssemblySquareExpert(PandaExpert):
-    # Grasp the handle (centre 0.054 m along the nut's x; grasped at 0.062 so the fingers clear the ring) top-down,
-    # the fingers closing along the nut's y; carry the nut's centre over the peg (turning the handle away from
-    # pointing out of reach), lower it around the peg, release, back off.
+class NutAssemblyExpert(PandaExpert):
+    # Grasp the handle top-down 8 mm outward of its centre along the nut's x, so the fingers clear the ring, the
+    # fingers closing along the nut's y; carry the nut's centre over its peg (turning the handle away from pointing
+    # out of reach), lower it around the peg, release, back off.
+    # where the fingers grip the handle along the nut's x (the handle's centre: 0.054 / 0.060 m)
+    HANDLE: ClassVar[dict[str, float]] = {"SquareNut": 0.062, "RoundNut": 0.068}
 
     def reset(self) -> None:
         super().reset()
@@ -307,7 +360,8 @@ class NutAssemblySquareExpert(PandaExpert):
         n_pos, n_quat = self.adapter.pose(self.adapter.a_id)
         n_rot = quat_xyzw_to_mat(n_quat)
         peg = np.array(self.sim.data.body_xpos[self.adapter.b_id])
-        handle = n_pos + n_rot @ np.array([0.062, 0.0, 0.0])  # the handle spans 0.029..0.079: clear the ring
+        grip = self.HANDLE[self.env.nuts[self.env.nut_id].name]
+        handle = n_pos + n_rot @ np.array([grip, 0.0, 0.0])
         if self.r is None:
             self.r = top_down(self.grasp_yaw(n_rot, 1, np.pi))
         a = self.pick(handle, self.r, handle[2] + 0.004)
@@ -348,7 +402,11 @@ class NutAssemblySquareExpert(PandaExpert):
 EXPERTS: dict[str, type[PandaExpert]] = {
     "Lift": LiftExpert,
     "Stack": StackExpert,
-    "PickPlaceCan": PickPlaceCanExpert,
+    "PickPlaceCan": PickPlaceExpert,
+    "PickPlaceMilk": PickPlaceExpert,
+    "PickPlaceBread": PickPlaceExpert,
+    "PickPlaceCereal": PickPlaceExpert,
     "Door": DoorExpert,
-    "NutAssemblySquare": NutAssemblySquareExpert,
+    "NutAssemblySquare": NutAssemblyExpert,
+    "NutAssemblyRound": NutAssemblyExpert,
 }
