@@ -112,6 +112,13 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("--runs", action="store_true", help="list each result's training steps, wall times, code")
     report.add_argument("--per-task", default=None, metavar="SUITE", help="a per-task table of one suite instead")
     report.add_argument(
+        "--versus",
+        default=None,
+        metavar="VARIANT",
+        help="a table of each method's difference from VARIANT's run on the same suite (e.g. bc), cell by cell, "
+        "with the standard error of the difference, instead",
+    )
+    report.add_argument(
         "--episodes", type=int, default=None, help="use the first N evaluation episodes of each task (default: all)"
     )
 
@@ -210,7 +217,14 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from dmil_deploy.eval.report import first_episodes, load_results, per_task_table, runs_table, tables
+    from dmil_deploy.eval.report import (
+        difference_table,
+        first_episodes,
+        load_results,
+        per_task_table,
+        runs_table,
+        tables,
+    )
 
     key = "success_300" if args.within_300 else "success"
     results = [first_episodes(r, args.episodes) for r in load_results(args.results)]
@@ -218,6 +232,8 @@ def cmd_report(args: argparse.Namespace) -> int:
         print(runs_table(results))
     elif args.per_task:
         print(per_task_table(results, args.per_task, key))
+    elif args.versus:
+        print(difference_table(results, args.versus, key))
     else:
         print(tables(results, key, schedule=args.schedule, with_paper=not args.no_paper))
     return 0

@@ -259,3 +259,25 @@ def test_runs_table_of_the_committed_results() -> None:
 
     out = runs_table(load_results([str(Path(__file__).parent.parent / "docs" / "results")]))
     assert "| ml10-dmil.json | DMIL | ML10 | 3000 |" in out and "| ml45-dmil.json | DMIL | ML45 | 5000 |" in out
+
+
+def test_difference_from_a_baseline() -> None:
+    """`dmil report --versus bc`: each cell is the difference of the two means, with sqrt(se_a^2 + se_b^2)."""
+    from pathlib import Path
+
+    from dmil_deploy.eval.report import difference_table, load_results
+
+    root = Path(__file__).parent.parent / "docs" / "results"
+    dmil, bc = load_results([str(root / "ml10-dmil.json"), str(root / "ml10-bc.json")])
+
+    def stats(result: dict, k: int) -> tuple[float, float]:  # meta-train, from the per-task rows directly
+        rows = [r for r in result["per_task"] if r["task"] in result["splits"]["train"] and r["k"] == k]
+        eps = [float(e["success"]) for r in rows for e in r["episodes"]]
+        return sum(r["success"] for r in rows) / len(rows), float(np.std(eps) / np.sqrt(len(eps)))
+
+    (m1, s1), (b1, t1) = stats(dmil, 1), stats(bc, 1)
+    out = difference_table([dmil, bc], "bc")
+    assert f"| ML10 meta-train | DMIL | {m1 - b1:+.3f}±{np.hypot(s1, t1):.3f} |" in out
+    assert "| ML10 meta-test | DMIL |" in out
+    with pytest.raises(ValueError, match="no suite has exactly one plain MAML-BC"):
+        difference_table([dmil, bc], "maml-bc")

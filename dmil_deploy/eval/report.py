@@ -103,14 +103,48 @@ def row_order(result: dict) -> tuple:
     return (ORDER.index(cfg["variant"]), k != 3, k, -cfg["continuity"], cfg.get("seed", 0))
 
 
-def cell(result: dict, split: str, k: int, key: str) -> str | None:
-    """Mean success over the split's tasks, with its standard error over all evaluation episodes."""
+def cell_stats(result: dict, split: str, k: int, key: str) -> tuple[float, float] | None:
+    """Mean success over the split's tasks, and its standard error over all evaluation episodes."""
     rows = split_rows(result, split, k)
     if not rows:
         return None
     per_episode = [float(e[key]) for r in rows for e in r["episodes"]]
-    mean = float(np.mean([r[key] for r in rows]))
-    return f"{mean:.3f}±{np.std(per_episode) / np.sqrt(len(per_episode)):.3f}"
+    return float(np.mean([r[key] for r in rows])), float(np.std(per_episode) / np.sqrt(len(per_episode)))
+
+
+def cell(result: dict, split: str, k: int, key: str) -> str | None:
+    stats = cell_stats(result, split, k, key)
+    return None if stats is None else f"{stats[0]:.3f}±{stats[1]:.3f}"
+
+
+def difference_table(results: list[dict], versus: str, key: str = "success") -> str:
+    """Each method's mean minus the `versus` variant's, per suite, split and k, with the standard error of the
+    difference (the two evaluations' episodes are independent: sqrt(se_a^2 + se_b^2)); '+' marks a cell where the
+    method is ahead."""
+    if versus not in VARIANTS:
+        raise ValueError(f"unknown variant {versus!r}; choose one of {sorted(VARIANTS)}")
+    label = VARIANTS[versus].label
+    lines = [f"| suite / split | method | minus {label}, 1-shot | minus {label}, 3-shot |", "|---|---|---|---|"]
+    runs = [r for r in results if "heldout_config" not in r]
+    for suite in sorted({r["suite"] for r in runs}):
+        bases = [r for r in runs if r["suite"] == suite and method_name(r) == label]
+        if len(bases) != 1:
+            continue  # no unique plain run of the variant to compare with on this suite
+        for split in ("train", "test"):
+            for r in sorted((r for r in runs if r["suite"] == suite and r is not bases[0]), key=row_order):
+                diffs = [_difference(r, bases[0], split, k, key) for k in (1, 3)]
+                if any(diffs):
+                    lines.append(f"| {suite} meta-{split} | {method_name(r)} | {diffs[0] or '—'} | {diffs[1] or '—'} |")
+    if len(lines) == 2:
+        raise ValueError(f"no suite has exactly one plain {label} result to compare with")
+    return "\n".join(lines)
+
+
+def _difference(result: dict, base: dict, split: str, k: int, key: str) -> str | None:
+    a, b = cell_stats(result, split, k, key), cell_stats(base, split, k, key)
+    if a is None or b is None:
+        return None
+    return f"{a[0] - b[0]:+.3f}±{np.hypot(a[1], b[1]):.3f}"
 
 
 def repeat_of(result: dict, what: str) -> int:
