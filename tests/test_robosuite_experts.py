@@ -68,18 +68,28 @@ def _check_slots(ad: RobosuiteAdapter, obs: np.ndarray, prev_action: np.ndarray)
     if f"{a}_quat" in raw:
         np.testing.assert_allclose(got["object_a_quat"], raw[f"{a}_quat"], atol=1e-5)
     np.testing.assert_allclose(got["object_a_to_eef_pos"], raw["robot0_eef_pos"] - raw[f"{a}_pos"], atol=1e-5)
+    if f"{a}_quat" in raw:  # the object's rotation in the grip site's frame
+        rel = rot.T @ quat_xyzw_to_mat(raw[f"{a}_quat"])
+        np.testing.assert_allclose(got["object_a_rot_in_eef"].reshape(3, 3), rel, atol=1e-5)
     if b is not None:
         np.testing.assert_allclose(got["object_b_pos"], raw[f"{b}_pos"], atol=1e-5)
         np.testing.assert_allclose(got["object_b_to_eef_pos"], raw["robot0_eef_pos"] - raw[f"{b}_pos"], atol=1e-5)
+        if f"{b}_quat" in raw:
+            rel = rot.T @ quat_xyzw_to_mat(raw[f"{b}_quat"])
+            np.testing.assert_allclose(got["object_b_rot_in_eef"].reshape(3, 3), rel, atol=1e-5)
     elif ad.task.startswith("PickPlace"):  # B: the object's target quadrant, robosuite's own table of them
         target = ad.env.target_bin_placements[ad.env.object_to_id[a.lower()]]
         np.testing.assert_allclose(got["object_b_pos"], target, atol=1e-5)
         np.testing.assert_allclose(got["object_b_to_eef_pos"], raw["robot0_eef_pos"] - target, atol=1e-5)
+        np.testing.assert_allclose(got["object_b_rot_in_eef"].reshape(3, 3), rot.T, atol=1e-5)  # B: unrotated
     elif ad.task.startswith("NutAssembly"):  # B: the nut's own peg (peg1 takes the square nut, peg2 the round)
         peg = ad.sim.data.body_xpos[ad.sim.model.body_name2id({"SquareNut": "peg1", "RoundNut": "peg2"}[a])]
         np.testing.assert_allclose(got["object_b_pos"], peg, atol=1e-5)
+        peg_rot = ad.sim.data.body_xmat[ad.sim.model.body_name2id({"SquareNut": "peg1", "RoundNut": "peg2"}[a])]
+        np.testing.assert_allclose(got["object_b_rot_in_eef"].reshape(3, 3), rot.T @ peg_rot.reshape(3, 3), atol=1e-5)
     elif ad.task == "Lift":
-        assert not np.concatenate([got["object_b_pos"], got["object_b_quat"], got["object_b_to_eef_pos"]]).any()
+        b_slots = ("object_b_pos", "object_b_quat", "object_b_to_eef_pos", "object_b_rot_in_eef")
+        assert not np.concatenate([got[k] for k in b_slots]).any()
     if ad.task == "Door":
         np.testing.assert_allclose(got["articulation"], [raw["hinge_qpos"], raw["handle_qpos"]], atol=1e-5)
     else:
@@ -89,7 +99,7 @@ def _check_slots(ad: RobosuiteAdapter, obs: np.ndarray, prev_action: np.ndarray)
 
 
 def test_interface_and_layout(adapter):
-    assert adapter.obs_dim == OBS_DIM == PANDA_ROBOSUITE.obs_dim and PANDA_ROBOSUITE.key == "panda-robosuite/2"
+    assert adapter.obs_dim == OBS_DIM == PANDA_ROBOSUITE.obs_dim and PANDA_ROBOSUITE.key == "panda-robosuite/3"
     assert adapter.act_dim == 7
     assert adapter.control_rate_hz == 20.0
     assert adapter.act_low.dtype == adapter.act_high.dtype == np.float32

@@ -1,6 +1,6 @@
 """What a bundle's spec says about the robot: observation layout, action channels, and the hold action.
 
-An embodiment has a version (`key`: "panda-robosuite/2"): its observation layout changes only with a new version.
+An embodiment has a version (`key`: "panda-robosuite/3"): its observation layout changes only with a new version.
 A bundle records the key it was trained for; `check_spec` refuses one whose key or layout disagrees with this
 package's embodiment of that name (a name without a version is version 1, as bundles wrote it before).
 
@@ -84,9 +84,10 @@ PANDA_ROBOSUITE = Embodiment(
     name="panda-robosuite",
     # robosuite 1.5 Panda, OSC_POSE, made for imitation (docs/results.md, the Panda diagnosis): the arm's joint
     # angles, the grip site's pose (its rotation matrix: a quaternion of the top-down hand flips sign), the fingers,
-    # then per object slot its pose and its position relative to the grip site (envs/robosuite/adapter.py says which
-    # object is A and B in each task; an absent slot is zeros), articulation scalars, and the action the robot
-    # executed last (the hold action before the first), which shows the phase a scripted expert is in.
+    # then per object slot its pose and its position and rotation relative to the grip site (the rotation shows the
+    # turn a grasp needs, which policies failed to read from the two absolute orientations; envs/robosuite/adapter.py
+    # says which object is A and B in each task; an absent slot is zeros), articulation scalars, and the action the
+    # robot executed last (the hold action before the first), which shows the phase a scripted expert is in.
     obs_keys=(
         ("robot0_joint_pos", 7),
         ("robot0_eef_pos", 3),
@@ -96,9 +97,11 @@ PANDA_ROBOSUITE = Embodiment(
         ("object_a_pos", 3),
         ("object_a_quat", 4),
         ("object_a_to_eef_pos", 3),
+        ("object_a_rot_in_eef", 9),
         ("object_b_pos", 3),
         ("object_b_quat", 4),
         ("object_b_to_eef_pos", 3),
+        ("object_b_rot_in_eef", 9),
         ("articulation", 2),
         ("prev_action", 7),
     ),
@@ -106,7 +109,9 @@ PANDA_ROBOSUITE = Embodiment(
     motion_channels=(0, 1, 2, 3, 4, 5),
     gripper_channels=(6,),
     hold_action=(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0),
-    version=2,  # 1: the 66-d layout of robosuite's proprio-state (joint velocities and accelerations) + object poses
+    # 1: the 66-d layout of robosuite's proprio-state (joint velocities and accelerations) + object poses;
+    # 2: this layout (52-d) without the two object_*_rot_in_eef slots
+    version=3,
 )
 
 # Retired: the first Panda layout (robosuite's 50-d proprio-state, then the object slots), which bundles named
@@ -155,7 +160,7 @@ class EmbodimentMismatch(ValueError):
 
 
 def parse_key(key: str) -> tuple[str, int]:
-    """ "panda-robosuite/2" -> ("panda-robosuite", 2); a name without a version is version 1."""
+    """ "panda-robosuite/3" -> ("panda-robosuite", 3); a name without a version is version 1."""
     name, _, version = str(key).partition("/")
     if version and not version.isdigit():
         raise EmbodimentMismatch(f"embodiment {key!r}: the version after '/' must be a number")

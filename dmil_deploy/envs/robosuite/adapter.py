@@ -9,7 +9,7 @@ Actions (7-d, in [-1, 1]): [dx dy dz drx dry drz grip]. Position deltas are scal
 rotation deltas (axis-angle, world/base frame) to 0.5 rad per unit; grip +1 closes the fingers, -1 opens them.
 
 Observation (float32, one layout for every task so one network serves the family): the embodiment's
-(`PANDA_ROBOSUITE` in deploy/embodiments.py, version 2), every slot computed here from the simulator:
+(`PANDA_ROBOSUITE` in deploy/embodiments.py, version 3), every slot computed here from the simulator:
 
     robot0_joint_pos        the arm's 7 joint angles (rad)
     robot0_eef_pos          the grip site's position (world frame, m)
@@ -18,6 +18,9 @@ Observation (float32, one layout for every task so one network serves the family
     robot0_gripper_qpos     the two finger joints (m); robot0_gripper_qvel their velocities (m/s)
     object_a_pos / _quat    object A's position and quaternion (x, y, z, w; robosuite's convention)
     object_a_to_eef_pos     the grip site's position minus object A's
+    object_a_rot_in_eef     object A's rotation matrix in the grip site's frame (R_site^T R_a), row-major: the turn
+                            a grasp needs, which single-task BC did not learn from the two absolute orientations
+                            (version 2 had no such slot)
     object_b_*              the same for object B (zeros where a task has no object B)
     articulation            [door hinge angle, door lever (latch) angle] in rad (zeros but in Door)
     prev_action             the action executed at the previous step, clipped to [-1, 1] (the hold action, hand
@@ -48,6 +51,7 @@ import numpy as np
 
 from dmil_deploy.deploy.embodiments import PANDA_ROBOSUITE
 from dmil_deploy.envs.robosuite.experts import EXPERTS
+from dmil_deploy.envs.robosuite.rotations import quat_xyzw_to_mat
 
 TASKS = tuple(EXPERTS)
 
@@ -204,10 +208,14 @@ class RobosuiteAdapter:
             "articulation": np.zeros(2),
             "prev_action": self.prev_action,
         }
+        site_rot = values["robot0_eef_rot"].reshape(3, 3)
         for slot, pose in (("a", self.pose(self.a_id)), ("b", self._pose_b())):
             pos, quat = pose if pose is not None else (np.zeros(3), np.zeros(4))
             values[f"object_{slot}_pos"], values[f"object_{slot}_quat"] = pos, quat
             values[f"object_{slot}_to_eef_pos"] = eef - pos if pose is not None else np.zeros(3)
+            values[f"object_{slot}_rot_in_eef"] = (
+                site_rot.T @ quat_xyzw_to_mat(quat) if pose is not None else np.zeros((3, 3))
+            )
         if self.task == "Door":
             values["articulation"] = np.array(
                 [data.qpos[self.env.hinge_qpos_addr], data.qpos[self.env.handle_qpos_addr]]
