@@ -1,17 +1,21 @@
 #!/usr/bin/env bash
 # Every robosuite Panda number in docs/results.md, in the order it was produced (2 cores: each step fills both).
-# Usage: scripts/reproduce-panda.sh [section...]   sections: diagnosis data bc dmil family methods bundle
-#   diagnosis  single-task BC per training task on the first Panda layout (data/Panda5, panda-robosuite/1),
-#              collected before the layout and the experts changed: at commit 79363c1,
-#              `dmil collect robosuite --suite Panda5 --out data/Panda5 --workers 1` collects it again
-#   data       Panda5 in panda-robosuite/2, with the experts whose grasp and release end on the fingers settling
-#              and that have no integral term (the results named v2-integral-term-* were measured on data collected
-#              with the integral term still in: `scripts/reproduce-panda.sh data bc dmil` at commit ea5ef96)
-#   bc         single-task BC per training task on that data (the imitation ceiling)
-#   dmil       DMIL on it, evaluated with the paper's protocol (meta-train and held-out Lift, k = 1 and 3)
-#   family     Panda9: seven training tasks, Lift and PickPlaceCereal held out. The chunks of the four tasks whose
-#              experts did not change (Lift, Stack, Door, NutAssemblySquare) are reused from data/Panda5-v2 where
-#              present: the same expert, seeds and noise give the same demos; PickPlaceCan's expert changed
+# Usage: scripts/reproduce-panda.sh [section...]
+#   sections: diagnosis data bc dmil (earlier layouts, at the commits named) family ceiling methods bundle
+#
+# Earlier layouts (the code collects the present layout, so run these at the commit named):
+#   diagnosis  single-task BC per training task on the first Panda layout (data/Panda5, panda-robosuite/1): at
+#              commit 79363c1, `dmil collect robosuite --suite Panda5 --out data/Panda5 --workers 1` collects it
+#   data       Panda5 in panda-robosuite/2 (52-d), the experts whose grasp and release end on the fingers settling
+#              and without their integral term: at commit 7ececd2 (the results named v2-integral-term-*: ea5ef96)
+#   bc         single-task BC per training task on that data (at 7ececd2)
+#   dmil       DMIL on it, evaluated with the paper's protocol (at 7ececd2)
+#   (Panda9 in panda-robosuite/2, docs/results/panda-earlier/panda9-v2-dmil.json: `family` and `method dmil` at
+#   commit 8c6a9f1)
+#
+# The present layout, panda-robosuite/3 (70-d: + each object's rotation in the grip site's frame):
+#   family     Panda9: seven training tasks, Lift and PickPlaceCereal held out, 200 demonstrations per task
+#   ceiling    single-task BC per training task (the imitation ceiling), then the held-out tasks, measured once
 #   methods    the four methods on Panda9 (DMIL, MAML-BC, multi-task BC + fine-tune, multi-task EM + fine-tune),
 #              each trained with one thread, evaluated with the paper's protocol into docs/results/panda9-<method>.json
 #   bundle     the shipped bundles/panda from the Panda9 DMIL run
@@ -42,15 +46,16 @@ dmil() {
   $DMIL train --data data/Panda5-v2 --out runs/panda5-v2-dmil-noI --tasks-per-step 4
   $DMIL evaluate runs/panda5-v2-dmil-noI --data data/Panda5-v2 --out docs/results/panda5-v2-dmil.json --workers 2
 }
+
 family() {
-  for split in train fewshot; do
-    for task in Lift Stack Door NutAssemblySquare; do
-      if [ -d "data/Panda5-v2/.chunks/$split/$task" ] && [ ! -d "data/Panda9/.chunks/$split/$task" ]; then
-        mkdir -p "data/Panda9/.chunks/$split" && cp -r "data/Panda5-v2/.chunks/$split/$task" "data/Panda9/.chunks/$split/"
-      fi
-    done
-  done
   $DMIL collect robosuite --suite Panda9 --out data/Panda9 --demos-per-task 200 --workers 2
+}
+ceiling() {
+  $PY scripts/panda_diagnosis.py --data data/Panda9 --runs runs/panda9-bc-single \
+    --out docs/results/panda-diagnosis/v3-single-task-bc.json --choices as-collected
+  $PY scripts/panda_diagnosis.py --data data/Panda9 --runs runs/panda9-bc-single \
+    --out docs/results/panda-diagnosis/v3-single-task-bc-held-out.json --choices as-collected \
+    --tasks Lift,PickPlaceCereal --measure-held-out
 }
 method() {  # method NAME [train flags...]
   local name=$1; shift
@@ -67,6 +72,6 @@ bundle() {
   $DMIL export runs/panda9-dmil --out bundles/panda --name panda
 }
 
-for section in "${@:-diagnosis data bc dmil family methods bundle}"; do
+for section in "${@:-family ceiling methods bundle}"; do
   for s in $section; do "$s"; done
 done

@@ -5,6 +5,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 
@@ -12,7 +13,7 @@ from dmil_deploy.algo.config import PRESETS, TrainConfig, make_config
 from dmil_deploy.algo.dmil import LevelParams, hierarchy_actions
 from dmil_deploy.cli import build_parser, config_from_args
 from dmil_deploy.cli_args import build
-from dmil_deploy.data.demos import demos_to_batch
+from dmil_deploy.data.demos import Demo, demos_to_batch
 from dmil_deploy.deploy.settings import AdaptSettings, InputError
 from dmil_deploy.envs import synthetic
 from dmil_deploy.eval.fewshot import EvalConfig
@@ -90,6 +91,23 @@ def test_resume_continues_exactly(tmp_path, tasks) -> None:
         return [int(r["step"]) for r in csv.DictReader((tmp_path / run / "train_log.csv").open())]
 
     assert steps("a") == [2, 4, 6] and steps("b") == [2, 3, 4, 6]  # no row twice after resuming
+
+
+def test_resume_refuses_other_data(tmp_path, tasks) -> None:
+    """A checkpoint resumed on data of another observation size (another layout) is refused, naming both."""
+    Trainer(quick_cfg(steps=1), tasks, out_dir=tmp_path, progress=False).train()
+    wider = {
+        name: [Demo(np.pad(d.observations, ((0, 0), (0, 3))), d.actions, d.info) for d in demos]
+        for name, demos in tasks.items()
+    }
+    obs_dim = next(iter(tasks.values()))[0].observations.shape[1]
+    with pytest.raises(ValueError, match=rf"trained on {obs_dim}-d observations .* the data has {obs_dim + 3}-d"):
+        Trainer(quick_cfg(steps=2), wider, out_dir=tmp_path, progress=False)
+    with pytest.raises(ValueError, match=r"\(panda-robosuite/2\), but the data .* \(panda-robosuite/3\)"):
+        meta = json.loads((tmp_path / "checkpoint.json").read_text())
+        meta["extra"]["embodiment"] = "panda-robosuite/2"
+        (tmp_path / "checkpoint.json").write_text(json.dumps(meta))
+        Trainer(quick_cfg(steps=2), tasks, out_dir=tmp_path, extra={"embodiment": "panda-robosuite/3"}, progress=False)
 
 
 def test_checkpoint_refusals(tmp_path, tasks) -> None:

@@ -53,6 +53,7 @@ class Trainer:
         seed_everything(cfg.seed)
         if resume:
             ckpt = load_checkpoint(self.out_dir)
+            check_resumable(self.out_dir, ckpt, all_demos, extra or {})
             self.norm, self.step = ckpt.normalizer, ckpt.step
             self.model = ckpt.build_model()
             self.obs_bounds = (ckpt.obs_low, ckpt.obs_high)
@@ -157,3 +158,17 @@ def _to_device(tb, device: torch.device):
     from dmil_deploy.algo.batch import TaskBatches
 
     return TaskBatches(tb.tau1.to(device), tb.tau2.to(device), tb.tau3.to(device), tb.tau4.to(device))
+
+
+def check_resumable(out_dir: Path, ckpt: Checkpoint, demos: list[Demo], extra: dict) -> None:
+    """A checkpoint is resumed only on data of its own shapes and layout: anything else would fail deep inside the
+    first step, or train one model on two layouts."""
+    obs_dim, act_dim = demos[0].observations.shape[1], demos[0].actions.shape[1]
+    theirs, ours = ckpt.extra.get("embodiment"), extra.get("embodiment")
+    if (ckpt.obs_dim, ckpt.act_dim) != (obs_dim, act_dim) or (theirs and ours and theirs != ours):
+        raise ValueError(
+            f"{out_dir} holds a checkpoint (step {ckpt.step}) trained on {ckpt.obs_dim}-d observations and "
+            f"{ckpt.act_dim}-d actions ({theirs or 'no embodiment recorded'}), but the data has {obs_dim}-d and "
+            f"{act_dim}-d ({ours or 'no embodiment recorded'}): resume it only on the data it was trained on, "
+            "or give another --out"
+        )
