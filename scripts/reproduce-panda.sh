@@ -44,7 +44,7 @@ bc() {
 }
 dmil() {
   $DMIL train --data data/Panda5-v2 --out runs/panda5-v2-dmil-noI --tasks-per-step 4
-  $DMIL evaluate runs/panda5-v2-dmil-noI --data data/Panda5-v2 --out docs/results/panda5-v2-dmil.json --workers 2
+  $DMIL evaluate runs/panda5-v2-dmil-noI --data data/Panda5-v2 --out docs/results/panda-earlier/panda5-v2-dmil.json --workers 2
 }
 
 family() {

@@ -197,7 +197,7 @@ def test_report_of_the_committed_results() -> None:
 
     out = tables(load_results([str(Path(__file__).parent.parent / "docs" / "results")]))
     assert "| DMIL (paper) | 0.775 / 0.949 |" in out and "ML10 meta-test 1-shot / 3-shot" in out
-    assert "Panda5 meta-train 1-shot / 3-shot" in out and "±" in out
+    assert "Panda9 meta-train 1-shot / 3-shot" in out and "±" in out
 
 
 def test_report_by_schedule_on_the_first_episodes() -> None:
