@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Every robosuite Panda number in docs/results.md, in the order it was produced (2 cores: each step fills both).
 # Usage: scripts/reproduce-panda.sh [section...]
-#   sections: diagnosis data bc dmil (earlier layouts, at the commits named) family ceiling methods bundle
+#   sections: diagnosis data bc dmil (earlier layouts, at the commits named) family ceiling methods bundle probes
 #
 # Earlier layouts (the code collects the present layout, so run these at the commit named):
 #   diagnosis  single-task BC per training task on the first Panda layout (data/Panda5, panda-robosuite/1): at
@@ -19,6 +19,8 @@
 #   methods    the four methods on Panda9 (DMIL, MAML-BC, multi-task BC + fine-tune, multi-task EM + fine-tune),
 #              each trained with one thread, evaluated with the paper's protocol into docs/results/panda9-<method>.json
 #   bundle     the shipped bundles/panda from the Panda9 DMIL run
+#   probes     after the fact, on the held-out tasks (nothing chosen on them): DMIL 1-shot with two other few-shot
+#              draws, and with only the sub-skills adapted, into docs/results/panda-probes/
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export OMP_NUM_THREADS=1
@@ -71,7 +73,15 @@ methods() {
 bundle() {
   $DMIL export runs/panda9-dmil --out bundles/panda --name panda
 }
+probes() {
+  for d in 1 2; do
+    $DMIL evaluate runs/panda9-dmil --data data/Panda9 --out "docs/results/panda-probes/panda9-dmil-test-draw$d.json" \
+      --splits test --shots 1 --draw "$d" --workers 2
+  done
+  $DMIL evaluate runs/panda9-dmil --data data/Panda9 --out docs/results/panda-probes/panda9-dmil-test-li-only.json \
+    --splits test --shots 1 --adapt-levels low --workers 2
+}
 
-for section in "${@:-family ceiling methods bundle}"; do
+for section in "${@:-family ceiling methods bundle probes}"; do
   for s in $section; do "$s"; done
 done
