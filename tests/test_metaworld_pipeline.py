@@ -246,6 +246,8 @@ def test_report_averages_training_seeds() -> None:
                        seed0["splits"]["test"]) / 5 + 1.0) / 2  # fmt: skip
     assert "| DMIL (training seed 1) | 1.000" in out
     assert "| DMIL, mean over training seeds 0, 1 |" in out and f"{mean_test_1:.3f} [" in out
+    # each seed's value in the label's order (seed 0 first), whichever order the files come in
+    assert f"[{2 * mean_test_1 - 1:.3f}, 1.000]" in tables([seed1, seed0])
     draw1 = copy.deepcopy(seed0)
     draw1["eval_config"]["draw"] = 1
     out = tables([seed0, draw1])
@@ -281,3 +283,21 @@ def test_difference_from_a_baseline() -> None:
     assert "| ML10 meta-test | DMIL |" in out
     with pytest.raises(ValueError, match="no suite has exactly one plain MAML-BC"):
         difference_table([dmil, bc], "maml-bc")
+
+
+def test_report_keeps_two_runs_with_one_label_apart() -> None:
+    """Two results of one suite with the same label (one method in two layouts) get a row and a column each,
+    named by their files, rather than one replacing the other."""
+    import copy
+    from pathlib import Path
+
+    from dmil_deploy.eval.report import load_results, per_task_table, tables
+
+    first = load_results([str(Path(__file__).parent.parent / "docs" / "results" / "ml10-dmil.json")])[0]
+    second = copy.deepcopy(first) | {"file": "ml10-dmil-other.json"}
+    for row in second["per_task"]:
+        row["success"] = 1.0
+    out = tables([first, second], with_paper=False)
+    assert "| DMIL [ml10-dmil.json] |" in out and "| DMIL [ml10-dmil-other.json] | 1.000" in out
+    assert "DMIL [ml10-dmil.json] | DMIL [ml10-dmil-other.json]" in per_task_table([first, second], "ML10")
+    assert "| DMIL |" in tables([first], with_paper=False)  # a label alone keeps its plain name

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -96,6 +97,17 @@ def split_rows(result: dict, split: str, k: int) -> list[dict]:
 ORDER = list(VARIANTS)  # the registry's order: DMIL, the baselines, the ablations
 
 
+def unique_names(results: list[dict], schedule: bool = False) -> list[str]:
+    """Each result's row label; two results of one suite with the same label (e.g. one method in two observation
+    layouts) are told apart by their file names rather than one silently replacing the other."""
+    names = [method_name(r, schedule) for r in results]
+    count = Counter((n, r["suite"]) for n, r in zip(names, results, strict=True))
+    return [
+        f"{n} [{r['file']}]" if count[(n, r["suite"])] > 1 and "file" in r else n
+        for n, r in zip(names, results, strict=True)
+    ]
+
+
 def row_order(result: dict) -> tuple:
     """DMIL, then the baselines, then the ablations; within a variant K=3 first, then by K, continuity, seed."""
     cfg = result["train_config"]
@@ -161,12 +173,13 @@ def without_repeat(result: dict, what: str) -> dict:
 
 def repeat_rows(results: list[dict], key: str, schedule: bool, what: str) -> dict[str, dict[str, tuple]]:
     """For a method repeated over training seeds (what='seed') or few-shot demo draws (what='draw'): the mean of
-    each cell over the repeats, with each repeat's value."""
+    each cell over the repeats, with each repeat's value (in the order of the repeats)."""
     groups: dict[str, list[dict]] = {}
     for r in results:
         groups.setdefault(method_name(without_repeat(r, what), schedule), []).append(r)
     out: dict[str, dict[str, tuple]] = {}
-    for base, runs in groups.items():
+    for base, group in groups.items():
+        runs = sorted(group, key=lambda r: repeat_of(r, what))  # each repeat's value in the order the label lists
         seeds = sorted({repeat_of(r, what) for r in runs})
         if len(seeds) < 2:
             continue
@@ -219,8 +232,8 @@ def table(
 ) -> str:
     """Cells: mean success over the tasks ± its standard error over the evaluation episodes."""
     rows: dict[str, dict[str, tuple]] = {}
-    for r in sorted(results, key=row_order):
-        name = method_name(r, schedule)
+    ordered = sorted(results, key=row_order)
+    for r, name in zip(ordered, unique_names(ordered, schedule), strict=True):
         for split in ("train", "test"):
             one, three = cell(r, split, 1, key), cell(r, split, 3, key)
             if one or three:
@@ -259,7 +272,7 @@ def per_task_table(results: list[dict], suite: str, key: str = "success") -> str
     results = [r for r in results if r["suite"] == suite]
     if not results:
         raise ValueError(f"no results for suite {suite!r}")
-    names = [method_name(r) for r in results]
+    names = unique_names(results)
     split_of = {t: s for r in results for s, ts in r.get("splits", {}).items() for t in ts}
     tasks = sorted(split_of, key=lambda t: (split_of[t] != "train", t))
     lines = ["| task | split | " + " | ".join(names) + " |", "|---" * (len(names) + 2) + "|"]
