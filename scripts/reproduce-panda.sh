@@ -20,7 +20,8 @@
 #              each trained with one thread, evaluated with the paper's protocol into docs/results/panda9-<method>.json
 #   bundle     the shipped bundles/panda from the Panda9 DMIL run
 #   probes     after the fact, on the held-out tasks (nothing chosen on them): DMIL 1-shot with two other few-shot
-#              draws, and with only the sub-skills adapted, into docs/results/panda-probes/
+#              draws, with only the sub-skills adapted, and on Lift with its absent object B's slot filled with
+#              object A's values, into docs/results/panda-probes/
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export OMP_NUM_THREADS=1
@@ -80,6 +81,8 @@ probes() {
   done
   $DMIL evaluate runs/panda9-dmil --data data/Panda9 --out docs/results/panda-probes/panda9-dmil-test-li-only.json \
     --splits test --shots 1 --adapt-levels low --workers 2
+  $PY scripts/panda_absent_slot_probe.py runs/panda9-dmil --data data/Panda9 \
+    --out docs/results/panda-probes/lift-absent-slot-dmil.json
 }
 
 for section in "${@:-family ceiling methods bundle probes}"; do
