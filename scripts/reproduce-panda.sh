@@ -81,8 +81,10 @@ probes() {
   done
   $DMIL evaluate runs/panda9-dmil --data data/Panda9 --out docs/results/panda-probes/panda9-dmil-test-li-only.json \
     --splits test --shots 1 --adapt-levels low --workers 2
-  $PY scripts/panda_absent_slot_probe.py runs/panda9-dmil --data data/Panda9 \
-    --out docs/results/panda-probes/lift-absent-slot-dmil.json
+  for m in dmil em; do  # the two methods with a high level
+    $PY scripts/panda_absent_slot_probe.py "runs/panda9-$m" --data data/Panda9 \
+      --out "docs/results/panda-probes/lift-absent-slot-$m.json"
+  done
 }
 
 for section in "${@:-family ceiling methods bundle probes}"; do
