@@ -83,10 +83,10 @@ def _check_slots(ad: RobosuiteAdapter, obs: np.ndarray, prev_action: np.ndarray)
         np.testing.assert_allclose(got["object_b_to_eef_pos"], raw["robot0_eef_pos"] - target, atol=1e-5)
         np.testing.assert_allclose(got["object_b_rot_in_eef"].reshape(3, 3), rot.T, atol=1e-5)  # B: unrotated
     elif ad.task.startswith("NutAssembly"):  # B: the nut's own peg (peg1 takes the square nut, peg2 the round)
-        peg = ad.sim.data.body_xpos[ad.sim.model.body_name2id({"SquareNut": "peg1", "RoundNut": "peg2"}[a])]
-        np.testing.assert_allclose(got["object_b_pos"], peg, atol=1e-5)
-        peg_rot = ad.sim.data.body_xmat[ad.sim.model.body_name2id({"SquareNut": "peg1", "RoundNut": "peg2"}[a])]
-        np.testing.assert_allclose(got["object_b_rot_in_eef"].reshape(3, 3), rot.T @ peg_rot.reshape(3, 3), atol=1e-5)
+        peg = ad.sim.model.body_name2id({"SquareNut": "peg1", "RoundNut": "peg2"}[a])
+        np.testing.assert_allclose(got["object_b_pos"], ad.sim.data.body_xpos[peg], atol=1e-5)
+        peg_rot = ad.sim.data.body_xmat[peg].reshape(3, 3)
+        np.testing.assert_allclose(got["object_b_rot_in_eef"].reshape(3, 3), rot.T @ peg_rot, atol=1e-5)
     elif ad.task == "Lift":
         b_slots = ("object_b_pos", "object_b_quat", "object_b_to_eef_pos", "object_b_rot_in_eef")
         assert not np.concatenate([got[k] for k in b_slots]).any()

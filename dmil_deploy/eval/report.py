@@ -142,11 +142,12 @@ def difference_table(results: list[dict], versus: str, key: str = "success") -> 
         bases = [r for r in runs if r["suite"] == suite and method_name(r) == label]
         if len(bases) != 1:
             continue  # no unique plain run of the variant to compare with on this suite
+        others = sorted((r for r in runs if r["suite"] == suite and r is not bases[0]), key=row_order)
         for split in ("train", "test"):
-            for r in sorted((r for r in runs if r["suite"] == suite and r is not bases[0]), key=row_order):
+            for r, name in zip(others, unique_names(others), strict=True):
                 diffs = [_difference(r, bases[0], split, k, key) for k in (1, 3)]
                 if any(diffs):
-                    lines.append(f"| {suite} meta-{split} | {method_name(r)} | {diffs[0] or '—'} | {diffs[1] or '—'} |")
+                    lines.append(f"| {suite} meta-{split} | {name} | {diffs[0] or '—'} | {diffs[1] or '—'} |")
     if len(lines) == 2:
         raise ValueError(f"no suite has exactly one plain {label} result to compare with")
     return "\n".join(lines)

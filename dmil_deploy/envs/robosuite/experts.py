@@ -97,6 +97,11 @@ class PandaExpert:
         a[6] = grip
         return a
 
+    def nearer_twin(self, yaw: float) -> float:
+        """The fingers are symmetric: of `yaw` and `yaw + pi`, the one nearer the hand's current closing yaw."""
+        cur = yaw_of(self.eef_rot())
+        return cur + wrap(yaw - cur, np.pi)
+
     def grasp_yaw(self, obj_rot: np.ndarray, axis: int, period: float) -> float:
         """Closing yaw along the object's `axis` (mod `period`) nearest the gripper's current closing yaw (mod pi)."""
         cur = yaw_of(self.eef_rot())
@@ -158,8 +163,7 @@ class StackExpert(PandaExpert):
             if np.linalg.norm(to_b) < 0.12:  # B is close: open the fingers across A->B, not onto B
                 heading = float(np.arctan2(to_b[1], to_b[0]))
                 yaw = max((yaw, yaw + np.pi / 2), key=lambda y: abs(np.sin(y - heading)))
-                cur = yaw_of(self.eef_rot())
-                yaw = cur + wrap(yaw - cur, np.pi)  # the fingers are symmetric: the nearer of yaw, yaw + pi
+                yaw = self.nearer_twin(yaw)
             self.r = top_down(yaw)
         r = self.r
         a = self.pick(a_pos, r, a_pos[2])
@@ -193,14 +197,13 @@ class StackExpert(PandaExpert):
 class PickPlaceExpert(PandaExpert):
     """Pick the task's object top-down, lift to z = 1.0, carry it over its bin quadrant, open, back off.
 
-    Per object (`GRASP`): the grasp yaw, the grasp height and the carrying speed. A cylinder keeps the hand's
+    Per object (`GRASP`): the grasp yaw, the grasp height, the carrying speed and height. A cylinder keeps the hand's
     current closing yaw; a box closes across its faces along `axis` (mod `period`), and of a square box's two ways
     the one whose open hand lies along the nearest bin wall, not into it. The tall boxes are grasped 2.8 cm below
     their top (the palm touches it higher up), carried at half speed (or they slip out of the fingers) and 8 cm
-    higher (or they catch on the bins' walls). Each
-    quadrant's centre can be out of reach at carrying height, so the hand aims at the reachable corner: 6 cm inside
-    the quadrant's edges, on the side nearest the robot's base; where the wrist's limits stop the hand short of
-    it, the carry ends over the quadrant after STALL steps.
+    higher (or they catch on the bins' walls). Each quadrant's centre can be out of reach at carrying height, so
+    the hand aims at the reachable corner: 6 cm inside the quadrant's edges, on the side nearest the robot's base;
+    where the wrist's limits stop the hand short of it, the carry ends over the quadrant after STALL steps.
     """
 
     # object: (closing axis in its frame or None for a cylinder, its period, grasp z above its centre, carrying
@@ -213,17 +216,20 @@ class PickPlaceExpert(PandaExpert):
     }
     INSET = 0.06
 
+    def quadrant(self) -> tuple[np.ndarray, np.ndarray]:
+        """The object's target quadrant of bin 2: its centre (x, y) and half its size."""
+        return self.env.target_bin_placements[self.env.object_id][:2], self.env.bin_size[:2] / 4
+
     def drop_point(self, height: float = 1.0) -> np.ndarray:
-        env = self.env
-        centre = env.target_bin_placements[env.object_id][:2]  # the quadrant spans centre +- bin_size / 4
-        half = env.bin_size[:2] / 4 - self.INSET
+        centre, half = self.quadrant()
+        inner = half - self.INSET
         base = np.array(self.sim.data.body_xpos[self.adapter.base_id])[:2]
-        return np.array([*np.clip(base, centre - half, centre + half), height])
+        return np.array([*np.clip(base, centre - inner, centre + inner), height])
 
     def over_quadrant(self, pos: np.ndarray) -> bool:
         """The object is over its quadrant, 2 cm inside its edges (where the wrist stops short of the drop point)."""
-        centre = self.env.target_bin_placements[self.env.object_id][:2]
-        return bool(np.all(np.abs(pos[:2] - centre) < self.env.bin_size[:2] / 4 - 0.02))
+        centre, half = self.quadrant()
+        return bool(np.all(np.abs(pos[:2] - centre) < half - 0.02))
 
     def grasp_rotation(self, pos: np.ndarray, quat: np.ndarray, axis: int | None, period: float) -> np.ndarray:
         if axis is None:
@@ -234,8 +240,7 @@ class PickPlaceExpert(PandaExpert):
             gap = self.env.bin_size[:2] / 2 - np.abs(off)  # distance to the x walls, to the y walls
             along = 0.0 if gap[1] < gap[0] else np.pi / 2  # yaw whose closing direction runs along that wall
             yaw = min((yaw, yaw + np.pi / 2), key=lambda y: abs(np.sin(y - along)))
-            cur = yaw_of(self.eef_rot())
-            yaw = cur + wrap(yaw - cur, np.pi)  # the fingers are symmetric: the nearer of yaw, yaw + pi
+            yaw = self.nearer_twin(yaw)
         return top_down(yaw)
 
     def policy(self) -> np.ndarray:
