@@ -101,7 +101,7 @@ def wait_for_match(querier, deadline: float) -> bool:
 class ActClient:
     """One robot's action client: a reusable Zenoh querier with a timeout near the control period. `reply_key`
     (hex, from `PUT /robots/{id}` or `/adapt`): sign queries and accept only replies signed with it. `embodiment`
-    (name/version, e.g. "panda-robosuite/3": what this robot's observations are): refuse (EmbodimentMismatch) a
+    (name/version, e.g. "panda-robosuite/4": what this robot's observations are): refuse (EmbodimentMismatch) a
     robot whose model was made for another."""
 
     def __init__(

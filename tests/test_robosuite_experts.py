@@ -88,8 +88,8 @@ def _check_slots(ad: RobosuiteAdapter, obs: np.ndarray, prev_action: np.ndarray)
         peg_rot = ad.sim.data.body_xmat[peg].reshape(3, 3)
         np.testing.assert_allclose(got["object_b_rot_in_eef"].reshape(3, 3), rot.T @ peg_rot, atol=1e-5)
     elif ad.task == "Lift":
-        b_slots = ("object_b_pos", "object_b_quat", "object_b_to_eef_pos", "object_b_rot_in_eef")
-        assert not np.concatenate([got[k] for k in b_slots]).any()
+        for key in ("pos", "quat", "to_eef_pos", "rot_in_eef"):  # no object B: object A's values repeated
+            np.testing.assert_array_equal(got[f"object_b_{key}"], got[f"object_a_{key}"], err_msg=key)
     if ad.task == "Door":
         np.testing.assert_allclose(got["articulation"], [raw["hinge_qpos"], raw["handle_qpos"]], atol=1e-5)
     else:
@@ -99,7 +99,7 @@ def _check_slots(ad: RobosuiteAdapter, obs: np.ndarray, prev_action: np.ndarray)
 
 
 def test_interface_and_layout(adapter):
-    assert adapter.obs_dim == OBS_DIM == PANDA_ROBOSUITE.obs_dim and PANDA_ROBOSUITE.key == "panda-robosuite/3"
+    assert adapter.obs_dim == OBS_DIM == PANDA_ROBOSUITE.obs_dim and PANDA_ROBOSUITE.key == "panda-robosuite/4"
     assert adapter.act_dim == 7
     assert adapter.control_rate_hz == 20.0
     assert adapter.act_low.dtype == adapter.act_high.dtype == np.float32

@@ -1,6 +1,6 @@
 """What a bundle's spec says about the robot: observation layout, action channels, and the hold action.
 
-An embodiment has a version (`key`: "panda-robosuite/3"): its observation layout changes only with a new version.
+An embodiment has a version (`key`: "panda-robosuite/4"): its observation layout changes only with a new version.
 A bundle records the key it was trained for; `check_spec` refuses one whose key or layout disagrees with this
 package's embodiment of that name (a name without a version is version 1, as bundles wrote it before).
 
@@ -86,8 +86,8 @@ PANDA_ROBOSUITE = Embodiment(
     # angles, the grip site's pose (its rotation matrix: a quaternion of the top-down hand flips sign), the fingers,
     # then per object slot its pose and its position and rotation relative to the grip site (the rotation shows the
     # turn a grasp needs, which policies failed to read from the two absolute orientations; envs/robosuite/adapter.py
-    # says which object is A and B in each task; an absent slot is zeros), articulation scalars, and the action the
-    # robot executed last (the hold action before the first), which shows the phase a scripted expert is in.
+    # says which object is A and B in each task; a task without B repeats A there), articulation scalars, and the
+    # action the robot executed last (the hold action before the first), which shows the phase a scripted expert is in.
     obs_keys=(
         ("robot0_joint_pos", 7),
         ("robot0_eef_pos", 3),
@@ -110,8 +110,9 @@ PANDA_ROBOSUITE = Embodiment(
     gripper_channels=(6,),
     hold_action=(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0),
     # 1: the 66-d layout of robosuite's proprio-state (joint velocities and accelerations) + object poses;
-    # 2: this layout (52-d) without the two object_*_rot_in_eef slots
-    version=3,
+    # 2: this layout (52-d) without the two object_*_rot_in_eef slots; 3: this layout with zeros in an absent
+    # object's slots (4 repeats object A there)
+    version=4,
 )
 
 # Retired: the first Panda layout (robosuite's 50-d proprio-state, then the object slots), which bundles named
@@ -160,7 +161,7 @@ class EmbodimentMismatch(ValueError):
 
 
 def parse_key(key: str) -> tuple[str, int]:
-    """ "panda-robosuite/3" -> ("panda-robosuite", 3); a name without a version is version 1."""
+    """ "panda-robosuite/4" -> ("panda-robosuite", 4); a name without a version is version 1."""
     name, _, version = str(key).partition("/")
     if version and not version.isdigit():
         raise EmbodimentMismatch(f"embodiment {key!r}: the version after '/' must be a number")

@@ -9,7 +9,7 @@ Actions (7-d, in [-1, 1]): [dx dy dz drx dry drz grip]. Position deltas are scal
 rotation deltas (axis-angle, world/base frame) to 0.5 rad per unit; grip +1 closes the fingers, -1 opens them.
 
 Observation (float32, one layout for every task so one network serves the family): the embodiment's
-(`PANDA_ROBOSUITE` in deploy/embodiments.py, version 3), every slot computed here from the simulator:
+(`PANDA_ROBOSUITE` in deploy/embodiments.py, version 4), every slot computed here from the simulator:
 
     robot0_joint_pos        the arm's 7 joint angles (rad)
     robot0_eef_pos          the grip site's position (world frame, m)
@@ -21,7 +21,8 @@ Observation (float32, one layout for every task so one network serves the family
     object_a_rot_in_eef     object A's rotation matrix in the grip site's frame (R_site^T R_a), row-major: the turn
                             a grasp needs, which single-task BC did not learn from the two absolute orientations
                             (version 2 had no such slot)
-    object_b_*              the same for object B (zeros where a task has no object B)
+    object_b_*              the same for object B (object A again where a task has no object B; version 3 had
+                            zeros there)
     articulation            [door hinge angle, door lever (latch) angle] in rad (zeros but in Door)
     prev_action             the action executed at the previous step, clipped to [-1, 1] (the hold action, hand
                             open, after a reset): it shows what the arm was doing, e.g. that the hand is closing
@@ -29,7 +30,7 @@ Observation (float32, one layout for every task so one network serves the family
 Objects A / B per task (absolute poses read from the simulator: the `*_to_robot0_eef_*` observables are zeros
 in the first observation after a reset in PickPlace and NutAssembly, so they are not used):
 
-    Lift               A = the cube                  B = none
+    Lift               A = the cube                  B = none (A's values repeated)
     Stack              A = cubeA (picked up)         B = cubeB (the base)
     PickPlace<Object>  A = the object (Can, Milk,    B = the object's target quadrant of bin 2
                        Bread or Cereal)                  (fixed; centre at bin height, quat identity)
@@ -209,13 +210,13 @@ class RobosuiteAdapter:
             "prev_action": self.prev_action,
         }
         site_rot = values["robot0_eef_rot"].reshape(3, 3)
-        for slot, pose in (("a", self.pose(self.a_id)), ("b", self._pose_b())):
-            pos, quat = pose if pose is not None else (np.zeros(3), np.zeros(4))
+        pose_a = self.pose(self.a_id)
+        # A task without an object B repeats object A there: zeros would put B's height far outside the range
+        # every training task with a B shows (a post-hoc probe on Lift: docs/results.md).
+        for slot, (pos, quat) in (("a", pose_a), ("b", self._pose_b() or pose_a)):
             values[f"object_{slot}_pos"], values[f"object_{slot}_quat"] = pos, quat
-            values[f"object_{slot}_to_eef_pos"] = eef - pos if pose is not None else np.zeros(3)
-            values[f"object_{slot}_rot_in_eef"] = (
-                site_rot.T @ quat_xyzw_to_mat(quat) if pose is not None else np.zeros((3, 3))
-            )
+            values[f"object_{slot}_to_eef_pos"] = eef - pos
+            values[f"object_{slot}_rot_in_eef"] = site_rot.T @ quat_xyzw_to_mat(quat)
         if self.task == "Door":
             values["articulation"] = np.array(
                 [data.qpos[self.env.hinge_qpos_addr], data.qpos[self.env.handle_qpos_addr]]
