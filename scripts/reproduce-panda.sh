@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Every robosuite Panda number in docs/results.md, in the order it was produced (2 cores: each step fills both).
 # Usage: scripts/reproduce-panda.sh [section...]
-#   sections: diagnosis data bc dmil probes (earlier layouts, at the commits named) family ceiling methods bundle
+#   sections: diagnosis data bc dmil ceiling probes (earlier layouts, at the commits named) family methods bundle
 #
 # Earlier layouts (the code collects the present layout, so run these at the commit named):
 #   diagnosis  single-task BC per training task on the first Panda layout (data/Panda5, panda-robosuite/1): at
@@ -11,19 +11,22 @@
 #   bc         single-task BC per training task on that data (at 7ececd2)
 #   dmil       DMIL on it, evaluated with the paper's protocol (at 7ececd2)
 #   (Panda9 in panda-robosuite/2, docs/results/panda-earlier/panda9-v2-dmil.json: `family` and `method dmil` at
-#   commit 8c6a9f1; in panda-robosuite/3, docs/results/panda-earlier/panda9-v3-*.json and the probes: `family
-#   ceiling methods probes` at commit 7b734de)
+#   commit 8c6a9f1; in panda-robosuite/3, docs/results/panda-earlier/panda9-v3-*.json: `family methods` at
+#   commit 7b734de, which writes them as docs/results/panda9-<method>.json)
+#   ceiling    (panda-robosuite/3, at commit 7b734de, after `family`) single-task BC per training task (the
+#              imitation ceiling), then the held-out tasks, measured once; the training tasks' demonstrations are
+#              the same, array for array, in panda-robosuite/4
+#   probes     (panda-robosuite/3, at commit 7b734de, after `family methods`) after the fact, on the held-out
+#              tasks: DMIL 1-shot with two other few-shot draws, with only the sub-skills adapted, and on Lift with
+#              its absent object B's slot filled with object A's values, into docs/results/panda-probes/ (what led
+#              to version 4)
 #
 # The present layout, panda-robosuite/4 (70-d: each object's rotation in the grip site's frame; a task without an
 # object B repeats object A there):
 #   family     Panda9: seven training tasks, Lift and PickPlaceCereal held out, 200 demonstrations per task
-#   ceiling    single-task BC per training task (the imitation ceiling), then the held-out tasks, measured once
 #   methods    the four methods on Panda9 (DMIL, MAML-BC, multi-task BC + fine-tune, multi-task EM + fine-tune),
 #              each trained with one thread, evaluated with the paper's protocol into docs/results/panda9-<method>.json
 #   bundle     the shipped bundles/panda from the Panda9 DMIL run
-#   probes     (panda-robosuite/3, at commit 7b734de) after the fact, on the held-out tasks: DMIL 1-shot with two
-#              other few-shot draws, with only the sub-skills adapted, and on Lift with its absent object B's slot
-#              filled with object A's values, into docs/results/panda-probes/ (what led to version 4)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export OMP_NUM_THREADS=1
@@ -89,6 +92,6 @@ probes() {
   done
 }
 
-for section in "${@:-family ceiling methods bundle}"; do
+for section in "${@:-family methods bundle}"; do
   for s in $section; do "$s"; done
 done

@@ -34,7 +34,10 @@ def free_port() -> int:
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--episodes", type=int, default=3)
+    p.add_argument("--episodes", type=int, default=3, help="paced closed-loop episodes per arm")
+    p.add_argument(
+        "--seed", type=int, default=0, help="which block of demonstration and episode seeds (as dmil-sim --seed)"
+    )
     args = p.parse_args()
     arms, seen = [], set()
     for b, sim, task in ARMS:
@@ -93,6 +96,8 @@ def main() -> int:
                         spec_name,
                         "--episodes",
                         str(args.episodes),
+                        "--seed",
+                        str(args.seed),
                         "--server",
                         url,
                         "--zenoh",
