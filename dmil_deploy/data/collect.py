@@ -34,7 +34,7 @@ CHUNK = 25  # successes per chunk; each chunk has a block of SEED_BLOCK seeds (o
 class CollectConfig:
     """Demonstration collection with scripted experts."""
 
-    env: str = field(default="metaworld", metadata={"help": "simulator: metaworld or robosuite"})
+    env: str = field(default="metaworld", metadata={"help": "simulator: metaworld, robosuite or kitchen"})
     suite: str = field(
         default="ML10", metadata={"help": "metaworld: ML10, ML45; robosuite: Panda5, Panda9; or a comma list of tasks"}
     )
@@ -186,7 +186,7 @@ def _adapter_info(env: str, task: str) -> dict:
 
 def _versions() -> dict:
     out = {"python": platform.python_version()}
-    for pkg in ("dmil-deploy", "numpy", "torch", "metaworld", "mujoco", "robosuite"):
+    for pkg in ("dmil-deploy", "numpy", "torch", "metaworld", "mujoco", "robosuite", "gymnasium-robotics"):
         with contextlib.suppress(metadata.PackageNotFoundError):
             out[pkg] = metadata.version(pkg)
     return out

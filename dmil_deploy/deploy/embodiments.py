@@ -144,6 +144,21 @@ PANDA_ROBOSUITE_V1 = Embodiment(
     version=1,
 )
 
+FRANKA_KITCHEN = Embodiment(
+    name="franka-kitchen",
+    # gymnasium-robotics FrankaKitchen-v1, its 59-d `observation` as it is (no goal, no task information): the 9
+    # robot joints (7 arm, 2 fingers) and their velocities, then the kitchen's 21 object joint positions (qpos[9:30]:
+    # burner knobs 9-16, light switch 17-18, slide cabinet 19, hinge cabinet 20-21, microwave 22, kettle 23-29 as a
+    # free joint, position then quaternion) and their 20 velocities (the kettle's free joint has 6).
+    obs_keys=(("robot_joint_pos", 9), ("robot_joint_vel", 9), ("object_qpos", 21), ("object_qvel", 20)),
+    act_names=(*(f"joint{i}_vel" for i in range(1, 8)), "finger_left_vel", "finger_right_vel"),
+    # Every channel is a joint velocity, the fingers' too: zero holds each joint where it is, so there is no
+    # gripper channel whose last command must be kept (docs/protocol.md).
+    motion_channels=tuple(range(9)),
+    gripper_channels=(),
+    hold_action=(0.0,) * 9,
+)
+
 POINT_MASS = Embodiment(
     name="point-mass-synthetic",
     obs_keys=(("pos", 2),),
@@ -153,7 +168,8 @@ POINT_MASS = Embodiment(
     hold_action=(0.0, 0.0),
 )
 
-EMBODIMENTS = {e.name: e for e in (SAWYER_METAWORLD, PANDA_ROBOSUITE, POINT_MASS)}  # which simulator: envs/registry.py
+# Which simulator has which: envs/registry.py.
+EMBODIMENTS = {e.name: e for e in (SAWYER_METAWORLD, PANDA_ROBOSUITE, FRANKA_KITCHEN, POINT_MASS)}
 
 
 class EmbodimentMismatch(ValueError):

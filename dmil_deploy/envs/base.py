@@ -30,4 +30,10 @@ class EnvAdapter(Protocol):
         """The scripted expert's (clean) action for the current state."""
         ...
 
+    def score(self) -> dict[str, float]:
+        """The episode so far, measured beyond success, recorded with every evaluation episode: {} where success
+        says it all; Kitchen counts the sub-tasks completed in order and in any order. A `disturbed` entry above 0
+        (objects the task does not name were moved) keeps the episode out of the demonstrations."""
+        ...
+
     def close(self) -> None: ...

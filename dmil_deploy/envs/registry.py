@@ -1,5 +1,6 @@
-"""The simulators, by name: the one place that maps `metaworld` / `robosuite` to their code. A simulator's module
-(and its packages: metaworld, robosuite, mujoco) is imported only when it is used."""
+"""The simulators, by name: the one place that maps `metaworld` / `robosuite` / `kitchen` to their code. A
+simulator's module (and its packages: metaworld, robosuite, gymnasium-robotics, mujoco) is imported only when it
+is used."""
 
 from __future__ import annotations
 
@@ -41,6 +42,13 @@ SIMULATORS: dict[str, Simulator] = {
         "dmil_deploy.envs.robosuite.adapter",
         "RobosuiteAdapter",
         "panda-robosuite",
+    ),
+    "kitchen": Simulator(
+        "kitchen",
+        "gymnasium-robotics FrankaKitchen-v1 (Franka arm, joint velocity)",
+        "dmil_deploy.envs.kitchen.adapter",
+        "KitchenAdapter",
+        "franka-kitchen",
     ),
 }
 

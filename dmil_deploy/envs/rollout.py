@@ -32,6 +32,7 @@ class Episode:
     actions: list[np.ndarray] = field(default_factory=list)  # the policy's actions (before any noise)
     skills: list[int] = field(default_factory=list)
     first_success: int = -1  # step of the first success, -1 if none
+    score: dict[str, float] = field(default_factory=dict)  # the adapter's measures at the end (EnvAdapter.score)
 
     @property
     def success(self) -> bool:
@@ -40,6 +41,11 @@ class Episode:
     @property
     def steps(self) -> int:
         return len(self.actions)
+
+    @property
+    def demonstrates(self) -> bool:
+        """A demonstration must succeed without moving what its task does not name."""
+        return self.success and not self.score.get("disturbed", 0)
 
     def demo(self):
         """This episode as a demonstration (the clean actions), with its seed and first success."""
@@ -98,18 +104,20 @@ def run_episode(
         if period_s:
             next_t += period_s
             time.sleep(max(0.0, next_t - time.perf_counter()))
+    episode.score = adapter.score()
     return episode
 
 
 def expert_demos(
     adapter: EnvAdapter, seeds: range, count: int, noise: float = DEMO_NOISE, trim: int = DEMO_TRIM
 ) -> tuple[list, int, int]:
-    """Up to `count` successful expert demonstrations from `seeds`, in order: (demos, attempts, steps taken)."""
+    """Up to `count` expert demonstrations (`Episode.demonstrates`) from `seeds`, in order: (demos, attempts, steps
+    taken)."""
     expert, demos, attempts, steps = ExpertPolicy(adapter), [], 0, 0
     for seed in seeds:
         episode = run_episode(adapter, expert, seed, noise=noise, trim=trim)
         attempts, steps = attempts + 1, steps + episode.steps
-        if episode.success:
+        if episode.demonstrates:
             demos.append(episode.demo())
             if len(demos) == count:
                 break

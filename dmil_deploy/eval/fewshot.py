@@ -55,7 +55,21 @@ def episode_row(episode: Episode) -> dict:
         "success_300": 0 <= first < AUTHORS_LIMIT,
         "first_success": first,
         "steps": episode.steps,
+        **({"score": episode.score} if episode.score else {}),
     }
+
+
+BEST_OF = 5  # the authors' Kitchen evaluation keeps the best 5 of 20 rollouts; reported beside, never as the headline
+
+
+def mean_scores(episodes: list[dict]) -> dict[str, float]:
+    """Each score's mean over the episodes, and its mean over the best BEST_OF of them (`best5_<name>`)."""
+    out = {}
+    for name in episodes[0]["score"]:
+        values = sorted((float(e["score"][name]) for e in episodes), reverse=True)
+        out[name] = float(np.mean(values))
+        out[f"best{BEST_OF}_{name}"] = float(np.mean(values[:BEST_OF]))
+    return out
 
 
 def choose_demos(demos: list, k: int, draw: int, task: str) -> list:
@@ -86,6 +100,7 @@ def eval_job(args: tuple) -> dict:
         "k": k,
         "success": float(np.mean([e["success"] for e in episodes])),
         "success_300": float(np.mean([e["success_300"] for e in episodes])),
+        **({"score": mean_scores(episodes)} if episodes and "score" in episodes[0] else {}),
         "demo_seeds": [d.info.get("seed") for d in demos],
         "adaptation": policy.report.to_dict(),
         "episodes": episodes,

@@ -78,5 +78,8 @@ class MetaworldAdapter:
             warnings.simplefilter("ignore", UserWarning)  # "Constant(s) may be too high" from the experts
             return np.clip(self.policy.get_action(obs.astype(np.float64)), -1, 1).astype(np.float32)
 
+    def score(self) -> dict[str, float]:
+        return {}  # success is the whole measure of these tasks
+
     def close(self) -> None:
         self.env.close()

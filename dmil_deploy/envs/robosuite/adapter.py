@@ -250,5 +250,8 @@ class RobosuiteAdapter:
         del obs  # the scripted expert reads the simulator
         return self.expert.action()
 
+    def score(self) -> dict[str, float]:
+        return {}  # success is the whole measure of these tasks
+
     def close(self) -> None:
         self.env.close()
