@@ -106,6 +106,14 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("results", nargs="+", help="result JSON files or directories of them")
     report.add_argument("--within-300", action="store_true", help="success within 300 steps instead of 500")
     report.add_argument(
+        "--measure",
+        default=None,
+        metavar="NAME",
+        help="an episode measure recorded beside success instead of it (Kitchen: in_order, any_order: sub-tasks "
+        "completed; best5_in_order, best5_any_order: the mean of each task's best 5 episodes, as the authors' "
+        "Kitchen evaluation kept them)",
+    )
+    report.add_argument(
         "--schedule", action="store_true", help="label every row with its test-time schedule (no paper rows)"
     )
     report.add_argument("--no-paper", action="store_true", help="leave out the paper's rows")
@@ -226,7 +234,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         tables,
     )
 
-    key = "success_300" if args.within_300 else "success"
+    key = args.measure or ("success_300" if args.within_300 else "success")
     results = [first_episodes(r, args.episodes) for r in load_results(args.results)]
     if args.runs:
         print(runs_table(results))

@@ -26,7 +26,9 @@ class SimConfig:
     """One simulated arm: which task, which robot on which server, how many episodes"""
 
     env: str = option(help="the simulator", positional=True, choices=list(SIMULATORS))
-    task: str = option(help="e.g. drawer-open-v3 (metaworld) or Lift (robosuite)")
+    task: str = option(
+        help="e.g. drawer-open-v3 (metaworld), Lift (robosuite), microwave,kettle,top-burner,light-switch (kitchen)"
+    )
     robot_id: str = option(help="the robot's id on the server (registered by its first /adapt)")
     episodes: int = option(3, "closed-loop episodes after the adaptation")
     model: str | None = option(None, "model name on the server (default: the only one)")
@@ -55,6 +57,7 @@ class SimReport:
     steps: list[int] = field(default_factory=list)
     skill_files: list[str] = field(default_factory=list)
     adapt_seconds: float = 0.0
+    scores: list[dict] = field(default_factory=list)  # each episode's measures beyond success (EnvAdapter.score)
 
     def summary(self) -> str:
         verdict = (
@@ -90,15 +93,17 @@ def run(cfg: SimConfig, make_adapter, progress=print) -> SimReport:
     client = ActClient(session, cfg.robot_id, reply_key=result.get("reply_key"), embodiment=embodiment)
     period = 1.0 / client.spec["control_rate_hz"]
     policy = RemotePolicy(client, deadline_us=period * 1e6)
-    successes, steps, files = 0, [], []
+    successes, steps, files, scores = 0, [], [], []
     for ep in range(cfg.episodes):
         pacing = period if cfg.paced else None
         episode = run_episode(adapter, policy, eval_seed(ep, block=cfg.seed), cfg.max_steps, period_s=pacing)
         successes += int(episode.success)
         steps.append(episode.steps)
+        scores.append(episode.score)
         files.append(str(write_skills(out / f"{cfg.task}-{cfg.robot_id}-ep{ep}", episode.skills)))
         verdict = "success" if episode.success else "failure"
-        progress(f"  episode {ep + 1}/{cfg.episodes}: {verdict} in {episode.steps} steps")
+        measures = "".join(f", {name} {value:g}" for name, value in episode.score.items())
+        progress(f"  episode {ep + 1}/{cfg.episodes}: {verdict} in {episode.steps} steps{measures}")
     stats = client.stats
     report = SimReport(
         cfg.task,
@@ -114,6 +119,7 @@ def run(cfg: SimConfig, make_adapter, progress=print) -> SimReport:
         steps,
         files,
         adapt_s,
+        scores,
     )
     client.close()
     session.close()

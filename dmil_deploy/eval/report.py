@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from dmil_deploy.algo.config import VARIANTS
+from dmil_deploy.envs.kitchen.suites import SUITES as KITCHEN_SUITES
 
 PAPER = {  # Table 1 of the paper (K=3): 1-shot / 3-shot success
     "DMIL (paper)": {
@@ -31,6 +32,27 @@ PAPER = {  # Table 1 of the paper (K=3): 1-shot / 3-shot success
     },
 }
 COLUMNS = ["ML10/train", "ML10/test", "ML45/train", "ML45/test"]
+
+PAPER_KITCHEN = {  # Table 2 of the paper (K=4): sub-tasks completed per episode, mean ± std, on each unseen task
+    "FIST-no-FT (paper)": {
+        "Kitchen-TopBurner": "2.0±0.0",
+        "Kitchen-Microwave": "0.0±0.0",
+        "Kitchen-Kettle": "1.0±0.0",
+        "Kitchen-SlideCabinet": "2.0±0.0",
+    },
+    "SPiRL (paper)": {
+        "Kitchen-TopBurner": "2.1±0.48",
+        "Kitchen-Microwave": "2.3±0.49",
+        "Kitchen-Kettle": "1.9±0.29",
+        "Kitchen-SlideCabinet": "3.3±0.38",
+    },
+    "DMIL (paper)": {
+        "Kitchen-TopBurner": "1.5±0.48",
+        "Kitchen-Microwave": "2.35±0.39",
+        "Kitchen-Kettle": "3.15±0.22",
+        "Kitchen-SlideCabinet": "2.95±0.44",
+    },
+}
 
 
 def method_name(result: dict, schedule: bool = False) -> str:
@@ -89,6 +111,13 @@ def first_episodes(result: dict, n: int | None) -> dict:
     return result | {"per_task": rows}
 
 
+def value(row: dict, key: str) -> float | None:
+    """A task's or an episode's `key`: success, success_300, or one of the measures beyond success (`score`; a
+    task's score also has best5_<name>, which its episodes do not)."""
+    found = row[key] if key in row else row.get("score", {}).get(key)
+    return None if found is None else float(found)
+
+
 def split_rows(result: dict, split: str, k: int) -> list[dict]:
     names = set(result.get("splits", {}).get(split, []))
     return [r for r in result["per_task"] if r["task"] in names and r["k"] == k]
@@ -116,17 +145,21 @@ def row_order(result: dict) -> tuple:
 
 
 def cell_stats(result: dict, split: str, k: int, key: str) -> tuple[float, float] | None:
-    """Mean success over the split's tasks, and its standard error over all evaluation episodes."""
-    rows = split_rows(result, split, k)
+    """Mean of `key` over the split's tasks, and its standard error over all evaluation episodes (nan for a
+    measure episodes do not have, e.g. a best-5 mean)."""
+    rows = [r for r in split_rows(result, split, k) if value(r, key) is not None]
     if not rows:
         return None
-    per_episode = [float(e[key]) for r in rows for e in r["episodes"]]
-    return float(np.mean([r[key] for r in rows])), float(np.std(per_episode) / np.sqrt(len(per_episode)))
+    per_episode = [v for r in rows for e in r["episodes"] if (v := value(e, key)) is not None]
+    se = float(np.std(per_episode) / np.sqrt(len(per_episode))) if per_episode else float("nan")
+    return float(np.mean([value(r, key) for r in rows])), se
 
 
 def cell(result: dict, split: str, k: int, key: str) -> str | None:
     stats = cell_stats(result, split, k, key)
-    return None if stats is None else f"{stats[0]:.3f}±{stats[1]:.3f}"
+    if stats is None:
+        return None
+    return f"{stats[0]:.3f}" if np.isnan(stats[1]) else f"{stats[0]:.3f}±{stats[1]:.3f}"
 
 
 def difference_table(results: list[dict], versus: str, key: str = "success") -> str:
@@ -213,9 +246,12 @@ def tables(
     if schedule:  # one method's rows together, in order of their schedule
         results.sort(key=lambda r: (method_name({**r, "eval_config": {}}), *schedule_of(r)))
     metaworld = [r for r in results if r["suite"] in ("ML10", "ML45")]
+    kitchen = [r for r in results if r["suite"] in KITCHEN_SUITES]
     paper = PAPER if with_paper and not schedule else {}
     out = [table(metaworld, key, paper=paper, schedule=schedule)] if metaworld or not (results or heldout) else []
-    for suite in sorted({r["suite"] for r in results} - {"ML10", "ML45"}):
+    if kitchen:
+        out.append(kitchen_table(kitchen, key, with_paper and not schedule))
+    for suite in sorted({r["suite"] for r in results} - {"ML10", "ML45", *KITCHEN_SUITES}):
         out.append(
             table([r for r in results if r["suite"] == suite], key, [f"{suite}/train", f"{suite}/test"], {}, schedule)
         )
@@ -248,6 +284,29 @@ def table(
     for name, cells in [*rows.items(), *paper.items()]:
         vals = [f"{fmt(cells[c][0])} / {fmt(cells[c][1])}" if c in cells else "not run" for c in columns]
         lines.append(f"| {name} | " + " | ".join(vals) + " |")
+    return "\n".join(lines)
+
+
+def kitchen_table(results: list[dict], key: str, with_paper: bool = True) -> str:
+    """The paper's Table 2 layout: one row per unseen task (its suite), one column per method, 1-shot / 3-shot,
+    then the paper's columns (its Table 2, one shot; mean ± std over its rollouts, where ours give the standard
+    error)."""
+    ordered = sorted(results, key=row_order)
+    names = list(dict.fromkeys(unique_names(ordered)))
+    by_name: dict[str, dict[str, str]] = {}
+    for r, name in zip(ordered, unique_names(ordered), strict=True):
+        cells = [cell(r, "test", k, key) for k in (1, 3)]
+        if any(cells):
+            by_name.setdefault(name, {})[r["suite"]] = " / ".join(c or "—" for c in cells)
+    paper = PAPER_KITCHEN if with_paper else {}
+    header = "| unseen task | " + " | ".join([*(f"{n} 1-shot / 3-shot" for n in names), *paper]) + " |"
+    lines = [header, "|---" * (len(names) + len(paper) + 1) + "|"]
+    for suite, unseen in KITCHEN_SUITES.items():
+        if not any(suite in cells for cells in by_name.values()):
+            continue
+        task = ", ".join(f"**{n}**" if n == unseen.excluded else n for n in unseen.order)
+        vals = [by_name.get(n, {}).get(suite, "not run") for n in names] + [p[suite] for p in paper.values()]
+        lines.append(f"| {task} | " + " | ".join(vals) + " |")
     return "\n".join(lines)
 
 

@@ -1,0 +1,83 @@
+"""The Kitchen suites: 4-task orders to train on, and the paper's four unseen tasks, each with its excluded object.
+
+A task is an order of four sub-tasks, named as a comma list ("microwave,kettle,top-burner,light-switch"; the env's
+own names have spaces, which are accepted too).
+
+Training orders (`ORDERS`): (s_i, s_i+d, s_i+2d, s_i+3d) over the seven sub-tasks taken cyclically, for every
+start i and step d in 1..6: 42 distinct orders, in which each sub-task stands in each of the four positions six
+times. A split trains on the orders that do not name its excluded object; a demonstration that moves any object
+its order does not name is never kept (`Episode.demonstrates`), so none of them touches the excluded object.
+
+Suites (`SUITES`), the paper's Table 2 (bold: the object no training demonstration touches):
+
+    Kitchen-TopBurner     microwave, kettle, **top burner**, light switch
+    Kitchen-Microwave     **microwave**, bottom burner, light switch, slide cabinet
+    Kitchen-Kettle        microwave, **kettle**, hinge cabinet, slide cabinet
+    Kitchen-SlideCabinet  microwave, kettle, hinge cabinet, **slide cabinet**
+    Kitchen               all 42 orders (no unseen task): the shipped bundle's suite
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+SUBTASKS = (
+    "microwave",
+    "kettle",
+    "bottom burner",
+    "top burner",
+    "light switch",
+    "slide cabinet",
+    "hinge cabinet",
+)
+
+
+def task_name(order: tuple[str, ...]) -> str:
+    """A task's name (its files' and the command lines'): "microwave,kettle,top-burner,light-switch"."""
+    return ",".join(n.replace(" ", "-") for n in order)
+
+
+def parse_task(task: str) -> tuple[str, ...]:
+    """ "microwave,kettle,top-burner,light switch" -> the env's names, in order; refuses unknown names and repeats."""
+    names = tuple(n.strip().replace("-", " ").replace("_", " ") for n in task.split(",") if n.strip())
+    unknown = [n for n in names if n not in SUBTASKS]
+    if unknown or not names:
+        raise ValueError(f"unknown kitchen sub-task(s) {unknown or task!r}; the sub-tasks: {', '.join(SUBTASKS)}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"kitchen task {task!r} names a sub-task twice")
+    return names
+
+
+def training_orders() -> list[tuple[str, ...]]:
+    n = len(SUBTASKS)
+    return [tuple(SUBTASKS[(i + j * d) % n] for j in range(4)) for d in range(1, n) for i in range(n)]
+
+
+ORDERS = training_orders()
+
+
+@dataclass(frozen=True)
+class UnseenTask:
+    order: tuple[str, ...]
+    excluded: str  # no training demonstration names or moves it
+
+
+SUITES = {
+    "Kitchen-TopBurner": UnseenTask(("microwave", "kettle", "top burner", "light switch"), "top burner"),
+    "Kitchen-Microwave": UnseenTask(("microwave", "bottom burner", "light switch", "slide cabinet"), "microwave"),
+    "Kitchen-Kettle": UnseenTask(("microwave", "kettle", "hinge cabinet", "slide cabinet"), "kettle"),
+    "Kitchen-SlideCabinet": UnseenTask(("microwave", "kettle", "hinge cabinet", "slide cabinet"), "slide cabinet"),
+}
+
+
+def suite_tasks(suite: str) -> dict[str, list[str]]:
+    """{"train": [...], "test": [...]} of a Kitchen suite, or of a ';'-separated list of orders (all training)."""
+    if suite == "Kitchen":
+        return {"train": [task_name(o) for o in ORDERS], "test": []}
+    if suite in SUITES:
+        unseen = SUITES[suite]
+        train = [task_name(o) for o in ORDERS if unseen.excluded not in o]
+        return {"train": train, "test": [task_name(unseen.order)]}
+    if "," not in suite:
+        raise ValueError(f"unknown kitchen suite {suite!r}; suites: Kitchen, {', '.join(SUITES)}, or orders")
+    return {"train": [task_name(parse_task(t)) for t in suite.split(";") if t.strip()], "test": []}
