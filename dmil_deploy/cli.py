@@ -109,9 +109,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--measure",
         default=None,
         metavar="NAME",
-        help="an episode measure recorded beside success instead of it (Kitchen: in_order, any_order: sub-tasks "
-        "completed; best5_in_order, best5_any_order: the mean of each task's best 5 episodes, as the authors' "
-        "Kitchen evaluation kept them)",
+        help="an episode measure recorded beside success, instead of it (Kitchen: completed_in_order, "
+        "completed_any_order: sub-tasks completed per episode; best5_completed_in_order and best5_completed_any_order: "
+        "the mean of each task's best 5 episodes, as the authors' Kitchen evaluation kept them)",
     )
     report.add_argument(
         "--schedule", action="store_true", help="label every row with its test-time schedule (no paper rows)"

@@ -2,6 +2,7 @@
 # Every robosuite Panda number in docs/results.md, in the order it was produced (2 cores: each step fills both).
 # Usage: scripts/reproduce-panda.sh [section...]
 #   sections: diagnosis data bc dmil ceiling probes (earlier layouts, at the commits named) family methods bundle
+#             budget budget_methods
 #
 # Earlier layouts (the code collects the present layout, so run these at the commit named):
 #   diagnosis  single-task BC per training task on the first Panda layout (data/Panda5, panda-robosuite/1): at
@@ -27,6 +28,11 @@
 #   methods    the four methods on Panda9 (DMIL, MAML-BC, multi-task BC + fine-tune, multi-task EM + fine-tune),
 #              each trained with one thread, evaluated with the paper's protocol into docs/results/panda9-<method>.json
 #   bundle     the shipped bundles/panda from the Panda9 DMIL run
+#   budget     what limits the multi-task model, on the training tasks only: multi-task BC with 3x the steps, with
+#              512 hidden units, without test-time adaptation and at test-time lr 0.01, into
+#              docs/results/panda-probes/panda9-bc-*.json
+#   budget_methods  the four methods at the 9000 steps chosen by the probes (not yet run to the end; about 2.5
+#              hours on 2 cores), into docs/results/panda9-steps9000/panda9-<method>.json
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export OMP_NUM_THREADS=1
@@ -78,6 +84,27 @@ methods() {
 }
 bundle() {
   $DMIL export runs/panda9-dmil --out bundles/panda --name panda
+}
+budget() {
+  $DMIL train --data data/Panda9 --out runs/panda9-bc-steps9000 --tasks-per-step 4 --variant bc --steps 9000
+  $DMIL train --data data/Panda9 --out runs/panda9-bc-h512 --tasks-per-step 4 --variant bc --hidden 512
+  local train=(--data data/Panda9 --splits train --workers 2)
+  $DMIL evaluate runs/panda9-bc-steps9000 "${train[@]}" --out docs/results/panda-probes/panda9-bc-steps9000.json
+  $DMIL evaluate runs/panda9-bc-h512 "${train[@]}" --out docs/results/panda-probes/panda9-bc-h512.json
+  $DMIL evaluate runs/panda9-bc-steps9000 "${train[@]}" --shots 1 --adapt-steps 0 \
+    --out docs/results/panda-probes/panda9-bc-steps9000-noadapt.json
+  $DMIL evaluate runs/panda9-bc-steps9000 "${train[@]}" --adapt-lr 0.01 \
+    --out docs/results/panda-probes/panda9-bc-steps9000-lr0.01.json
+}
+budget_methods() {
+  for m in dmil maml-bc em; do
+    local variant=(); [ "$m" = dmil ] || variant=(--variant "$m")
+    $DMIL train --data data/Panda9 --out "runs/panda9-$m-steps9000" --tasks-per-step 4 --steps 9000 "${variant[@]}"
+  done
+  for m in dmil maml-bc em bc; do
+    $DMIL evaluate "runs/panda9-$m-steps9000" --data data/Panda9 --workers 2 \
+      --out "docs/results/panda9-steps9000/panda9-$m.json"
+  done
 }
 probes() {
   for d in 1 2; do

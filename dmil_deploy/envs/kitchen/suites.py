@@ -19,6 +19,7 @@ Suites (`SUITES`), the paper's Table 2 (bold: the object no training demonstrati
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 
 SUBTASKS = (
@@ -37,14 +38,22 @@ def task_name(order: tuple[str, ...]) -> str:
     return ",".join(n.replace(" ", "-") for n in order)
 
 
+def subtask_name(name: str) -> str:
+    """The env's spelling of a sub-task name ("top-burner", "Top_Burner" -> "top burner")."""
+    canonical = re.sub(r"[\s_-]+", " ", name.strip().lower())
+    if canonical not in SUBTASKS:
+        raise ValueError(f"unknown kitchen sub-task {name!r}; the sub-tasks are: {', '.join(SUBTASKS)}")
+    return canonical
+
+
 def parse_task(task: str) -> tuple[str, ...]:
     """ "microwave,kettle,top-burner,light switch" -> the env's names, in order; refuses unknown names and repeats."""
-    names = tuple(n.strip().replace("-", " ").replace("_", " ") for n in task.split(",") if n.strip())
-    unknown = [n for n in names if n not in SUBTASKS]
-    if unknown or not names:
-        raise ValueError(f"unknown kitchen sub-task(s) {unknown or task!r}; the sub-tasks: {', '.join(SUBTASKS)}")
-    if len(set(names)) != len(names):
-        raise ValueError(f"kitchen task {task!r} names a sub-task twice")
+    names = tuple(subtask_name(n) for n in task.split(",") if n.strip())
+    if not names:
+        raise ValueError(f"empty kitchen task {task!r}; give a comma list of: {', '.join(SUBTASKS)}")
+    repeated = sorted({n for n in names if names.count(n) > 1})
+    if repeated:
+        raise ValueError(f"kitchen task {task!r} repeats {repeated}; each sub-task may appear once")
     return names
 
 
