@@ -11,7 +11,15 @@ pytest.importorskip("gymnasium_robotics")
 
 from dmil_deploy.envs.kitchen.adapter import KitchenAdapter
 from dmil_deploy.envs.kitchen.experts import OBS_ELEMENT_INDICES, SUBTASK_EXPERTS, Jitter, SequenceExpert
-from dmil_deploy.envs.kitchen.suites import ORDERS, SUBTASKS, SUITES, parse_task, suite_tasks, task_name
+from dmil_deploy.envs.kitchen.suites import (
+    ORDERS,
+    SUBTASKS,
+    SUITES,
+    expert_can_do,
+    parse_task,
+    suite_tasks,
+    task_name,
+)
 from dmil_deploy.envs.rollout import ExpertPolicy, run_episode
 
 pytestmark = pytest.mark.sim
@@ -65,11 +73,14 @@ def test_suite_of_comma_lists():
     }
 
 
-def test_training_orders_put_every_subtask_in_every_position_evenly():
-    assert len(ORDERS) == len(set(ORDERS)) == 42
+def test_training_orders_put_every_subtask_in_every_position():
+    assert len(ORDERS) == len(set(ORDERS)) == 36
     for position in range(4):
         counts = Counter(order[position] for order in ORDERS)
-        assert set(counts) == set(SUBTASKS) and set(counts.values()) == {6}
+        assert set(counts) == set(SUBTASKS) and min(counts.values()) >= 3
+    assert not [o for o in ORDERS if not expert_can_do(o)]
+    assert not expert_can_do(("hinge cabinet", "kettle", "top burner", "slide cabinet"))
+    assert expert_can_do(("top burner", "kettle", "hinge cabinet", "slide cabinet"))
 
 
 @pytest.mark.parametrize("suite", sorted(SUITES))
@@ -78,11 +89,16 @@ def test_a_split_trains_on_no_order_that_names_its_excluded_object(suite):
     split = suite_tasks(suite)
     assert split["test"] == [task_name(unseen.order)]
     assert split["train"] and all(unseen.excluded not in parse_task(t) for t in split["train"])
-    assert len(split["train"]) == 42 - 24  # 24 of the 42 orders name any one sub-task (4 positions x 6)
+    assert len(split["train"]) >= 14  # 14 (microwave, kettle) to 18 (the top burner) of the 36
 
 
-def test_whole_kitchen_suite_has_every_order_and_no_test_task():
-    assert suite_tasks("Kitchen") == {"train": [task_name(o) for o in ORDERS], "test": []}
+def test_whole_kitchen_suite_has_every_order_and_the_unseen_tasks():
+    split = suite_tasks("Kitchen")
+    assert split["train"] == [task_name(o) for o in ORDERS]
+    assert sorted(split["test"]) == sorted({task_name(u.order) for u in SUITES.values()}) and len(split["test"]) == 3
+    for suite in SUITES:  # every split is a subset of the one collection
+        assert set(suite_tasks(suite)["train"]) <= set(split["train"])
+        assert set(suite_tasks(suite)["test"]) <= set(split["test"])
 
 
 # ----------------------------------------------------------------------------------------------- the adapter

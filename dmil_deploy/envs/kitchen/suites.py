@@ -5,8 +5,10 @@ own names have spaces, which are accepted too).
 
 Training orders (`ORDERS`): (s_i, s_i+d, s_i+2d, s_i+3d) over the seven sub-tasks taken cyclically, for every
 start i and step d in 1..6: 42 distinct orders, in which each sub-task stands in each of the four positions six
-times. A split trains on the orders that do not name its excluded object; a demonstration that moves any object
-its order does not name is never kept (`Episode.demonstrates`), so none of them touches the excluded object.
+times; less the 6 that put the hinge cabinet before the top burner, which our experts cannot do (`expert_can_do`):
+36 orders, each sub-task in each position 3 to 6 times. A split trains on the orders that do not name its
+excluded object; a demonstration that moves any object its order does not name is never kept
+(`Episode.demonstrates`), so none of them touches the excluded object.
 
 Suites (`SUITES`), the paper's Table 2 (bold: the object no training demonstration touches):
 
@@ -14,7 +16,9 @@ Suites (`SUITES`), the paper's Table 2 (bold: the object no training demonstrati
     Kitchen-Microwave     **microwave**, bottom burner, light switch, slide cabinet
     Kitchen-Kettle        microwave, **kettle**, hinge cabinet, slide cabinet
     Kitchen-SlideCabinet  microwave, kettle, hinge cabinet, **slide cabinet**
-    Kitchen               all 42 orders (no unseen task): the shipped bundle's suite
+    Kitchen               all 36 orders, and the three distinct unseen orders as its test split: one
+                          collection for every split (`--split-of` picks a split's tasks), and the shipped
+                          bundle's training set
 """
 
 from __future__ import annotations
@@ -57,9 +61,19 @@ def parse_task(task: str) -> tuple[str, ...]:
     return names
 
 
+def expert_can_do(order: tuple[str, ...]) -> bool:
+    """False for the orders our scripted experts cannot complete: the hinge cabinet before the top burner. The
+    opened right door hangs over the top-burner knob's approach (its lower edge is 6 cm above the knob) and the
+    hand catches on it (measured: 0 of 4 seeds in each such order, scripts/kitchen_expert_check.py)."""
+    return not (
+        "hinge cabinet" in order and "top burner" in order and order.index("hinge cabinet") < order.index("top burner")
+    )
+
+
 def training_orders() -> list[tuple[str, ...]]:
     n = len(SUBTASKS)
-    return [tuple(SUBTASKS[(i + j * d) % n] for j in range(4)) for d in range(1, n) for i in range(n)]
+    cyclic = [tuple(SUBTASKS[(i + j * d) % n] for j in range(4)) for d in range(1, n) for i in range(n)]
+    return [order for order in cyclic if expert_can_do(order)]
 
 
 ORDERS = training_orders()
@@ -79,10 +93,13 @@ SUITES = {
 }
 
 
+UNSEEN_ORDERS = list(dict.fromkeys(task_name(u.order) for u in SUITES.values()))  # Kettle and SlideCabinet share one
+
+
 def suite_tasks(suite: str) -> dict[str, list[str]]:
     """{"train": [...], "test": [...]} of a Kitchen suite, or of a ';'-separated list of orders (all training)."""
     if suite == "Kitchen":
-        return {"train": [task_name(o) for o in ORDERS], "test": []}
+        return {"train": [task_name(o) for o in ORDERS], "test": UNSEEN_ORDERS}
     if suite in SUITES:
         unseen = SUITES[suite]
         train = [task_name(o) for o in ORDERS if unseen.excluded not in o]
