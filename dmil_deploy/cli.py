@@ -57,6 +57,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--suite", default="synthetic", choices=["synthetic"], help="built-in data (default: synthetic)"
     )
     list_argument(train, "--tasks", help="--data: the tasks to train on (default: the manifest's train split)")
+    train.add_argument(
+        "--split-of",
+        default=None,
+        metavar="SUITE",
+        help="--data: train on this suite's train split, a subset of the collected tasks (e.g. Kitchen-TopBurner "
+        "on data collected as Kitchen)",
+    )
     train.add_argument("--demos-per-task", type=int, default=30, help="synthetic suite: demos per task (default: 30)")
     train.add_argument("--out", required=True, help="checkpoint directory (an existing checkpoint is resumed)")
     train.add_argument(
@@ -155,14 +162,17 @@ def cmd_train(args: argparse.Namespace) -> int:
     from dmil_deploy.train.trainer import Trainer
 
     if args.data:
-        from dmil_deploy.data.format import load_split, read_manifest
+        from dmil_deploy.data.format import load_split, read_manifest, task_split
 
         cfg = config_from_args(args, args.preset or "cpu")
         manifest = read_manifest(args.data)
-        names = args.tasks or manifest.get("split", {}).get("train")
+        if args.tasks and args.split_of:
+            raise SystemExit("dmil train: give --tasks or --split-of, not both")
+        names = args.tasks or task_split(manifest, args.split_of).get("train")
         tasks = load_split(args.data, "train", names)
         act_bounds = (manifest["act_low"], manifest["act_high"]) if "act_low" in manifest else None
-        extra = {"data": str(args.data), "suite": manifest.get("suite", "custom"), "env": manifest.get("env")}
+        suite = args.split_of or manifest.get("suite", "custom")
+        extra = {"data": str(args.data), "suite": suite, "env": manifest.get("env")}
         extra["embodiment"] = manifest.get("embodiment")  # the layout the data was collected in (None before versions)
         trainer = Trainer(
             cfg,

@@ -15,7 +15,7 @@ from server_harness import TOKEN, ServerProcess
 from dmil_deploy.algo.config import make_config
 from dmil_deploy.client import ActClient, open_session
 from dmil_deploy.deploy.bundle import initialised_bundle
-from dmil_deploy.deploy.embodiments import PANDA_ROBOSUITE, SAWYER_METAWORLD, EmbodimentMismatch
+from dmil_deploy.deploy.embodiments import FRANKA_KITCHEN, PANDA_ROBOSUITE, SAWYER_METAWORLD, EmbodimentMismatch
 
 pytest.importorskip("metaworld")
 
@@ -35,13 +35,30 @@ def panda_bundle(tmp_path_factory):
     return small_bundle(tmp_path_factory.mktemp("panda"), "panda", PANDA_ROBOSUITE, 20.0)
 
 
+@pytest.fixture(scope="module")
+def kitchen_bundle(tmp_path_factory):
+    return small_bundle(tmp_path_factory.mktemp("kitchen"), "kitchen", FRANKA_KITCHEN, 12.5)
+
+
+ARMS = {  # model -> (its embodiment, another model the arm must refuse)
+    "sawyer": (SAWYER_METAWORLD, "panda"),
+    "panda": (PANDA_ROBOSUITE, "kitchen"),
+    "kitchen": (FRANKA_KITCHEN, "sawyer"),
+}
+
+
 @pytest.mark.parametrize(
-    ("sim", "task", "model"), [("metaworld", "reach-v3", "sawyer"), ("robosuite", "Lift", "panda")]
+    ("sim", "package", "task", "model"),
+    [
+        ("metaworld", "metaworld", "reach-v3", "sawyer"),
+        ("robosuite", "robosuite", "Lift", "panda"),
+        ("kitchen", "gymnasium_robotics", "microwave,kettle,top-burner,light-switch", "kitchen"),
+    ],
 )
-def test_dmil_sim_end_to_end(sawyer_bundle, panda_bundle, tmp_path, sim, task, model) -> None:
-    """Both arms against ONE server holding both bundles; each client names its model."""
-    pytest.importorskip(sim)
-    srv = ServerProcess([sawyer_bundle, panda_bundle], tmp_path / "state").wait_ready()
+def test_dmil_sim_end_to_end(sawyer_bundle, panda_bundle, kitchen_bundle, tmp_path, sim, package, task, model) -> None:
+    """Every arm against ONE server holding the three bundles; each client names its model."""
+    pytest.importorskip(package)
+    srv = ServerProcess([sawyer_bundle, panda_bundle, kitchen_bundle], tmp_path / "state").wait_ready()
     robot = f"{model}-1"
     try:
         out = tmp_path / "sim"
@@ -79,8 +96,8 @@ def test_dmil_sim_end_to_end(sawyer_bundle, panda_bundle, tmp_path, sim, task, m
         assert all(1 <= s <= 40 for s in report["steps"]) and 0 <= report["successes"] <= 2
         assert 0 < report["act_p50_us"] <= report["act_p99_us"] < 100_000
         # the arm refuses a model made for another embodiment, naming both (before it posts a demonstration)
-        emb, other = (PANDA_ROBOSUITE, "sawyer") if model == "panda" else (SAWYER_METAWORLD, "panda")
-        with pytest.raises(EmbodimentMismatch, match=f"for (sawyer-metaworld|panda-robosuite)/.*produces {emb.key}"):
+        emb, other = ARMS[model]
+        with pytest.raises(EmbodimentMismatch, match=f"for {ARMS[other][0].name}/.*produces {emb.key}"):
             srv.client.check_embodiment(emb.key, model=other)
         assert report["hold_actions"] == {}  # every action came from the server
         for png in report["skill_files"]:

@@ -36,7 +36,12 @@ class CollectConfig:
 
     env: str = field(default="metaworld", metadata={"help": "simulator: metaworld, robosuite or kitchen"})
     suite: str = field(
-        default="ML10", metadata={"help": "metaworld: ML10, ML45; robosuite: Panda5, Panda9; or a comma list of tasks"}
+        default="ML10",
+        metadata={
+            "help": "metaworld: ML10, ML45; robosuite: Panda5, Panda9; kitchen: Kitchen (every order, and the "
+            "unseen tasks), Kitchen-TopBurner, Kitchen-Microwave, Kitchen-Kettle, Kitchen-SlideCabinet; or a comma "
+            "list of tasks (kitchen: orders separated by ';')"
+        },
     )
     out: str = field(default="data/ML10", metadata={"help": "output directory"})
     demos_per_task: int = field(default=100, metadata={"help": "successful training demos per task"})

@@ -24,6 +24,10 @@ from dmil_deploy.deploy.settings import AdaptSettings, adapt_option
 from dmil_deploy.envs.rollout import Episode, eval_seed, run_episode
 
 AUTHORS_LIMIT = 300
+SPLIT_OF_HELP = (
+    "take the train / test split of this suite of the data's simulator (its tasks must have been collected) "
+    "instead of the collected one, e.g. Kitchen-TopBurner on data collected as Kitchen"
+)
 
 
 @dataclass
@@ -40,6 +44,7 @@ class EvalConfig:
     splits: list[str] = field(
         default_factory=lambda: ["train", "test"], metadata={"help": "which of the suite's task splits to evaluate"}
     )
+    split_of: str | None = field(default=None, metadata={"help": SPLIT_OF_HELP})
     adapt: AdaptSettings = adapt_option("test-time adaptation (left out: the run's own; the seed: the draw)")
 
     def __post_init__(self) -> None:
@@ -109,24 +114,25 @@ def eval_job(args: tuple) -> dict:
 
 
 def few_shot_plan(
-    data: str | Path, splits: list[str] | str, shots: list[int] | str
+    data: str | Path, splits: list[str] | str, shots: list[int] | str, split_of: str | None = None
 ) -> tuple[dict, list[str], list[tuple[str, str]], list[int]]:
     """The collected suite's manifest, the chosen splits, their (split, task) pairs and the k values (lists, or the
-    comma-separated strings of configs recorded before)."""
-    from dmil_deploy.data.format import read_manifest
+    comma-separated strings of configs recorded before). split_of: another suite's split of the same data."""
+    from dmil_deploy.data.format import read_manifest, task_split
 
     manifest = read_manifest(data)
     if not manifest:
         raise FileNotFoundError(f"{data}/manifest.json is missing (collect with `dmil collect`)")
     names = [s.strip() for s in (splits.split(",") if isinstance(splits, str) else splits) if s.strip()]
-    tasks = [(split, t) for split in names for t in manifest["split"].get(split, [])]
+    split = task_split(manifest, split_of)
+    tasks = [(name, t) for name in names for t in split.get(name, [])]
     return manifest, names, tasks, [int(k) for k in (shots.split(",") if isinstance(shots, str) else shots)]
 
 
 def evaluate(checkpoint: str | Path, data: str | Path, cfg: EvalConfig, progress: bool = True) -> dict:
     from dmil_deploy.train.checkpoint import load_checkpoint
 
-    manifest, splits, tasks, shots = few_shot_plan(data, cfg.splits, cfg.shots)
+    manifest, splits, tasks, shots = few_shot_plan(data, cfg.splits, cfg.shots, cfg.split_of)
     ckpt = load_checkpoint(checkpoint)
     env = manifest["env"]
     jobs = [(str(checkpoint), str(data), env, t, k, cfg) for _, t in tasks for k in shots]
@@ -161,7 +167,7 @@ def evaluate(checkpoint: str | Path, data: str | Path, cfg: EvalConfig, progress
         "train_step": ckpt.step,
         "train_seconds": ckpt.extra.get("train_seconds") or _logged_seconds(checkpoint),
         "data": str(data),
-        "suite": manifest.get("suite"),
+        "suite": cfg.split_of or manifest.get("suite"),
         "eval_config": asdict(cfg),
         "summary": summary,
         "splits": {split: [t for s, t in tasks if s == split] for split in splits},

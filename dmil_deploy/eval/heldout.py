@@ -15,6 +15,7 @@ import numpy as np
 from tqdm import tqdm
 
 from dmil_deploy.deploy.settings import AdaptSettings, adapt_option
+from dmil_deploy.eval.fewshot import SPLIT_OF_HELP
 
 
 @dataclass
@@ -28,6 +29,7 @@ class HeldoutConfig:
     splits: list[str] = field(
         default_factory=lambda: ["train", "test"], metadata={"help": "which of the suite's task splits to measure"}
     )
+    split_of: str | None = field(default=None, metadata={"help": SPLIT_OF_HELP})
     adapt: AdaptSettings = adapt_option("test-time adaptation (left out: the run's own; the seed: the draw)")
 
     def __post_init__(self) -> None:
@@ -48,7 +50,7 @@ def heldout(checkpoint: str | Path, data: str | Path, cfg: HeldoutConfig, progre
     from dmil_deploy.eval.fewshot import choose_demos, few_shot_plan
     from dmil_deploy.train.export import bundle_from_checkpoint
 
-    manifest, splits, tasks, shots = few_shot_plan(data, cfg.splits, cfg.shots)
+    manifest, splits, tasks, shots = few_shot_plan(data, cfg.splits, cfg.shots, cfg.split_of)
     bundle = bundle_from_checkpoint(checkpoint)
     rows = []
     for split, task in tqdm(tasks, desc=f"held-out error {Path(checkpoint).name}", unit="task", disable=not progress):
@@ -73,7 +75,7 @@ def heldout(checkpoint: str | Path, data: str | Path, cfg: HeldoutConfig, progre
         "checkpoint": str(checkpoint),
         "variant": bundle.config.variant,
         "train_config": bundle.config.to_dict(),
-        "suite": manifest.get("suite"),
+        "suite": cfg.split_of or manifest.get("suite"),
         "heldout_config": asdict(cfg),
         "summary": summary,
         "per_task": rows,

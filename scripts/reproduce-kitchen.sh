@@ -1,0 +1,60 @@
+#!/usr/bin/env bash
+# Every Kitchen number in docs/results.md (FrankaKitchen-v1, scripted demonstrations), in the order it was produced.
+# Usage: scripts/reproduce-kitchen.sh [section...]   (default: data dmil baselines evaluate bundle)
+#   data       one collection for every split: the 36 training orders (25 demonstrations each) and the three
+#              distinct unseen orders (10 few-shot demonstrations each, as every order has), into data/Kitchen
+#   dmil       DMIL at K=4 (the paper's) on each of the four splits (--split-of: the split's training orders)
+#   baselines  MAML-BC, multi-task BC + fine-tune and multi-task EM + fine-tune (K=4) on each split
+#   ablation   DMIL at K=2 and K=8 on the Kitchen-TopBurner split (the paper's K ablation)
+#   evaluate   every run above on its split's unseen task, 1 and 3 demonstrations, 20 episodes each, into
+#              docs/results/kitchen/<split>-<method>.json
+#   bundle     the shipped bundles/kitchen: DMIL at K=4 on all 36 orders
+# Two sections run side by side fill the 2 cores (each training uses one thread): `dmil` beside `baselines`.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export OMP_NUM_THREADS=1 MUJOCO_GL=egl
+DMIL=.venv/bin/dmil
+SPLITS=(Kitchen-TopBurner Kitchen-Microwave Kitchen-Kettle Kitchen-SlideCabinet)
+COMMON=(--data data/Kitchen --tasks-per-step 4 --steps 3000)
+
+train() {  # train <split> <name> [options...]: runs/kitchen/<split>-<name>
+  local split=$1 name=$2
+  shift 2
+  $DMIL train "${COMMON[@]}" --split-of "$split" --out "runs/kitchen/$split-$name" "$@"
+}
+data() {
+  $DMIL collect kitchen --suite Kitchen --out data/Kitchen --demos-per-task 25 --fewshot-per-task 10 --workers 2
+}
+dmil() {
+  for split in "${SPLITS[@]}"; do train "$split" dmil --num-skills 4; done
+}
+baselines() {
+  for split in "${SPLITS[@]}"; do
+    train "$split" maml-bc --variant maml-bc
+    train "$split" bc --variant bc
+    train "$split" em --variant em --num-skills 4
+  done
+}
+ablation() {
+  train Kitchen-TopBurner dmil-k2 --num-skills 2
+  train Kitchen-TopBurner dmil-k8 --num-skills 8
+}
+evaluate() {
+  for run in runs/kitchen/*/; do
+    local name split
+    name=$(basename "$run")
+    split=$(echo "$name" | sed -E 's/^(Kitchen-[A-Za-z]+)-.*/\1/')  # Kitchen-TopBurner-dmil-k2 -> Kitchen-TopBurner
+    [ "$split" = "$name" ] && continue  # all-dmil: the bundle's run has no unseen task
+    [ -f "docs/results/kitchen/$name.json" ] && continue
+    $DMIL evaluate "$run" --data data/Kitchen --split-of "$split" --splits test --workers 2 \
+      --out "docs/results/kitchen/$name.json"
+  done
+}
+bundle() {
+  $DMIL train --data data/Kitchen --tasks-per-step 4 --steps 3000 --num-skills 4 --out runs/kitchen/all-dmil
+  $DMIL export runs/kitchen/all-dmil --out bundles/kitchen --name kitchen
+}
+
+for section in "${@:-data dmil baselines evaluate bundle}"; do
+  for s in $section; do "$s"; done
+done
