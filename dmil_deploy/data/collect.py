@@ -23,7 +23,7 @@ from pathlib import Path
 
 from dmil_deploy.data.demos import Demo, Normalizer
 from dmil_deploy.data.format import read_task_file, write_task_file
-from dmil_deploy.deploy.embodiments import EMBODIMENTS
+from dmil_deploy.deploy.embodiments import EMBODIMENTS, min_obs_std_of
 from dmil_deploy.envs.registry import simulator
 from dmil_deploy.envs.rollout import DEMO_NOISE, DEMO_TRIM, SEED_BASE, SEED_BLOCK, SEED_RANGE, expert_demos
 
@@ -157,19 +157,21 @@ def merge_chunks(cfg: CollectConfig, root: Path, chunks: list[Chunk], split: dic
     first = next(iter(per_task))
     sample = read_task_file(root / "train" / f"{first}.npz")[0]
     adapter_info = _adapter_info(cfg.env, first)
+    embodiment = EMBODIMENTS[simulator(cfg.env).embodiment]
+    floor = min_obs_std_of(embodiment.key, int(sample.observations.shape[1]))
     manifest = {
         "format": "dmil-demos/1",
         "env": cfg.env,
         "suite": cfg.suite,
         "split": split,
-        "embodiment": EMBODIMENTS[simulator(cfg.env).embodiment].key,  # the observation layout it was collected in
+        "embodiment": embodiment.key,  # the observation layout it was collected in
         "obs_dim": int(sample.observations.shape[1]),
         "act_dim": int(sample.actions.shape[1]),
         **adapter_info,
         "config": asdict(cfg),
         "seed_ranges": {k: [v, v + SEED_RANGE] for k, v in SEED_BASE.items()},
         "tasks": per_task,
-        "normalization": Normalizer.fit(train_demos or [sample]).to_dict(),
+        "normalization": Normalizer.fit(train_demos or [sample], min_obs_std=floor).to_dict(),
         "versions": _versions(),
         "collect_seconds_last_run": round(seconds, 1),
     }

@@ -51,13 +51,14 @@ class Normalizer:
     act_std: np.ndarray
 
     @classmethod
-    def fit(cls, demos: list[Demo], min_std: float = 1e-3) -> Normalizer:
+    def fit(cls, demos: list[Demo], min_std: float = 1e-3, min_obs_std: np.ndarray | None = None) -> Normalizer:
+        """min_obs_std: the observations' least std per dimension (an embodiment's floor), else `min_std`."""
         obs = np.concatenate([d.observations for d in demos]).astype(np.float64)
         act = np.concatenate([d.actions for d in demos]).astype(np.float64)
         as32 = lambda a: np.asarray(a, dtype=np.float32)  # noqa: E731
         return cls(
             as32(obs.mean(0)),
-            as32(np.maximum(obs.std(0), min_std)),
+            as32(np.maximum(obs.std(0), min_std if min_obs_std is None else min_obs_std)),
             as32(act.mean(0)),
             as32(np.maximum(act.std(0), min_std)),
         )

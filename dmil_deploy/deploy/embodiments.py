@@ -13,6 +13,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
+MIN_STD = 1e-3  # the normaliser's least std (data/demos.py) where an embodiment sets no floor
+
 
 @dataclass(frozen=True)
 class Embodiment:
@@ -23,6 +27,11 @@ class Embodiment:
     gripper_channels: tuple[int, ...]
     hold_action: tuple[float, ...]
     version: int = 1
+    # The least std the normaliser gives a slot's dimensions, in the slot's units ({} : MIN_STD everywhere). A slot
+    # that may not move in training (an object no training demonstration touches) is then read on the scale of
+    # its motion when a demonstration moves it, and its observation limits (training range +- 10 stds) span that
+    # motion: a std of 1e-4 from sensor noise alone would refuse every such demonstration.
+    obs_std_floor: tuple[tuple[str, float], ...] = ()
 
     @property
     def key(self) -> str:
@@ -40,6 +49,11 @@ class Embodiment:
         for key, dim in self.obs_keys:
             out[key], start = slice(start, start + dim), start + dim
         return out
+
+    def min_obs_std(self) -> np.ndarray:
+        """The normaliser's least std per observation dimension (`obs_std_floor`, else MIN_STD)."""
+        floor = dict(self.obs_std_floor)
+        return np.concatenate([np.full(dim, floor.get(key, MIN_STD), np.float64) for key, dim in self.obs_keys])
 
     @property
     def obs_names(self) -> list[str]:
@@ -157,6 +171,9 @@ FRANKA_KITCHEN = Embodiment(
     motion_channels=tuple(range(9)),
     gripper_channels=(),
     hold_action=(0.0,) * 9,
+    # The objects' joints move 0.2-1.6 rad or m and 0.5-8 per second when a sub-task works them (their stds over the
+    # 36 training orders: 0.07-0.46 and 0.03-0.13); each split leaves one object unmoved in training.
+    obs_std_floor=(("object_qpos", 0.1), ("object_qvel", 0.5)),
 )
 
 POINT_MASS = Embodiment(
@@ -170,6 +187,12 @@ POINT_MASS = Embodiment(
 
 # Which simulator has which: envs/registry.py.
 EMBODIMENTS = {e.name: e for e in (SAWYER_METAWORLD, PANDA_ROBOSUITE, FRANKA_KITCHEN, POINT_MASS)}
+
+
+def min_obs_std_of(key: str | None, obs_dim: int) -> np.ndarray | None:
+    """The normaliser's floor for data collected for embodiment `key` (None: not one of ours, or another size)."""
+    ours = EMBODIMENTS.get(parse_key(key)[0]) if key else None
+    return ours.min_obs_std() if ours is not None and ours.obs_dim == obs_dim else None
 
 
 class EmbodimentMismatch(ValueError):

@@ -15,6 +15,7 @@ from dmil_deploy.algo.config import TrainConfig
 from dmil_deploy.algo.dmil import meta_step, skill_assignment, switch_rate
 from dmil_deploy.algo.networks import Hierarchy
 from dmil_deploy.data.demos import Demo, Normalizer, TaskSampler
+from dmil_deploy.deploy.embodiments import min_obs_std_of
 from dmil_deploy.train.checkpoint import (
     Checkpoint,
     bounds_from_data,
@@ -60,7 +61,9 @@ class Trainer:
             self.act_bounds = (ckpt.act_low, ckpt.act_high)
             self.control_rate_hz, self.extra = ckpt.control_rate_hz, ckpt.extra
         else:
-            self.norm, self.step = Normalizer.fit(all_demos), 0
+            obs_dim = all_demos[0].observations.shape[1]
+            floor = min_obs_std_of((extra or {}).get("embodiment"), obs_dim)
+            self.norm, self.step = Normalizer.fit(all_demos, min_obs_std=floor), 0
             self.model = make_model(cfg, all_demos[0].observations.shape[1], all_demos[0].actions.shape[1])
             self.obs_bounds = bounds_from_data([d.observations for d in all_demos])
             self.act_bounds = act_bounds or bounds_from_data([d.actions for d in all_demos])
