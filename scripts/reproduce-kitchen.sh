@@ -9,11 +9,14 @@
 #   evaluate   every run above on its split's unseen task, 1 and 3 demonstrations, 20 episodes each, into
 #              docs/results/kitchen/<split>-<method>.json
 #   bundle     the shipped bundles/kitchen: DMIL at K=4 on all 36 orders
-# Two sections run side by side fill the 2 cores (each training uses one thread): `dmil` beside `baselines`.
+# Two sections run side by side fill the 2 cores (each training uses one thread): `dmil` beside `baselines`;
+# `evaluate` skips runs still training and results already written, so it can be run again as runs finish
+# (WORKERS=1 beside two trainings).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export OMP_NUM_THREADS=1 MUJOCO_GL=egl
 DMIL=.venv/bin/dmil
+PY=.venv/bin/python
 SPLITS=(Kitchen-TopBurner Kitchen-Microwave Kitchen-Kettle Kitchen-SlideCabinet)
 COMMON=(--data data/Kitchen --tasks-per-step 4 --steps 3000)
 
@@ -39,6 +42,9 @@ ablation() {
   train Kitchen-TopBurner dmil-k2 --num-skills 2
   train Kitchen-TopBurner dmil-k8 --num-skills 8
 }
+finished() {  # finished <run>: its checkpoint has reached its configured steps
+  $PY -c 'import json, sys; c = json.load(open(sys.argv[1] + "/checkpoint.json")); sys.exit(c["step"] < c["config"]["steps"])' "$1"
+}
 evaluate() {
   for run in runs/kitchen/*/; do
     local name split
@@ -46,7 +52,8 @@ evaluate() {
     split=$(echo "$name" | sed -E 's/^(Kitchen-[A-Za-z]+)-.*/\1/')  # Kitchen-TopBurner-dmil-k2 -> Kitchen-TopBurner
     [ "$split" = "$name" ] && continue  # all-dmil: the bundle's run has no unseen task
     [ -f "docs/results/kitchen/$name.json" ] && continue
-    $DMIL evaluate "$run" --data data/Kitchen --split-of "$split" --splits test --workers 2 \
+    finished "$run" || { echo "skip $run: still training"; continue; }
+    $DMIL evaluate "$run" --data data/Kitchen --split-of "$split" --splits test --workers "${WORKERS:-2}" \
       --out "docs/results/kitchen/$name.json"
   done
 }

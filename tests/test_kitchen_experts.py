@@ -192,3 +192,33 @@ def test_a_demonstration_that_moves_an_unnamed_object_is_not_kept(adapters):
     assert any(microwave & set(indices) for indices in ad.disturbed_objects)
     clean = run_episode(ad, ExpertPolicy(ad), 0)
     assert clean.demonstrates  # the same task without the detour is kept
+
+
+def test_an_object_no_training_demonstration_moves_stays_within_the_limits(adapters):
+    """The embodiment's std floor: limits fitted on kettle demonstrations (the microwave never moves) still admit a
+    microwave demonstration; with the default floor (sensor noise only) it would be refused."""
+    from dmil_deploy.data.demos import Normalizer
+    from dmil_deploy.deploy.bundle import obs_limits_of
+    from dmil_deploy.deploy.embodiments import FRANKA_KITCHEN
+
+    def demo(task: str) -> np.ndarray:
+        ad = adapters(task)
+        episode = run_episode(ad, ExpertPolicy(ad), 0)
+        assert episode.demonstrates
+        return episode.demo()
+
+    train, unseen = demo("kettle"), demo("microwave")
+    bounds = {"low": train.observations.min(0), "high": train.observations.max(0)}
+    microwave = FRANKA_KITCHEN.slices["object_qpos"].start + 13  # qpos[22], the door's hinge
+
+    objects = np.r_[FRANKA_KITCHEN.slices["object_qpos"], FRANKA_KITCHEN.slices["object_qvel"]]
+
+    def admitted(min_obs_std) -> bool:
+        """Within the limits on the objects' dimensions (the arm works elsewhere than in one kettle demo)."""
+        lim = obs_limits_of(bounds, Normalizer.fit([train], min_obs_std=min_obs_std))
+        obs = unseen.observations[:, objects]
+        return bool(np.all((obs >= np.array(lim["low"])[objects]) & (obs <= np.array(lim["high"])[objects])))
+
+    assert np.ptp(unseen.observations[:, microwave]) > 0.3 > np.ptp(train.observations[:, microwave])
+    assert admitted(FRANKA_KITCHEN.min_obs_std())
+    assert not admitted(None)
