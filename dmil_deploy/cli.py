@@ -159,6 +159,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
+    """One process, or each rank of a torchrun launch (the trainer reads torchrun's environment)."""
+    from dmil_deploy.train.distributed import leave
     from dmil_deploy.train.trainer import Trainer
 
     if args.data:
@@ -188,10 +190,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         cfg = config_from_args(args, args.preset or "synthetic")
         tasks = synthetic.make_dataset(synthetic.train_tasks(), args.demos_per_task, seed=cfg.seed)
         trainer = Trainer(cfg, tasks, out_dir=args.out, extra={"suite": args.suite})
+    say = print if trainer.world.is_main else lambda *_: None
     if trainer.step:
-        print(f"resuming {args.out} at step {trainer.step}/{cfg.steps}")
+        say(f"resuming {args.out} at step {trainer.step}/{cfg.steps}")
     trainer.train()
-    print(f"wrote {args.out} (step {trainer.step}); log: {args.out}/train_log.csv")
+    say(f"wrote {args.out} (step {trainer.step}); log: {args.out}/train_log.csv")
+    leave()
     return 0
 
 

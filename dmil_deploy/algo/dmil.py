@@ -10,7 +10,8 @@ One meta-step, for every task i of a meta-batch (four batches tau1..tau4 of that
     HO  HI's loss with lambda_h, labels from the adapted skills -> meta-gradient for theta_h      (tau3)
     LO  LI's loss with lambda_k, assignment by lambda_h -> meta-gradient for theta_k              (tau4)
 
-The meta-gradients of all tasks are averaged and applied to theta_h and all theta_k together, once per step.
+The meta-gradients of all tasks are averaged and applied to theta_h and all theta_k together, once per step (in a
+distributed run each rank computes its shard's share of the mean, summed over the ranks: train/distributed.py).
 
 Labels (HI, HO) and assignments (LI, LO) are discrete (hard EM) or detached probabilities (soft EM): the paper
 freezes the other level in each step, so they carry no gradient and are computed outside the autograd graph.
@@ -20,6 +21,7 @@ Test-time adaptation (`adapt_params`) is the same inner loop, first-order, on th
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -202,27 +204,49 @@ def task_meta_loss(
 
 
 def meta_gradients(
-    model: Hierarchy, tasks: list[TaskBatches], losses: LossConfig, inner: InnerLoop
+    model: Hierarchy,
+    tasks: list[TaskBatches],
+    losses: LossConfig,
+    inner: InnerLoop,
+    num_tasks: int | None = None,
 ) -> dict[str, float]:
-    """Accumulate the mean meta-gradient of all tasks into the parameters' .grad; return loss statistics."""
+    """Accumulate the mean meta-gradient of all tasks into the parameters' .grad; return loss statistics.
+
+    `num_tasks` is the size of the meta-batch the mean is over (default: len(tasks)). A rank of a distributed run
+    passes its shard and the whole meta-batch's size: its gradients and statistics are then its share of the
+    mean, and their sum over the ranks is the mean."""
+    num_tasks = num_tasks or len(tasks)
     theta = LevelParams(*model.split_params())
     ho_sum = lo_sum = 0.0
     for tb in tasks:
         ho, lo = task_meta_loss(model, theta, tb, losses, inner)
-        loss = (ho + lo) / len(tasks)
+        loss = (ho + lo) / num_tasks
         if loss.requires_grad:  # backward per task frees that task's graph before the next one
             loss.backward()
         ho_sum += float(ho.detach())
         lo_sum += float(lo.detach())
-    return {"ho_loss": ho_sum / len(tasks), "lo_loss": lo_sum / len(tasks)}
+    return {"ho_loss": ho_sum / num_tasks, "lo_loss": lo_sum / num_tasks}
+
+
+Reduce = Callable[[Hierarchy, dict[str, float]], dict[str, float]]
 
 
 def meta_step(
-    model: Hierarchy, optimizer: torch.optim.Optimizer, tasks: list[TaskBatches], losses: LossConfig, inner: InnerLoop
-):
-    """One iteration of Algorithm 1: both levels updated together, once."""
+    model: Hierarchy,
+    optimizer: torch.optim.Optimizer,
+    tasks: list[TaskBatches],
+    losses: LossConfig,
+    inner: InnerLoop,
+    num_tasks: int | None = None,
+    reduce: Reduce | None = None,
+) -> dict[str, float]:
+    """One iteration of Algorithm 1: both levels updated together, once. A distributed run passes a rank's shard,
+    the meta-batch's size and `reduce`, which sums the gradients and statistics over the ranks before the
+    optimiser step (anything applied to the gradients, such as clipping, belongs after it)."""
     optimizer.zero_grad(set_to_none=True)
-    stats = meta_gradients(model, tasks, losses, inner)
+    stats = meta_gradients(model, tasks, losses, inner, num_tasks)
+    if reduce is not None:
+        stats = reduce(model, stats)
     optimizer.step()
     return stats
 

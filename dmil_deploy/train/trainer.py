@@ -1,4 +1,5 @@
-"""The training workspace: meta-trains a hierarchy on a dict of tasks, logs, checkpoints and resumes."""
+"""The training workspace: meta-trains a hierarchy on a dict of tasks, logs, checkpoints and resumes; in one process
+or, launched by torchrun, on several (train/distributed.py)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from dmil_deploy.algo.batch import TaskBatches
 from dmil_deploy.algo.config import TrainConfig
 from dmil_deploy.algo.dmil import meta_step, skill_assignment, switch_rate
 from dmil_deploy.algo.networks import Hierarchy
@@ -23,6 +25,7 @@ from dmil_deploy.train.checkpoint import (
     make_model,
     save_checkpoint,
 )
+from dmil_deploy.train.distributed import World, join
 
 LOG_FIELDS = ["step", "ho_loss", "lo_loss", "switch_rate", "skill_usage", "seconds"]  # seconds: total, across resumes
 
@@ -34,7 +37,11 @@ def seed_everything(seed: int) -> None:
 
 
 class Trainer:
-    """Meta-training of one run. `out_dir` holds the checkpoint (resumable) and `train_log.csv`."""
+    """Meta-training of one run. `out_dir` holds the checkpoint (resumable) and `train_log.csv`.
+
+    `world` (default: the one torchrun launched this process into, else a single process) shards each meta-batch
+    over the ranks; only rank 0 writes the checkpoint, the log and progress, and every rank resumes from the same
+    checkpoint."""
 
     def __init__(
         self,
@@ -45,9 +52,17 @@ class Trainer:
         control_rate_hz: float = 10.0,
         extra: dict | None = None,
         progress: bool = True,
+        world: World | None = None,
     ) -> None:
-        self.cfg, self.out_dir, self.progress = cfg, Path(out_dir) if out_dir else None, progress
-        self.device = torch.device(cfg.device)
+        self.world = world if world is not None else join(cfg.device)
+        if cfg.tasks_per_step < self.world.size:
+            raise ValueError(
+                f"{self.world.size} ranks but {cfg.tasks_per_step} tasks per meta-batch: every rank needs a task "
+                "(give --tasks-per-step at least the number of ranks)"
+            )
+        self.cfg, self.out_dir = cfg, Path(out_dir) if out_dir else None
+        self.progress = progress and self.world.is_main
+        self.device = self.world.device(cfg.device)
         all_demos = [d for demos in tasks.values() for d in demos]
         resume = self.out_dir is not None and (self.out_dir / "checkpoint.json").is_file()
         seed_everything(cfg.seed)
@@ -73,6 +88,8 @@ class Trainer:
             if "sampler_state" in self.extra:
                 self.sampler.set_state(self.extra["sampler_state"])
             torch.manual_seed(cfg.seed + self.step)
+        checksum = sum(float(p.detach().double().sum()) for p in self.model.parameters())
+        self.world.check_same("step and weights", [self.step, checksum], self.device)
 
     def checkpoint(self) -> Checkpoint:
         self.extra["sampler_state"] = self.sampler.get_state()
@@ -93,7 +110,7 @@ class Trainer:
         )
 
     def save(self) -> None:
-        if self.out_dir is not None:
+        if self.out_dir is not None and self.world.is_main:
             save_checkpoint(self.checkpoint(), self.out_dir, self.optimizer)
 
     def train(self, steps: int | None = None) -> Hierarchy:
@@ -104,12 +121,12 @@ class Trainer:
         bar = tqdm(total=total, initial=self.step, desc=f"meta-train {cfg.variant}", disable=not self.progress)
         start = time.perf_counter()
         while self.step < total:
+            # every rank draws the whole meta-batch, so the sampler's RNG runs as in one process
             tasks = self.sampler.meta_batch(cfg.tasks_per_step, cfg.trajs_per_batch, cfg.window)
-            tasks = [_to_device(tb, self.device) for tb in tasks]
-            stats = meta_step(self.model, self.optimizer, tasks, cfg.losses, cfg.inner)
+            stats = self._meta_step(tasks)
             self.step += 1
             bar.update(1)
-            if self.step % cfg.log_every == 0 or self.step == total:
+            if (self.step % cfg.log_every == 0 or self.step == total) and self.world.is_main:
                 row = self._log_row(stats, tasks, self._seconds_before + time.perf_counter() - start)
                 bar.set_postfix(ho=f"{row['ho_loss']:.3f}", lo=f"{row['lo_loss']:.3f}", sw=f"{row['switch_rate']:.3f}")
                 self._append_log(row)
@@ -120,9 +137,18 @@ class Trainer:
         self.save()
         return self.model
 
-    def _log_row(self, stats: dict[str, float], tasks, seconds: float) -> dict:
+    def _meta_step(self, tasks: list[TaskBatches]) -> dict[str, float]:
+        """This rank's shard of the meta-batch, its gradients summed with the other ranks' before the update."""
+        shard = [_to_device(tb, self.device) for tb in self.world.shard(tasks)]
+        losses, inner = self.cfg.losses, self.cfg.inner
+        return meta_step(
+            self.model, self.optimizer, shard, losses, inner, num_tasks=len(tasks), reduce=self.world.all_reduce
+        )
+
+    def _log_row(self, stats: dict[str, float], tasks: list[TaskBatches], seconds: float) -> dict:
+        """The log's row of a step: the (summed) losses, and switch rate and skill usage on the whole meta-batch."""
         high = dict(self.model.high.named_parameters())
-        tau4 = [tb.tau4 for tb in tasks]
+        tau4 = [tb.tau4.to(self.device) for tb in tasks]
         usage = sum(
             skill_assignment(self.model, high, b, self.cfg.losses).mul(b.flat_mask[:, None]).sum(0) for b in tau4
         )
@@ -138,7 +164,7 @@ class Trainer:
 
     def _prepare_log(self) -> None:
         """Start train_log.csv, or keep only the rows up to the resumed step (later ones are re-run)."""
-        if self.out_dir is None:
+        if self.out_dir is None or not self.world.is_main:
             return
         self.out_dir.mkdir(parents=True, exist_ok=True)
         path = self.out_dir / "train_log.csv"
@@ -154,9 +180,7 @@ class Trainer:
                 csv.DictWriter(f, fieldnames=LOG_FIELDS).writerow(row)
 
 
-def _to_device(tb, device: torch.device):
-    from dmil_deploy.algo.batch import TaskBatches
-
+def _to_device(tb: TaskBatches, device: torch.device) -> TaskBatches:
     return TaskBatches(tb.tau1.to(device), tb.tau2.to(device), tb.tau3.to(device), tb.tau4.to(device))
 
 
