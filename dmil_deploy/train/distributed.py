@@ -9,8 +9,9 @@ shard (tasks rank, rank + size, ...), each task's loss divided by the size of th
 
 from __future__ import annotations
 
+import hashlib
 import os
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import TypeVar
 
@@ -73,6 +74,15 @@ class World:
             )
 
 
+def digest(tensors: Iterable[torch.Tensor]) -> int:
+    """48 bits of a SHA-256 of the tensors' bytes: exact in a float64 and the same on any machine (a sum of the
+    values would depend on the hardware's order of summation)."""
+    sha = hashlib.sha256()
+    for t in tensors:
+        sha.update(t.detach().cpu().contiguous().numpy().tobytes())
+    return int.from_bytes(sha.digest()[:6], "big")
+
+
 def join(device: str) -> World:
     """The world torchrun launched this process into (WORLD_SIZE, RANK, LOCAL_RANK), its process group initialised
     from torchrun's rendezvous: gloo for training on CPUs, NCCL on CUDA. Without those variables, or with a single
@@ -90,6 +100,8 @@ def join(device: str) -> World:
 
 
 def leave() -> None:
-    """Tear the process group down (a no-op in a single process)."""
+    """Tear the process group down once every rank is done with it (a no-op in a single process): a rank that
+    tore down while another was still in a collective could abort it."""
     if dist.is_initialized():
+        dist.barrier()
         dist.destroy_process_group()

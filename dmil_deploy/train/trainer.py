@@ -25,7 +25,7 @@ from dmil_deploy.train.checkpoint import (
     make_model,
     save_checkpoint,
 )
-from dmil_deploy.train.distributed import World, join
+from dmil_deploy.train.distributed import World, digest, join
 
 LOG_FIELDS = ["step", "ho_loss", "lo_loss", "switch_rate", "skill_usage", "seconds"]  # seconds: total, across resumes
 
@@ -88,8 +88,7 @@ class Trainer:
             if "sampler_state" in self.extra:
                 self.sampler.set_state(self.extra["sampler_state"])
             torch.manual_seed(cfg.seed + self.step)
-        checksum = sum(float(p.detach().double().sum()) for p in self.model.parameters())
-        self.world.check_same("step and weights", [self.step, checksum], self.device)
+        self.world.check_same("step and weights", [self.step, digest(self.model.parameters())], self.device)
 
     def checkpoint(self) -> Checkpoint:
         self.extra["sampler_state"] = self.sampler.get_state()
