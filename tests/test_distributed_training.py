@@ -19,9 +19,11 @@ from test_meta_gradient import make_problem
 from dmil_deploy import cli
 from dmil_deploy.algo.config import TrainConfig
 from dmil_deploy.algo.dmil import meta_step
+from dmil_deploy.data.demos import Demo, Normalizer, TaskSampler
 from dmil_deploy.envs import synthetic
+from dmil_deploy.train.checkpoint import make_model
 from dmil_deploy.train.distributed import World, join, leave
-from dmil_deploy.train.trainer import Trainer
+from dmil_deploy.train.trainer import Trainer, seed_everything
 
 REPO = Path(__file__).resolve().parents[1]
 # 3 tasks per meta-batch: shards of 2 and 1 tasks, so a per-rank mean instead of the global one would show
@@ -106,10 +108,29 @@ def test_resume_with_another_number_of_ranks(runs, tmp_path) -> None:
     assert_tensors_close(saved_tensors(tmp_path / "one"), saved_tensors(runs["straight"]), rtol=1e-5, atol=1e-6)
 
 
-def tiny_trainer(out: Path, world: World | None = None, tasks_per_step: int = 2) -> Trainer:
-    config = synthetic.synthetic_config(hidden=8, depth=1, tasks_per_step=tasks_per_step, inner_steps=1, steps=1)
-    tasks = synthetic.make_dataset(synthetic.train_tasks()[:2], 2, seed=0)
-    return Trainer(config, tasks, out_dir=out, progress=False, world=world)
+def tiny_tasks() -> dict[str, list[Demo]]:
+    return synthetic.make_dataset(synthetic.train_tasks()[:2], 2, seed=0)
+
+
+def tiny_trainer(out: Path | None, world: World | None = None, tasks_per_step: int = 2, steps: int = 1) -> Trainer:
+    config = synthetic.synthetic_config(hidden=8, depth=1, tasks_per_step=tasks_per_step, inner_steps=1, steps=steps)
+    return Trainer(config, tiny_tasks(), out_dir=out, progress=False, world=world)
+
+
+def test_one_process_takes_the_plain_steps() -> None:
+    """Without torchrun, the trainer's steps are bit for bit the plain loop over whole meta-batches."""
+    trainer = tiny_trainer(None, steps=3)
+    cfg, tasks = trainer.cfg, tiny_tasks()
+    seed_everything(cfg.seed)
+    demos = [d for task in tasks.values() for d in task]
+    model = make_model(cfg, demos[0].observations.shape[1], demos[0].actions.shape[1])
+    sampler = TaskSampler(tasks, Normalizer.fit(demos), cfg.seed)
+    optimizer = torch.optim.Adam(model.parameters(), cfg.outer_lr)
+    for _ in range(3):
+        batch = sampler.meta_batch(cfg.tasks_per_step, cfg.trajs_per_batch, cfg.window)
+        meta_step(model, optimizer, batch, cfg.losses, cfg.inner)
+    trained = trainer.train().state_dict()
+    assert all(torch.equal(trained[name], weights) for name, weights in model.state_dict().items())
 
 
 def test_every_rank_needs_a_task(tmp_path) -> None:
