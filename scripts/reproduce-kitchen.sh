@@ -6,6 +6,8 @@
 #   dmil       DMIL at K=4 (the paper's) on each of the four splits (--split-of: the split's training orders)
 #   baselines  MAML-BC, multi-task BC + fine-tune and multi-task EM + fine-tune (K=4) on each split
 #   ablation   DMIL at K=2 and K=8 on the Kitchen-TopBurner split (the paper's K ablation)
+#   heldout    the K choice, on the training orders only: held-out action error of DMIL at K=2, 4, 8 on the
+#              Kitchen-TopBurner split's training orders (`dmil heldout`, 2 draws), into docs/results/kitchen/heldout/
 #   evaluate   every run above on its split's unseen task, 1 and 3 demonstrations, 20 episodes each, into
 #              docs/results/kitchen/<split>-<method>.json
 #   bundle     the shipped bundles/kitchen: DMIL at K=4 on all 36 orders
@@ -55,6 +57,12 @@ evaluate() {
     finished "$run" || { echo "skip $run: still training"; continue; }
     $DMIL evaluate "$run" --data data/Kitchen --split-of "$split" --splits test --workers "${WORKERS:-2}" \
       --out "docs/results/kitchen/$name.json"
+  done
+}
+heldout() {
+  for name in dmil-k2 dmil dmil-k8; do
+    $DMIL heldout "runs/kitchen/Kitchen-TopBurner-$name" --data data/Kitchen --split-of Kitchen-TopBurner \
+      --splits train --draws 2 --out "docs/results/kitchen/heldout/Kitchen-TopBurner-$name.json"
   done
 }
 bundle() {
