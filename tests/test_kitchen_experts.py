@@ -9,7 +9,7 @@ import pytest
 
 pytest.importorskip("gymnasium_robotics")
 
-from dmil_deploy.envs.kitchen.adapter import KitchenAdapter
+from dmil_deploy.envs.kitchen.adapter import KitchenAdapter, stages
 from dmil_deploy.envs.kitchen.experts import OBS_ELEMENT_INDICES, SUBTASK_EXPERTS, Jitter, SequenceExpert
 from dmil_deploy.envs.kitchen.suites import (
     ORDERS,
@@ -147,9 +147,12 @@ def test_each_subtask_expert_succeeds(adapters, subtask):
 
 def test_a_sequence_succeeds_in_order(adapters):
     ad = adapters(SEQUENCE)
-    episode = run_episode(ad, ExpertPolicy(ad), 0)
+    episode = run_episode(ad, ExpertPolicy(ad), 0, trim=3)
     assert episode.success and episode.steps <= ad.max_steps
     assert ad.completed_in_order == 4 and episode.score["disturbed"] == 0
+    # the stages read back from the recorded observations: each seen the step after the action that completed it
+    marks = stages(SEQUENCE, np.array(episode.observations))
+    assert marks == [(ad.first_completion[name] + 1, name) for name in ad.subtasks]
 
 
 def test_an_expert_working_in_another_order_does_not_succeed(adapters):

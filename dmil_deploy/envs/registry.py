@@ -27,6 +27,12 @@ class Simulator:
         """A suite's split: {"train": [...], "test": [...]}."""
         return self._module().suite_tasks(suite)
 
+    def stages(self, task: str, observations) -> list[tuple[int, str]]:
+        """(step, name) of each stage a recorded episode completed, where the simulator can tell from its
+        observations (Kitchen: the sub-tasks); [] otherwise."""
+        stages = getattr(self._module(), "stages", None)
+        return stages(task, observations) if stages else []
+
 
 SIMULATORS: dict[str, Simulator] = {
     "metaworld": Simulator(

@@ -39,11 +39,13 @@ def plot_skill_probabilities(checkpoint: str | Path, data: str | Path, tasks: li
     """p(z | s_t) along a held-out few-shot demonstration of each task, before and after 1-shot adaptation."""
     import torch
 
-    from dmil_deploy.data.format import read_task_file
+    from dmil_deploy.data.format import read_manifest, read_task_file
     from dmil_deploy.deploy.runtime import adapt
+    from dmil_deploy.envs.registry import SIMULATORS
     from dmil_deploy.train.export import bundle_from_checkpoint
 
     bundle = bundle_from_checkpoint(checkpoint)
+    sim = SIMULATORS.get(read_manifest(data).get("env", ""))
     plt = _pyplot()
     fig, axes = plt.subplots(len(tasks), 2, figsize=(11, 2.1 * len(tasks)), squeeze=False)
     for row, task in enumerate(tasks):
@@ -60,6 +62,9 @@ def plot_skill_probabilities(checkpoint: str | Path, data: str | Path, tasks: li
             ax.stackplot(np.arange(len(probs)), probs.T, labels=[f"skill {k}" for k in range(probs.shape[1])])
             ax.set_ylim(0, 1)
             ax.set_title(f"{task}: {title}", fontsize=9)
+            for step, stage in sim.stages(task, query.observations) if sim else []:  # where each stage completed
+                ax.axvline(step, color="k", lw=0.8, ls="--")
+                ax.text(step, 1.02, stage, fontsize=6, ha="right", rotation=30)
     axes[0][0].legend(fontsize=7, loc="upper right")
     for ax in axes[-1]:
         ax.set_xlabel("time step")

@@ -42,12 +42,27 @@ import numpy as np
 
 from dmil_deploy.envs.kitchen.suites import SUBTASKS, parse_task, suite_tasks, task_name
 
-__all__ = ["SUBTASKS", "KitchenAdapter", "parse_task", "suite_tasks"]
+__all__ = ["SUBTASKS", "KitchenAdapter", "parse_task", "stages", "suite_tasks"]
 
 MAX_STEPS = 280  # the env's default episode length (D4RL's kitchen)
 JOINT_NOISE = 0.01  # rad, std of the seeded start-state noise on the seven arm joints
 DISTURB_TOL = 0.05  # rad or m: an object the task does not name counts as disturbed past this
 OBJECT_QPOS = range(9, 30)  # the kitchen's object joint readings in qpos (observation[18:39])
+
+
+def stages(task: str, observations: np.ndarray) -> list[tuple[int, str]]:
+    """(step, sub-task) of each sub-task's first completion along recorded observations, in step order: its
+    object's readings (observation[18:39] are qpos[9:30]) within BONUS_THRESH of its goal."""
+    from dmil_deploy.envs.kitchen.experts import BONUS_THRESH, OBS_ELEMENT_GOALS, OBS_ELEMENT_INDICES
+
+    qpos = np.asarray(observations)[:, 18:39]
+    marks = []
+    for name in parse_task(task):
+        dist = np.linalg.norm(qpos[:, np.asarray(OBS_ELEMENT_INDICES[name]) - 9] - OBS_ELEMENT_GOALS[name], axis=1)
+        done = np.flatnonzero(dist < BONUS_THRESH)
+        if done.size:
+            marks.append((int(done[0]), name))
+    return sorted(marks)
 
 
 class KitchenAdapter:
