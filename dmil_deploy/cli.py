@@ -56,7 +56,12 @@ def build_parser() -> argparse.ArgumentParser:
     source.add_argument(
         "--suite", default="synthetic", choices=["synthetic"], help="built-in data (default: synthetic)"
     )
-    list_argument(train, "--tasks", help="--data: the tasks to train on (default: the manifest's train split)")
+    list_argument(
+        train,
+        "--tasks",
+        commas=False,
+        help="--data: the tasks to train on, separated by spaces (default: the manifest's train split)",
+    )
     train.add_argument(
         "--split-of",
         default=None,
@@ -141,7 +146,9 @@ def build_parser() -> argparse.ArgumentParser:
     plot.add_argument("--curves", nargs="*", default=[], help="run directories (their train_log.csv)")
     plot.add_argument("--skills", default=None, help="a checkpoint: plot p(z|s) along few-shot demos")
     plot.add_argument("--data", default=None, help="--skills: the collected suite")
-    list_argument(plot, "--tasks", help="--skills: the tasks (default: the test split)")
+    list_argument(
+        plot, "--tasks", commas=False, help="--skills: the tasks, separated by spaces (default: the test split)"
+    )
     plot.add_argument("--out", required=True, help="PNG to write")
 
     info = sub.add_parser("info", help="print a checkpoint's configuration and provenance")

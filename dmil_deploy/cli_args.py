@@ -60,13 +60,16 @@ def _convert(kind: Any, text: str, name: str) -> Any:
 class _ListAction(argparse.Action):
     """Space-separated values, extended on each repetition of the flag; comma-separated ones split, deprecated."""
 
-    def __init__(self, *args: Any, kind: Any = str, **kwargs: Any) -> None:
+    def __init__(self, *args: Any, kind: Any = str, commas: bool = True, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
-        self.kind = kind
+        self.kind, self.commas = kind, commas
 
     def __call__(self, parser, namespace, values, option_string=None) -> None:
         items = []
         for value in values:
+            if not self.commas:  # a value may hold commas itself (a Kitchen task: "microwave,kettle,...")
+                items.append(value.strip())
+                continue
             if "," in value:
                 warnings.warn(
                     f"{option_string} {value}: comma-separated values are deprecated; separate them with spaces",
@@ -81,9 +84,12 @@ class _ListAction(argparse.Action):
         setattr(namespace, self.dest, (getattr(namespace, self.dest, None) or []) + converted)
 
 
-def list_argument(parser, *flags: str, kind: Any = str, help: str = "", **kwargs: Any) -> None:
-    """A list-valued argument outside a dataclass, with the same rules."""
-    parser.add_argument(*flags, nargs="+", action=_ListAction, kind=kind, default=None, help=help, **kwargs)
+def list_argument(parser, *flags: str, kind: Any = str, help: str = "", commas: bool = True, **kwargs: Any) -> None:
+    """A list-valued argument outside a dataclass, with the same rules (commas=False: values are separated by
+    spaces only, as task names may hold commas)."""
+    parser.add_argument(
+        *flags, nargs="+", action=_ListAction, kind=kind, commas=commas, default=None, help=help, **kwargs
+    )
 
 
 def add_options(

@@ -169,6 +169,14 @@ def test_list_options_take_spaces_and_still_split_commas_with_a_warning() -> Non
         parse(["evaluate", "ckpt", "--data", "d", "--out", "o", "--shots", "one"])
 
 
+def test_task_lists_keep_the_commas_of_kitchen_task_names() -> None:
+    kitchen = ["microwave,kettle,top-burner,light-switch", "kettle,microwave"]
+    args = build_parser().parse_args(["train", "--data", "d", "--out", "o", "--tasks", *kitchen])
+    assert args.tasks == kitchen
+    args = build_parser().parse_args(["plot", "--skills", "c", "--out", "o", "--tasks", kitchen[0], "--tasks", "x"])
+    assert args.tasks == [kitchen[0], "x"]
+
+
 def test_adaptation_flags_are_one_settings_shape() -> None:
     args = build_parser().parse_args(["evaluate", "ckpt", "--data", "d", "--out", "o", "--adapt-steps", "5"])
     assert build(EvalConfig, args).adapt == AdaptSettings(steps=5)

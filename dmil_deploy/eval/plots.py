@@ -64,7 +64,7 @@ def plot_skill_probabilities(checkpoint: str | Path, data: str | Path, tasks: li
             ax.set_title(f"{task}: {title}", fontsize=9)
             for step, stage in sim.stages(task, query.observations) if sim else []:  # where each stage completed
                 ax.axvline(step, color="k", lw=0.8, ls="--")
-                ax.text(step, 1.02, stage, fontsize=6, ha="right", rotation=30)
+                ax.text(step, 0.03, stage, fontsize=7, ha="right", va="bottom", rotation=90)
     axes[0][0].legend(fontsize=7, loc="upper right")
     for ax in axes[-1]:
         ax.set_xlabel("time step")
