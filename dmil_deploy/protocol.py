@@ -28,8 +28,30 @@ def spec_key(robot_id: str) -> str:
     return f"{PREFIX}/robots/{robot_id}/spec"
 
 
+_SERVERS, _OWNERS = f"{PREFIX}/servers", f"{PREFIX}/owners"
+
+
 def server_key(server_id: str) -> str:
-    return f"{PREFIX}/servers/{server_id}"
+    """The liveliness token of a server that is up (`server_key("*")` selects them all)."""
+    return f"{_SERVERS}/{server_id}"
+
+
+def owner_key(robot_id: str, server_id: str) -> str:
+    """The liveliness token of the server that owns (serves) a robot (`owner_key(robot, "*")`: its owners)."""
+    return f"{_OWNERS}/{robot_id}/{server_id}"
+
+
+def server_of(key: str) -> str | None:
+    """The server id of a `server_key`, or None for another key."""
+    head, _, server_id = str(key).rpartition("/")
+    return server_id if head == _SERVERS and server_id else None
+
+
+def owner_of(key: str) -> tuple[str, str] | None:
+    """(robot id, server id) of an `owner_key`, or None for another key."""
+    head, _, rest = str(key).partition(_OWNERS + "/")
+    robot_id, _, server_id = rest.partition("/")
+    return (robot_id, server_id) if not head and robot_id and server_id and "/" not in server_id else None
 
 
 # -------------------------------------------------------------------------------------------------- payloads
