@@ -42,7 +42,7 @@ from server.bodies import (
     validated,
 )
 from server.metrics import Metrics
-from server.models import Registry, Robot, ServerError
+from server.models import Registry, Robot, ServerError, check_robot_id
 from server.uploads import parse_adapt_request
 from server.zenoh_io import ZenohServer, obs_limits_dict, robot_spec
 
@@ -86,8 +86,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
             zenoh_config(settings.zenoh_mode, settings.zenoh_listen, settings.zenoh_connect, settings.zenoh_config_file)
         )
         zs = ZenohServer(session, registry, metrics, settings.server_id, settings.reads)
-        for robot in registry.robots.values():
-            zs.serve(robot)
+        serve_restored(registry, zs)
         app.state.registry, app.state.zenoh = registry, zs
         app.state.adaptations = AdaptationPool(settings.adapt_workers)
         failed = sum(r.failure is not None for r in registry.robots.values())
@@ -207,12 +206,32 @@ def create_app(settings: ServerSettings) -> FastAPI:
     async def get_robot(robot_id: str, request: Request):
         return registry(request).robot(robot_id).describe()
 
+    async def register(request: Request, robot_id: str, model: str | None) -> tuple[Robot, bool]:
+        """Register (or find) a robot and serve it. A robot new here is claimed on the Zenoh network first: one
+        that another server owns is refused (409 owned_elsewhere, naming it), and nothing changes."""
+        reg, zs = registry(request), request.app.state.zenoh
+        check_robot_id(robot_id)  # before a key is built from it
+        if robot_id not in reg.robots:
+            owner = await in_thread(zs.claim, robot_id)
+            if owner is not None:
+                raise ServerError(
+                    409, "owned_elsewhere",
+                    f"robot {robot_id!r} is served by server {owner!r}: to move it, DELETE it there, then register it "
+                    "here",
+                )  # fmt: skip
+        try:
+            robot, created = await in_thread(reg.register, robot_id, model)
+        except Exception:
+            zs.release(robot_id)  # the claim, unless the robot is served here (a concurrent registration)
+            raise
+        zs.serve(robot)
+        return robot, created
+
     @app.put("/robots/{robot_id}", openapi_extra=body_schema(RegisterBody))
     async def put_robot(robot_id: str, request: Request):
         authorize(request)
         body = await json_body(request, RegisterBody, required=False)
-        robot, created = await in_thread(registry(request).register, robot_id, body.model)
-        request.app.state.zenoh.serve(robot)
+        robot, created = await register(request, robot_id, body.model)
         # the reply key is given only here and by /adapt, to the authenticated caller: never by a GET or over Zenoh
         return JSONResponse({**robot.describe(), "reply_key": robot.reply_key}, status_code=201 if created else 200)
 
@@ -272,8 +291,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
             validate_demos(bundle, demos, clips_actions(bundle, opts))  # cheap, before registering anything
         except InputError as err:
             raise ServerError(422, err.code, err.detail) from err
-        robot, _ = await in_thread(reg.register, robot_id, name)
-        request.app.state.zenoh.serve(robot)
+        robot, _ = await register(request, robot_id, name)
         claim(robot)
         start = time.perf_counter()
         try:
@@ -298,6 +316,19 @@ def create_app(settings: ServerSettings) -> FastAPI:
         return {"robot_id": robot_id, "model": name, "version": version, "report": report, "reply_key": robot.reply_key}
 
     return app
+
+
+def serve_restored(registry: Registry, zs: ZenohServer) -> None:
+    """Serve every robot restored from the state directory, except one that another server owns now (it moved
+    there while this server was down): that one is set aside, so that it is never served twice."""
+    for robot in registry.robots.values():
+        owner = zs.claim(robot.robot_id)
+        if owner is None:
+            zs.serve(robot)
+            continue
+        robot.failure = f"server {owner!r} serves it now (it was registered there while this server was down)"
+        log.warning("robot %r set aside (state: failed): %s; DELETE it here to drop this copy", robot.robot_id,
+                    robot.failure)  # fmt: skip
 
 
 def claim(robot: Robot) -> None:

@@ -41,7 +41,14 @@ class ServerOptions:
         "open", "who may query a robot's act and spec: anyone (open), or only a client signing its queries with the "
         "robot's reply key (robots; wildcard queries refused)", env="DMIL_READS", choices=["open", "robots"],
     )  # fmt: skip
-    zenoh_mode: str = option("peer", "Zenoh mode", env="DMIL_ZENOH_MODE", choices=["peer", "client", "router"])
+    server_id: str | None = option(
+        None, "this server's name on the Zenoh network, [A-Za-z0-9_-]{1,64}: the fleet listing and the 409 "
+        "owned_elsewhere name it (none given: a random one)", env="DMIL_SERVER_ID",
+    )  # fmt: skip
+    zenoh_mode: str = option(
+        "peer", "Zenoh mode (client, with --zenoh-connect: through a dmil-router shared with other servers)",
+        env="DMIL_ZENOH_MODE", choices=["peer", "client", "router"],
+    )  # fmt: skip
     zenoh_listen: list[str] = option(
         factory=list, help=f"Zenoh listen endpoints (none given: {DEFAULT_ZENOH_LISTEN})", env="DMIL_ZENOH_LISTEN"
     )
@@ -119,7 +126,10 @@ def main(argv: list[str] | None = None) -> int:
     import uvicorn
 
     from server.app import ServerSettings, create_app
+    from server.models import ROBOT_ID  # a server id is a key chunk like a robot id
 
+    if args.server_id is not None and not ROBOT_ID.fullmatch(args.server_id):
+        raise SystemExit(f"dmil-server: --server-id {args.server_id!r} must match [A-Za-z0-9_-]{{1,64}}")
     settings = ServerSettings(
         bundles=parse_bundles(args.bundle),
         state_dir=Path(args.state_dir),
@@ -133,6 +143,7 @@ def main(argv: list[str] | None = None) -> int:
         body_timeout_s=args.body_timeout_s,
         backend=args.backend,
         reads=args.reads,
+        **({"server_id": args.server_id} if args.server_id else {}),
     )
     uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level.lower())
     return 0

@@ -1,9 +1,11 @@
-"""The Zenoh side of the server: per-robot `act` and `spec` queryables and the server's liveliness token.
+"""The Zenoh side of the server: per-robot `act` and `spec` queryables, the server's liveliness token, and one
+owner token per robot it serves.
 
 Key space (protocol version 1, docs/protocol.md):
-    dmil/@v1/robots/<robot_id>/act     query: obs as raw little-endian float32; reply: action as float32
-    dmil/@v1/robots/<robot_id>/spec    reply: the model's spec as JSON
-    dmil/@v1/servers/<server_id>       liveliness token while the server is up
+    dmil/@v1/robots/<robot_id>/act         query: obs as raw little-endian float32; reply: action as float32
+    dmil/@v1/robots/<robot_id>/spec        reply: the model's spec as JSON
+    dmil/@v1/servers/<server_id>           liveliness token while the server is up
+    dmil/@v1/owners/<robot_id>/<server_id> liveliness token while the server owns (serves) the robot
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from typing import TYPE_CHECKING, Any
 import zenoh
 
 from dmil_deploy.deploy.runtime import InputError
+from dmil_deploy.fleet import owners, servers
 from dmil_deploy.protocol import (
     PROTOCOL,
     act_key,
@@ -25,6 +28,7 @@ from dmil_deploy.protocol import (
     encode_floats,
     error_payload,
     hold_action,
+    owner_key,
     parse_attachment,
     reply_attachment,
     server_key,
@@ -78,8 +82,39 @@ class ZenohServer:
         self.reads = reads
         self.staleness = Staleness()
         self.queryables: dict[str, tuple[Robot, list]] = {}
-        self.lock = threading.Lock()
+        self.owned: dict[str, zenoh.LivelinessToken] = {}  # robot id -> this server's owner token
+        self.lock = threading.Lock()  # queryables and owned
+        self.claiming = threading.Lock()  # one claim at a time: a claim is a declaration, then a question
+        if server_id in servers(session):  # two servers of one id would each take the other's robots for its own
+            raise RuntimeError(f"another server with id {server_id!r} is up on this Zenoh network")
         self.token = session.liveliness().declare_token(server_key(server_id))
+
+    # -- ownership (docs/protocol.md, "Several servers"): one owner token per robot served
+    def claim(self, robot_id: str, timeout: float = 2.0) -> str | None:
+        """Make this server the robot's owner, unless another server is: then withdraw, and return that server's
+        id. The token is declared before the question, so that of two servers claiming one robot at once through
+        one router, at least one sees the other's token (each token reaches the router before its own question)."""
+        with self.claiming:
+            with self.lock:
+                if robot_id in self.owned:
+                    return None
+                self._hold_token(robot_id)
+            others = owners(self.session, robot_id, timeout) - {self.server_id}
+            if others:
+                self.release(robot_id)
+                return min(others)
+            return None
+
+    def _hold_token(self, robot_id: str) -> None:
+        """Declare this server's owner token of the robot, once (under self.lock)."""
+        if robot_id not in self.owned:
+            self.owned[robot_id] = self.session.liveliness().declare_token(owner_key(robot_id, self.server_id))
+
+    def release(self, robot_id: str) -> None:
+        """Withdraw a claim that did not become a served robot."""
+        with self.lock:
+            if robot_id not in self.queryables and robot_id in self.owned:
+                self.owned.pop(robot_id).undeclare()
 
     # -- robots (a robot id re-registered after a delete is a new Robot object with queryables of its own)
     def serve(self, robot: Robot) -> None:
@@ -92,13 +127,14 @@ class ZenohServer:
             act = self.session.declare_queryable(act_key(robot.robot_id), lambda q, r=robot: self._on_act(q, r))
             spec = self.session.declare_queryable(spec_key(robot.robot_id), lambda q, r=robot: self._on_spec(q, r))
             self.queryables[robot.robot_id] = (robot, [act, spec])
+            self._hold_token(robot.robot_id)  # claimed before, as a rule: then this keeps the claim's token
 
     def unserve(self, robot: Robot) -> None:
         with self.lock:
             current = self.queryables.get(robot.robot_id)
             if current is not None and current[0] is robot:
                 del self.queryables[robot.robot_id]
-                self._undeclare(current[1])
+                self._undeclare([*current[1], self.owned.pop(robot.robot_id)])
 
     @staticmethod
     def _undeclare(queryables: list) -> None:
@@ -110,7 +146,9 @@ class ZenohServer:
         with self.lock:
             for _, queryables in self.queryables.values():
                 self._undeclare(queryables)
+            self._undeclare(list(self.owned.values()))
             self.queryables.clear()
+            self.owned.clear()
         self.token.undeclare()
 
     # -- handlers (run on Zenoh's threads; never raise)
