@@ -11,7 +11,8 @@ from dmil_deploy.train.trainer import Trainer
 sys.path.insert(0, str(Path(__file__).parent))  # the test harness module
 
 # Markers by module, so a subset can be run: `pytest -m "not sim"` (no simulator installed), `-m "not server"`.
-SERVER = {"test_server", "test_safety", "test_sim_clients", "test_imports", "test_replies"}  # start a real dmil-server
+# start a real dmil-server
+SERVER = {"test_server", "test_safety", "test_sim_clients", "test_imports", "test_replies", "test_fleet"}
 SIM = {"test_metaworld_pipeline", "test_robosuite_experts", "test_sim_clients", "test_safety"}  # step MuJoCo
 
 

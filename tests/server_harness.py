@@ -21,6 +21,14 @@ from dmil_deploy.client import ServerClient
 from sim_clients.demo import free_port  # one helper for the demo, the tests and the benchmarks
 
 TOKEN = "test-token-123"
+REPO = Path(__file__).resolve().parents[1]
+
+
+def repo_env() -> dict[str, str]:
+    """The environment of a process started by a test: one thread, and this checkout's packages first (not an
+    installed copy's)."""
+    path = os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))
+    return {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": path}
 
 
 class ServerProcess:
@@ -51,24 +59,28 @@ class ServerProcess:
         ]
         for b in bundles:
             args += ["--bundle", b]
-        if not any(a.startswith("--zenoh-config") for a in extra or []):
+        if not any(a.startswith(("--zenoh-config", "--zenoh-connect")) for a in extra or []):
             args += ["--zenoh-listen", self.zenoh_endpoint]
         args += extra or []
-        env = {**os.environ, "OMP_NUM_THREADS": "1"}
+        env = repo_env()
         env.pop("DMIL_TOKEN", None)
         if token:
             env["DMIL_TOKEN"] = token
         self.args, self.env, self.state_dir = args, env, state_dir
         self.log = open(state_dir.parent / f"server-{self.http_port}.log", "w")  # noqa: SIM115
-        self.proc = subprocess.Popen(args, stdout=self.log, stderr=subprocess.STDOUT, env=env)
+        self.proc = subprocess.Popen(args, stdout=self.log, stderr=subprocess.STDOUT, env=env, cwd=REPO)
         self.client = ServerClient(self.url, token=token)
 
     def restart(self) -> ServerProcess:
         """Stop (gracefully) and start again with the same arguments, ports and state directory."""
         assert self.stop() in (0, -signal.SIGTERM), self.output()
+        return self.start().wait_ready()
+
+    def start(self) -> ServerProcess:
+        """Start the stopped server again with the same arguments, ports and state directory (not yet ready)."""
         self.log = open(self.log.name, "a")  # noqa: SIM115
-        self.proc = subprocess.Popen(self.args, stdout=self.log, stderr=subprocess.STDOUT, env=self.env)
-        return self.wait_ready()
+        self.proc = subprocess.Popen(self.args, stdout=self.log, stderr=subprocess.STDOUT, env=self.env, cwd=REPO)
+        return self
 
     def wait_ready(self, timeout: float = 60.0) -> ServerProcess:
         deadline = time.monotonic() + timeout
@@ -95,6 +107,44 @@ class ServerProcess:
                 self.proc.wait(timeout)
         self.log.close()
         return self.proc.returncode
+
+
+class RouterProcess:
+    """A real `dmil-router` (`python -m dmil_deploy.router`) listening on a free port of 127.0.0.1."""
+
+    def __init__(self, log_dir: Path, timeout: float = 30.0) -> None:
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.log = open(log_dir / "router.log", "w")  # noqa: SIM115
+        args = [sys.executable, "-m", "dmil_deploy.router", "--listen", self.endpoint]
+        self.proc = subprocess.Popen(args, stdout=self.log, stderr=subprocess.STDOUT, env=repo_env(), cwd=REPO)
+        deadline = time.monotonic() + timeout
+        while "listening on" not in self.output():
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                self.stop()
+                raise RuntimeError(f"dmil-router did not start: {self.output()}")
+            time.sleep(0.05)
+
+    def output(self) -> str:
+        if not self.log.closed:
+            self.log.flush()
+        return Path(self.log.name).read_text()
+
+    def stop(self, timeout: float = 10.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout)
+        self.log.close()
+        return self.proc.returncode
+
+
+def fleet_server(bundles: list[str], state_dir: Path, router: RouterProcess, server_id: str) -> ServerProcess:
+    """A dmil-server of a fleet: a Zenoh client of the router, named `server_id` (not yet ready)."""
+    extra = ["--server-id", server_id, "--zenoh-mode", "client", "--zenoh-connect", router.endpoint]
+    return ServerProcess(bundles, state_dir, extra=extra)
 
 
 # ---------------------------------------------------------------------------------------------------- wire helpers
