@@ -38,8 +38,9 @@ def test_the_server_app_loads_no_training_code_and_no_simulator() -> None:
     assert loaded_after("import server.app", TRAINING_SIDE) == []
 
 
-def test_the_protocol_module_and_the_client_load_no_torch() -> None:
-    assert loaded_after("import dmil_deploy.protocol, dmil_deploy.client", ("torch",)) == []
+def test_the_protocol_module_the_client_and_the_router_load_no_torch() -> None:
+    code = "import dmil_deploy.protocol, dmil_deploy.client, dmil_deploy.fleet, dmil_deploy.router"
+    assert loaded_after(code, ("torch",)) == []
 
 
 def test_a_simulated_arm_runs_an_episode_without_torch(tmp_path) -> None:
