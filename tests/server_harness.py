@@ -110,14 +110,16 @@ class ServerProcess:
 
 
 class RouterProcess:
-    """A real `dmil-router` (`python -m dmil_deploy.router`) listening on a free port of 127.0.0.1."""
+    """A real `dmil-router` (`python -m dmil_deploy.router`) listening on a free port of 127.0.0.1, or as a Zenoh
+    config file says (then `endpoint` is the one the file listens on)."""
 
-    def __init__(self, log_dir: Path, timeout: float = 30.0) -> None:
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+    def __init__(self, log_dir: Path, config: Path | None = None, endpoint: str | None = None) -> None:
+        self.endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
         self.log = open(log_dir / "router.log", "w")  # noqa: SIM115
-        args = [sys.executable, "-m", "dmil_deploy.router", "--listen", self.endpoint]
+        where = ["--config", str(config)] if config else ["--listen", self.endpoint]
+        args = [sys.executable, "-m", "dmil_deploy.router", *where]
         self.proc = subprocess.Popen(args, stdout=self.log, stderr=subprocess.STDOUT, env=repo_env(), cwd=REPO)
-        deadline = time.monotonic() + timeout
+        deadline = time.monotonic() + 30.0
         while "listening on" not in self.output():
             if self.proc.poll() is not None or time.monotonic() > deadline:
                 self.stop()

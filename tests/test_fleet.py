@@ -11,16 +11,19 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pytest
-from server_harness import REPO, RouterProcess, ServerProcess, fleet_server, post, repo_env
+import zenoh
+from server_harness import REPO, RouterProcess, ServerProcess, fleet_server, free_port, post, repo_env
 
 from dmil_deploy.algo.config import make_config
 from dmil_deploy.client import ActClient, ActResult, HTTPError, open_session
 from dmil_deploy.deploy.bundle import initialised_bundle
 from dmil_deploy.deploy.embodiments import PANDA_ROBOSUITE
 from dmil_deploy.fleet import fleet, owners
+from dmil_deploy.protocol import owner_key, server_key
 
 OBS = np.linspace(-1, 1, PANDA_ROBOSUITE.obs_dim, dtype=np.float32)
 GRIP = list(PANDA_ROBOSUITE.gripper_channels)
@@ -35,10 +38,16 @@ class Lab:
 
 
 @pytest.fixture(scope="module")
-def lab(tmp_path_factory):
+def bundle(tmp_path_factory) -> str:
+    """A Panda-sized bundle with initialised weights (these tests check the serving, not the policy's skill)."""
+    root = tmp_path_factory.mktemp("panda")
+    return str(initialised_bundle(root / "panda", make_config("cpu", hidden=32, depth=2), PANDA_ROBOSUITE,
+                                  control_rate_hz=20.0))  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def lab(bundle, tmp_path_factory):
     root = tmp_path_factory.mktemp("fleet")
-    bundle = str(initialised_bundle(root / "panda", make_config("cpu", hidden=32, depth=2), PANDA_ROBOSUITE,
-                                    control_rate_hz=20.0))  # fmt: skip
     router = RouterProcess(root)
     servers = [fleet_server([bundle], root / name, router, name) for name in ("s1", "s2")]
     try:
@@ -169,3 +178,61 @@ def test_a_server_that_stops_leaves_its_robots_holding_and_the_others_served(lab
     finally:
         robot_a.close()
         robot_b.close()
+
+
+def secured_fleet_configs(tmp_path: Path, endpoint: str) -> dict[str, Path]:
+    """docs/zenoh/router-secured.json5's access-control list on plain tcp (no certificates here), with test users:
+    the two servers and a robot of the list, and a rogue whose password is valid but who is in no subject."""
+    docs = REPO / "docs" / "zenoh" / "router-secured.json5"
+    acl = json.loads(zenoh.Config.from_file(str(docs)).get_json("access_control"))
+    names = ("dmil-server-a", "dmil-server-b", "arm-1", "rogue")
+    users = tmp_path / "users.txt"
+    users.write_text("".join(f"{name}:{name}-pw\n" for name in names))
+    plain = {"scouting": {"multicast": {"enabled": False}}}
+    configs = {
+        name: {"mode": "client", "connect": {"endpoints": [endpoint]}, **plain,
+               "transport": {"auth": {"usrpwd": {"user": name, "password": f"{name}-pw"}}}}
+        for name in names
+    }  # fmt: skip
+    configs["router"] = {"mode": "router", "listen": {"endpoints": [endpoint]}, **plain, "access_control": acl,
+                         "transport": {"auth": {"usrpwd": {"dictionary_file": str(users)}}}}  # fmt: skip
+    for name, cfg in configs.items():
+        (tmp_path / f"{name}.json5").write_text(json.dumps(cfg))
+    return {name: tmp_path / f"{name}.json5" for name in configs}
+
+
+def test_the_routers_access_control_list_keeps_a_rogue_owner_out(bundle, tmp_path) -> None:
+    """With the router's ACL, a session with a valid password but in no subject cannot declare an owner token (it
+    would block the robot's registration) or a server token; the servers still see each other's tokens."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    cfg = secured_fleet_configs(tmp_path, endpoint)
+    router = RouterProcess(tmp_path, cfg["router"], endpoint)
+    servers = [
+        ServerProcess([bundle], tmp_path / name, extra=["--server-id", name, "--zenoh-config", str(cfg[user])])
+        for name, user in (("lab-a", "dmil-server-a"), ("lab-b", "dmil-server-b"))
+    ]
+    sessions = []
+    try:
+        for s in servers:
+            s.wait_ready()
+        rogue = zenoh.open(zenoh.Config.from_file(str(cfg["rogue"])))
+        sessions.append(rogue)
+        tokens = [rogue.liveliness().declare_token(k) for k in (owner_key("arm-1", "rogue"), server_key("rogue"))]
+        time.sleep(0.3)  # what the rogue declared has reached the router
+        key = servers[0].client.register("arm-1")["reply_key"]  # the rogue's owner token was not seen
+        err = refusal(lambda: servers[1].client.register("arm-1"))  # the other server's is
+        assert err.code == "owned_elsewhere" and "'lab-a'" in err.detail, err
+        robot = open_session(config_file=str(cfg["arm-1"]))
+        sessions.append(robot)
+        client = ActClient(robot, "arm-1", timeout=5.0, reply_key=key)
+        assert client.act(OBS).fresh
+        listing = fleet(robot)
+        assert listing.servers == ["lab-a", "lab-b"] and listing.robots == {"arm-1": ["lab-a"]}, listing
+        for token in tokens:
+            token.undeclare()
+    finally:
+        for session in sessions:
+            session.close()
+        for s in servers:
+            s.stop()
+        router.stop()
