@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import hmac
+import json
 import logging
 import time
 import uuid
@@ -82,10 +83,12 @@ def create_app(settings: ServerSettings) -> FastAPI:
         registry = Registry(settings.bundles, settings.state_dir, settings.keep_versions, settings.backend)
         for warning in registry.restore():
             log.warning(warning)
-        session = zenoh.open(
-            zenoh_config(settings.zenoh_mode, settings.zenoh_listen, settings.zenoh_connect, settings.zenoh_config_file)
+        cfg = zenoh_config(
+            settings.zenoh_mode, settings.zenoh_listen, settings.zenoh_connect, settings.zenoh_config_file
         )
-        zs = ZenohServer(session, registry, metrics, settings.server_id, settings.reads)
+        routed = json.loads(cfg.get_json("mode")) == "client"  # read before open, which takes the config
+        session = zenoh.open(cfg)
+        zs = ZenohServer(session, registry, metrics, settings.server_id, settings.reads, routed)
         serve_restored(registry, zs)
         app.state.registry, app.state.zenoh = registry, zs
         app.state.adaptations = AdaptationPool(settings.adapt_workers)
@@ -212,13 +215,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
         reg, zs = registry(request), request.app.state.zenoh
         check_robot_id(robot_id)  # before a key is built from it
         if robot_id not in reg.robots:
-            owner = await in_thread(zs.claim, robot_id)
-            if owner is not None:
-                raise ServerError(
-                    409, "owned_elsewhere",
-                    f"robot {robot_id!r} is served by server {owner!r}: to move it, DELETE it there, then register it "
-                    "here",
-                )  # fmt: skip
+            await in_thread(claim_on_network, zs, robot_id)
         try:
             robot, created = await in_thread(reg.register, robot_id, model)
         except Exception:
@@ -316,6 +313,23 @@ def create_app(settings: ServerSettings) -> FastAPI:
         return {"robot_id": robot_id, "model": name, "version": version, "report": report, "reply_key": robot.reply_key}
 
     return app
+
+
+def claim_on_network(zs: ZenohServer, robot_id: str) -> None:
+    """Make this server the robot's owner on the Zenoh network, or refuse: another server owns it (409), or this
+    server has lost the router it would see the others through (503)."""
+    if not zs.sees_the_fleet():
+        raise ServerError(
+            503, "no_router",
+            f"this server has lost its Zenoh router, so it cannot tell whether another server owns robot {robot_id!r}: "
+            "try again when the router is back",
+        )  # fmt: skip
+    owner = zs.claim(robot_id)
+    if owner is not None:
+        raise ServerError(
+            409, "owned_elsewhere",
+            f"robot {robot_id!r} is served by server {owner!r}: to move it, DELETE it there, then register it here",
+        )  # fmt: skip
 
 
 def serve_restored(registry: Registry, zs: ZenohServer) -> None:

@@ -74,12 +74,13 @@ READS = ("open", "robots")  # who may query act / spec: anyone, or only a client
 
 class ZenohServer:
     def __init__(
-        self, session: zenoh.Session, registry: Registry, metrics: Metrics, server_id: str, reads: str = "open"
-    ) -> None:
+        self, session: zenoh.Session, registry: Registry, metrics: Metrics, server_id: str, reads: str = "open",
+        routed: bool = False,
+    ) -> None:  # fmt: skip
         if reads not in READS:
             raise ValueError(f"reads must be one of {READS}, not {reads!r}")
         self.session, self.registry, self.metrics, self.server_id = session, registry, metrics, server_id
-        self.reads = reads
+        self.reads, self.routed = reads, routed  # routed: a Zenoh client, which reaches the others through a router
         self.staleness = Staleness()
         self.queryables: dict[str, tuple[Robot, list]] = {}
         self.owned: dict[str, zenoh.LivelinessToken] = {}  # robot id -> this server's owner token
@@ -104,6 +105,10 @@ class ZenohServer:
                 self.release(robot_id)
                 return min(others)
             return None
+
+    def sees_the_fleet(self) -> bool:
+        """Whether a claim can see the other servers' tokens: a client session sees them only through its router."""
+        return not self.routed or bool(list(self.session.info.routers_zid()))
 
     def _hold_token(self, robot_id: str) -> None:
         """Declare this server's owner token of the robot, once (under self.lock)."""

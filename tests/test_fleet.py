@@ -115,6 +115,40 @@ def test_a_second_server_of_an_id_that_is_up_does_not_start(lab, tmp_path) -> No
     twin.stop()
 
 
+def test_a_server_that_lost_its_router_registers_no_new_robot_until_it_is_back(bundle, tmp_path) -> None:
+    """Without the router a server cannot see the other servers' claims: a robot new to it is refused (503
+    no_router). When the router is back, the server reconnects by itself and serves its robots again."""
+    router = RouterProcess(tmp_path)
+    srv = fleet_server([bundle], tmp_path / "solo", router, "solo").wait_ready()
+    robot = None
+    try:
+        key = srv.client.register("arm-r")["reply_key"]
+        router.stop()
+        err = refusal(lambda: srv.client.register("arm-new"))
+        assert (err.status, err.code) == (503, "no_router"), err
+        assert srv.client.register("arm-r")["reply_key"] == key  # its own robot: answered as before
+        router = RouterProcess(tmp_path, endpoint=router.endpoint)
+        assert wait_until(lambda: registers(srv, "arm-new"))
+        robot = open_session([router.endpoint])
+        assert ActClient(robot, "arm-r", timeout=5.0, reply_key=key).act(OBS).fresh
+        assert fleet(robot).robots == {"arm-new": ["solo"], "arm-r": ["solo"]}
+    finally:
+        if robot is not None:
+            robot.close()
+        srv.stop()
+        router.stop()
+
+
+def registers(server: ServerProcess, robot_id: str) -> bool:
+    """Whether the server registers the robot now (False: it still has no router)."""
+    try:
+        server.client.register(robot_id)
+        return True
+    except HTTPError as err:
+        assert err.code == "no_router", err
+        return False
+
+
 class Querying:
     """While inside: a robot's client queries `act` again and again from a thread (bounded in count and time)."""
 
