@@ -50,6 +50,11 @@ from server.zenoh_io import ZenohServer, obs_limits_dict, robot_spec
 log = logging.getLogger("dmil.server")
 
 
+def random_server_id() -> str:
+    """A server's id on the Zenoh network when it is given none."""
+    return uuid.uuid4().hex[:12]
+
+
 @dataclass
 class ServerSettings:
     bundles: dict[str, Bundle]
@@ -62,7 +67,7 @@ class ServerSettings:
     keep_versions: int = 5
     max_body_bytes: int = 64 * 1024 * 1024
     body_timeout_s: float = 10.0  # the longest wait for the next chunk of a request body
-    server_id: str = field(default_factory=lambda: uuid.uuid4().hex[:12])
+    server_id: str = field(default_factory=random_server_id)
     adapt_workers: int = 1
     backend: str = "numpy"  # how policies compute actions: one of BACKENDS (the same after a restart), or auto
     reads: str = "open"  # who may query act / spec: anyone ("open") or only clients holding the reply key ("robots")
@@ -237,7 +242,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
         authorize(request)
         robot = registry(request).robot(robot_id)
         await in_thread(registry(request).delete, robot)
-        request.app.state.zenoh.unserve(robot)
+        await in_thread(request.app.state.zenoh.unserve, robot)  # waits for the network to see the robot go
         return {"deleted": robot_id}
 
     @app.post("/robots/{robot_id}/rollback", openapi_extra=body_schema(RollbackBody))

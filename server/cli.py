@@ -125,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit("dmil-server: no bundle to serve: pass --bundle PATH (or NAME=PATH), or set DMIL_BUNDLES")
     import uvicorn
 
-    from server.app import ServerSettings, create_app
+    from server.app import ServerSettings, create_app, random_server_id
     from server.models import ROBOT_ID  # a server id is a key chunk like a robot id
 
     if args.server_id is not None and not ROBOT_ID.fullmatch(args.server_id):
@@ -143,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
         body_timeout_s=args.body_timeout_s,
         backend=args.backend,
         reads=args.reads,
-        **({"server_id": args.server_id} if args.server_id else {}),
+        server_id=args.server_id or random_server_id(),
     )
     uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level.lower())
     return 0

@@ -135,11 +135,25 @@ class ZenohServer:
             self._hold_token(robot.robot_id)  # claimed before, as a rule: then this keeps the claim's token
 
     def unserve(self, robot: Robot) -> None:
+        """Stop answering for the robot and withdraw its owner token; return once the network no longer shows the
+        token, so that another server may claim the robot as soon as its DELETE has been answered."""
         with self.lock:
             current = self.queryables.get(robot.robot_id)
-            if current is not None and current[0] is robot:
-                del self.queryables[robot.robot_id]
-                self._undeclare([*current[1], self.owned.pop(robot.robot_id)])
+            if current is None or current[0] is not robot:
+                return
+            del self.queryables[robot.robot_id]
+            self._undeclare([*current[1], self.owned.pop(robot.robot_id)])
+        self._await_withdrawal(robot.robot_id)
+
+    def _await_withdrawal(self, robot_id: str, timeout: float = 2.0) -> bool:
+        """Ask for the robot's owners until this server is not among them (at most `timeout` s). A Zenoh link keeps
+        its messages in order, so the first answer from a router or peer already follows the token's withdrawal."""
+        deadline = time.monotonic() + timeout
+        while self.server_id in owners(self.session, robot_id, timeout):
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.01)
+        return True
 
     @staticmethod
     def _undeclare(queryables: list) -> None:

@@ -14,6 +14,7 @@ import time
 import urllib.error
 import urllib.request
 from pathlib import Path
+from typing import IO
 
 import numpy as np
 
@@ -31,7 +32,30 @@ def repo_env() -> dict[str, str]:
     return {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": path}
 
 
-class ServerProcess:
+class LoggedProcess:
+    """A child process whose output goes to a log file: read it, stop the process."""
+
+    proc: subprocess.Popen
+    log: IO[str]
+
+    def output(self) -> str:
+        if not self.log.closed:
+            self.log.flush()
+        return Path(self.log.name).read_text()[-3000:]
+
+    def stop(self, sig: int = signal.SIGTERM, timeout: float = 20.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout)
+        self.log.close()
+        return self.proc.returncode
+
+
+class ServerProcess(LoggedProcess):
     def __init__(
         self,
         bundles: list[str],
@@ -92,24 +116,8 @@ class ServerProcess:
             time.sleep(0.2)
         raise TimeoutError(f"dmil-server not ready in {timeout} s: {self.output()}")
 
-    def output(self) -> str:
-        if not self.log.closed:
-            self.log.flush()
-        return Path(self.log.name).read_text()[-3000:]
 
-    def stop(self, sig: int = signal.SIGTERM, timeout: float = 20.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout)
-        self.log.close()
-        return self.proc.returncode
-
-
-class RouterProcess:
+class RouterProcess(LoggedProcess):
     """A real `dmil-router` (`python -m dmil_deploy.router`) listening on a free port of 127.0.0.1, or as a Zenoh
     config file says (then `endpoint` is the one the file listens on)."""
 
@@ -125,22 +133,6 @@ class RouterProcess:
                 self.stop()
                 raise RuntimeError(f"dmil-router did not start: {self.output()}")
             time.sleep(0.05)
-
-    def output(self) -> str:
-        if not self.log.closed:
-            self.log.flush()
-        return Path(self.log.name).read_text()
-
-    def stop(self, timeout: float = 10.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout)
-        self.log.close()
-        return self.proc.returncode
 
 
 def fleet_server(bundles: list[str], state_dir: Path, router: RouterProcess, server_id: str) -> ServerProcess:

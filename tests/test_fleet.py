@@ -82,6 +82,10 @@ def test_a_robot_has_one_server_and_moves_by_delete_then_put(lab) -> None:
     status, body = post(lab.s2, "/adapt", demo, "application/json")  # the first /adapt registers: refused too
     assert (status, body["error"]) == (409, "owned_elsewhere"), body
     assert "arm-m" not in {r["robot_id"] for r in lab.s2.client.robots()}  # nothing changed on s2
+    for old, new in [(lab.s1, lab.s2), (lab.s2, lab.s1)] * 3:  # each PUT right after the DELETE it follows
+        old.client.delete("arm-m")
+        moved = post(new, "/robots/arm-m", b"", None, method="PUT")
+        assert moved[0] == 201, moved
     lab.s1.client.delete("arm-m")
     key = lab.s2.client.register("arm-m")["reply_key"]
     err = refusal(lambda: lab.s1.client.register("arm-m"))
@@ -270,3 +274,11 @@ def test_the_routers_access_control_list_keeps_a_rogue_owner_out(bundle, tmp_pat
         for s in servers:
             s.stop()
         router.stop()
+
+
+def test_a_server_id_must_be_a_key_chunk() -> None:
+    from server.cli import main
+
+    for bad in ("a/b", "**", "lab a", ""):
+        with pytest.raises(SystemExit, match="must match"):
+            main(["--server-id", bad, "--bundle", "unused", "--insecure"])
