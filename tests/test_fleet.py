@@ -115,8 +115,10 @@ def test_the_fleet_listing_names_the_servers_and_each_robots_owner(lab) -> None:
 
 def test_a_second_server_of_an_id_that_is_up_does_not_start(lab, tmp_path) -> None:
     twin = fleet_server([lab.bundle], tmp_path / "twin", lab.router, "s2")
-    assert twin.proc.wait(60) != 0 and "another server with id 's2' is up" in twin.output()
-    twin.stop()
+    try:
+        assert twin.proc.wait(60) != 0 and "another server with id 's2' is up" in twin.output()
+    finally:
+        twin.stop()
 
 
 def test_a_server_that_lost_its_router_registers_no_new_robot_until_it_is_back(bundle, tmp_path) -> None:
@@ -128,6 +130,7 @@ def test_a_server_that_lost_its_router_registers_no_new_robot_until_it_is_back(b
     try:
         key = srv.client.register("arm-r")["reply_key"]
         router.stop()
+        assert wait_until(lambda: not registers(srv, "arm-probe", delete=True))  # the server saw its link close
         err = refusal(lambda: srv.client.register("arm-new"))
         assert (err.status, err.code) == (503, "no_router"), err
         assert srv.client.register("arm-r")["reply_key"] == key  # its own robot: answered as before
@@ -143,10 +146,12 @@ def test_a_server_that_lost_its_router_registers_no_new_robot_until_it_is_back(b
         router.stop()
 
 
-def registers(server: ServerProcess, robot_id: str) -> bool:
-    """Whether the server registers the robot now (False: it still has no router)."""
+def registers(server: ServerProcess, robot_id: str, delete: bool = False) -> bool:
+    """Whether the server registers the robot now (False: it has no router); `delete`: and deletes it again."""
     try:
         server.client.register(robot_id)
+        if delete:
+            server.client.delete(robot_id)
         return True
     except HTTPError as err:
         assert err.code == "no_router", err
