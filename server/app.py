@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import hmac
+import json
 import logging
 import time
 import uuid
@@ -42,11 +43,16 @@ from server.bodies import (
     validated,
 )
 from server.metrics import Metrics
-from server.models import Registry, Robot, ServerError
+from server.models import Registry, Robot, ServerError, check_robot_id
 from server.uploads import parse_adapt_request
 from server.zenoh_io import ZenohServer, obs_limits_dict, robot_spec
 
 log = logging.getLogger("dmil.server")
+
+
+def random_server_id() -> str:
+    """A server's id on the Zenoh network when it is given none."""
+    return uuid.uuid4().hex[:12]
 
 
 @dataclass
@@ -61,7 +67,7 @@ class ServerSettings:
     keep_versions: int = 5
     max_body_bytes: int = 64 * 1024 * 1024
     body_timeout_s: float = 10.0  # the longest wait for the next chunk of a request body
-    server_id: str = field(default_factory=lambda: uuid.uuid4().hex[:12])
+    server_id: str = field(default_factory=random_server_id)
     adapt_workers: int = 1
     backend: str = "numpy"  # how policies compute actions: one of BACKENDS (the same after a restart), or auto
     reads: str = "open"  # who may query act / spec: anyone ("open") or only clients holding the reply key ("robots")
@@ -82,12 +88,13 @@ def create_app(settings: ServerSettings) -> FastAPI:
         registry = Registry(settings.bundles, settings.state_dir, settings.keep_versions, settings.backend)
         for warning in registry.restore():
             log.warning(warning)
-        session = zenoh.open(
-            zenoh_config(settings.zenoh_mode, settings.zenoh_listen, settings.zenoh_connect, settings.zenoh_config_file)
+        cfg = zenoh_config(
+            settings.zenoh_mode, settings.zenoh_listen, settings.zenoh_connect, settings.zenoh_config_file
         )
-        zs = ZenohServer(session, registry, metrics, settings.server_id, settings.reads)
-        for robot in registry.robots.values():
-            zs.serve(robot)
+        routed = json.loads(cfg.get_json("mode")) == "client"  # read before open, which takes the config
+        session = zenoh.open(cfg)
+        zs = ZenohServer(session, registry, metrics, settings.server_id, settings.reads, routed)
+        serve_restored(registry, zs)
         app.state.registry, app.state.zenoh = registry, zs
         app.state.adaptations = AdaptationPool(settings.adapt_workers)
         failed = sum(r.failure is not None for r in registry.robots.values())
@@ -207,12 +214,26 @@ def create_app(settings: ServerSettings) -> FastAPI:
     async def get_robot(robot_id: str, request: Request):
         return registry(request).robot(robot_id).describe()
 
+    async def register(request: Request, robot_id: str, model: str | None) -> tuple[Robot, bool]:
+        """Register (or find) a robot and serve it. A robot new here is claimed on the Zenoh network first: one
+        that another server owns is refused (409 owned_elsewhere, naming it), and nothing changes."""
+        reg, zs = registry(request), request.app.state.zenoh
+        check_robot_id(robot_id)  # before a key is built from it
+        if robot_id not in reg.robots:
+            await in_thread(claim_on_network, zs, robot_id)
+        try:
+            robot, created = await in_thread(reg.register, robot_id, model)
+        except Exception:
+            zs.release(robot_id)  # the claim, unless the robot is served here (a concurrent registration)
+            raise
+        zs.serve(robot)
+        return robot, created
+
     @app.put("/robots/{robot_id}", openapi_extra=body_schema(RegisterBody))
     async def put_robot(robot_id: str, request: Request):
         authorize(request)
         body = await json_body(request, RegisterBody, required=False)
-        robot, created = await in_thread(registry(request).register, robot_id, body.model)
-        request.app.state.zenoh.serve(robot)
+        robot, created = await register(request, robot_id, body.model)
         # the reply key is given only here and by /adapt, to the authenticated caller: never by a GET or over Zenoh
         return JSONResponse({**robot.describe(), "reply_key": robot.reply_key}, status_code=201 if created else 200)
 
@@ -221,7 +242,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
         authorize(request)
         robot = registry(request).robot(robot_id)
         await in_thread(registry(request).delete, robot)
-        request.app.state.zenoh.unserve(robot)
+        await in_thread(request.app.state.zenoh.unserve, robot)  # waits for the network to see the robot go
         return {"deleted": robot_id}
 
     @app.post("/robots/{robot_id}/rollback", openapi_extra=body_schema(RollbackBody))
@@ -272,8 +293,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
             validate_demos(bundle, demos, clips_actions(bundle, opts))  # cheap, before registering anything
         except InputError as err:
             raise ServerError(422, err.code, err.detail) from err
-        robot, _ = await in_thread(reg.register, robot_id, name)
-        request.app.state.zenoh.serve(robot)
+        robot, _ = await register(request, robot_id, name)
         claim(robot)
         start = time.perf_counter()
         try:
@@ -298,6 +318,36 @@ def create_app(settings: ServerSettings) -> FastAPI:
         return {"robot_id": robot_id, "model": name, "version": version, "report": report, "reply_key": robot.reply_key}
 
     return app
+
+
+def claim_on_network(zs: ZenohServer, robot_id: str) -> None:
+    """Make this server the robot's owner on the Zenoh network, or refuse: another server owns it (409), or this
+    server has lost the router it would see the others through (503)."""
+    if not zs.sees_the_fleet():
+        raise ServerError(
+            503, "no_router",
+            f"this server has lost its Zenoh router, so it cannot tell whether another server owns robot {robot_id!r}: "
+            "try again when the router is back",
+        )  # fmt: skip
+    owner = zs.claim(robot_id)
+    if owner is not None:
+        raise ServerError(
+            409, "owned_elsewhere",
+            f"robot {robot_id!r} is served by server {owner!r}: to move it, DELETE it there, then register it here",
+        )  # fmt: skip
+
+
+def serve_restored(registry: Registry, zs: ZenohServer) -> None:
+    """Serve every robot restored from the state directory, except one that another server owns now (it moved
+    there while this server was down): that one is set aside, so that it is never served twice."""
+    for robot in registry.robots.values():
+        owner = zs.claim(robot.robot_id)
+        if owner is None:
+            zs.serve(robot)
+            continue
+        robot.failure = f"server {owner!r} serves it now (it was registered there while this server was down)"
+        log.warning("robot %r set aside (state: failed): %s; DELETE it here to drop this copy", robot.robot_id,
+                    robot.failure)  # fmt: skip
 
 
 def claim(robot: Robot) -> None:
