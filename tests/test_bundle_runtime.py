@@ -18,7 +18,7 @@ from dmil_deploy.algo.config import make_config
 from dmil_deploy.algo.dmil import hierarchy_actions
 from dmil_deploy.data.demos import Demo, demos_to_batch
 from dmil_deploy.deploy.bundle import BundleError, initialised_bundle, load_bundle
-from dmil_deploy.deploy.embodiments import PANDA_ROBOSUITE, PANDA_ROBOSUITE_V1
+from dmil_deploy.deploy.embodiments import FRANKA_KITCHEN, PANDA_ROBOSUITE, PANDA_ROBOSUITE_V1
 from dmil_deploy.deploy.runtime import AdaptSettings, InputError, adapt, base_policy
 from dmil_deploy.envs import synthetic
 from dmil_deploy.train.export import export_checkpoint
@@ -316,6 +316,7 @@ def test_a_spec_with_keys_this_version_does_not_know_still_loads(bundle_dir, tmp
     demo = held_out_demos(1)[0]
     expected = adapt(load_bundle(bundle_dir), [demo]).act_batch(demo.observations)[0]
     np.testing.assert_array_equal(adapt(load_bundle(newer), [demo]).act_batch(demo.observations)[0], expected)
-    for name in ("metaworld-ml10", "metaworld-ml45", "panda"):
+    for name in ("metaworld-ml10", "metaworld-ml45", "panda", "kitchen"):
         shipped = load_bundle(Path(__file__).resolve().parents[1] / "bundles" / name)
-        assert shipped.obs_dim in (39, PANDA_ROBOSUITE.obs_dim) and shipped.limits.obs_low.shape == (shipped.obs_dim,)
+        assert shipped.obs_dim in (39, PANDA_ROBOSUITE.obs_dim, FRANKA_KITCHEN.obs_dim)
+        assert shipped.limits.obs_low.shape == (shipped.obs_dim,)

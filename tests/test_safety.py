@@ -37,6 +37,7 @@ from dmil_deploy.deploy.runtime import AdaptSettings, InputError, adapt, base_po
 
 ROOT = Path(__file__).resolve().parents[1]
 ML45, PANDA = str(ROOT / "bundles" / "metaworld-ml45"), str(ROOT / "bundles" / "panda")
+KITCHEN = str(ROOT / "bundles" / "kitchen")
 JSON = "application/json"
 
 
@@ -209,7 +210,7 @@ def test_b_acts_are_finite_and_in_bounds_for_every_finite_observation(mw_server,
     session.close()
 
 
-@pytest.mark.parametrize("path", [ML45, PANDA])
+@pytest.mark.parametrize("path", [ML45, PANDA, KITCHEN])
 def test_b_property_every_backend_acts_finitely_on_random_finite_observations(path) -> None:
     bundle = load_bundle(path)
     policies = [base_policy(bundle, backend) for backend in ("numpy", "onnxruntime", "torch")]
