@@ -10,7 +10,7 @@
 #              Kitchen-TopBurner split's training orders (`dmil heldout`, 2 draws), into docs/results/kitchen/heldout/
 #   evaluate   every run above on its split's unseen task, 1 and 3 demonstrations, 20 episodes each, into
 #              docs/results/kitchen/<split>-<method>.json
-#   bundle     the shipped bundles/kitchen: DMIL at K=4 on all 36 orders
+#   bundle     the shipped bundles/kitchen: DMIL at K=4 on all 36 orders, and its run on the three unseen orders
 # Two sections run side by side fill the 2 cores (each training uses one thread): `dmil` beside `baselines`;
 # `evaluate` skips runs still training and results already written, so it can be run again as runs finish
 # (WORKERS=1 beside two trainings).
@@ -68,6 +68,8 @@ heldout() {
 bundle() {
   $DMIL train --data data/Kitchen --tasks-per-step 4 --steps 3000 --num-skills 4 --out runs/kitchen/all-dmil
   $DMIL export runs/kitchen/all-dmil --out bundles/kitchen --name kitchen
+  $DMIL evaluate runs/kitchen/all-dmil --data data/Kitchen --splits test --workers "${WORKERS:-2}" \
+    --out docs/results/kitchen/bundle/Kitchen-all-dmil.json
 }
 
 for section in "${@:-data dmil baselines evaluate bundle}"; do
