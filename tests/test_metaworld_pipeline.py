@@ -229,6 +229,20 @@ def test_per_task_table_of_the_committed_results() -> None:
         per_task_table(results, "ML45")
 
 
+def test_per_task_table_of_an_episode_measure() -> None:
+    """Kitchen's sub-task counts per task: each cell is the mean of the task's episodes' measure."""
+    from pathlib import Path
+
+    from dmil_deploy.eval.report import load_results, per_task_table
+
+    path = Path(__file__).parent.parent / "docs" / "results" / "kitchen" / "bundle" / "Kitchen-all-dmil.json"
+    result = load_results([str(path)])[0]
+    out = per_task_table([result], "Kitchen", "completed_any_order")
+    for row in result["per_task"]:
+        mean = sum(e["score"]["completed_any_order"] for e in row["episodes"]) / len(row["episodes"])
+        assert f"| {row['task']} | test |" in out and f"{mean:.2f}" in out
+
+
 def test_report_averages_training_seeds() -> None:
     """Two training seeds of one method: a row per seed and a row with the mean over seeds and each seed's value."""
     import copy

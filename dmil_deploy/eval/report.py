@@ -339,8 +339,8 @@ def per_task_table(results: list[dict], suite: str, key: str = "success") -> str
     for task in tasks:
         cells = []
         for r in results:
-            by_k = {row["k"]: row[key] for row in r["per_task"] if row["task"] == task}
-            cells.append(" / ".join("—" if k not in by_k else f"{by_k[k]:.2f}" for k in (1, 3)))
+            by_k = {row["k"]: value(row, key) for row in r["per_task"] if row["task"] == task}
+            cells.append(" / ".join("—" if by_k.get(k) is None else f"{by_k[k]:.2f}" for k in (1, 3)))
         lines.append(f"| {task.removesuffix('-v3')} | {split_of[task]} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
