@@ -10,6 +10,7 @@
 #              Kitchen-TopBurner split's training orders (`dmil heldout`, 2 draws), into docs/results/kitchen/heldout/
 #   evaluate   every run above on its split's unseen task, 1 and 3 demonstrations, 20 episodes each, into
 #              docs/results/kitchen/<split>-<method>.json
+#   figure     p(z|s) of the Kitchen-TopBurner DMIL run along its unseen task, docs/img/kitchen-topburner-dmil-skills.png
 #   bundle     the shipped bundles/kitchen: DMIL at K=4 on all 36 orders, and its run on the three unseen orders
 # Two sections run side by side fill the 2 cores (each training uses one thread): `dmil` beside `baselines`;
 # `evaluate` skips runs still training and results already written, so it can be run again as runs finish
@@ -64,6 +65,10 @@ heldout() {
     $DMIL heldout "runs/kitchen/Kitchen-TopBurner-$name" --data data/Kitchen --split-of Kitchen-TopBurner \
       --splits train --draws 2 --out "docs/results/kitchen/heldout/Kitchen-TopBurner-$name.json"
   done
+}
+figure() {
+  $DMIL plot --skills runs/kitchen/Kitchen-TopBurner-dmil --data data/Kitchen \
+    --tasks microwave,kettle,top-burner,light-switch --out docs/img/kitchen-topburner-dmil-skills.png
 }
 bundle() {
   $DMIL train --data data/Kitchen --tasks-per-step 4 --steps 3000 --num-skills 4 --out runs/kitchen/all-dmil
