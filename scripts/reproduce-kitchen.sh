@@ -10,6 +10,8 @@
 #              Kitchen-TopBurner split's training orders (`dmil heldout`, 2 draws), into docs/results/kitchen/heldout/
 #   evaluate   every run above on its split's unseen task, 1 and 3 demonstrations, 20 episodes each, into
 #              docs/results/kitchen/<split>-<method>.json
+#   draws      DMIL and EM 1-shot with another draw of the unseen task's demonstration (--draw 1), into
+#              docs/results/kitchen/draws/
 #   figure     p(z|s) of the Kitchen-TopBurner DMIL run along its unseen task, docs/img/kitchen-topburner-dmil-skills.png
 #   bundle     the shipped bundles/kitchen: DMIL at K=4 on all 36 orders, and its run on the three unseen orders
 # Two sections run side by side fill the 2 cores (each training uses one thread): `dmil` beside `baselines`;
@@ -64,6 +66,14 @@ heldout() {
   for name in dmil-k2 dmil dmil-k8; do
     $DMIL heldout "runs/kitchen/Kitchen-TopBurner-$name" --data data/Kitchen --split-of Kitchen-TopBurner \
       --splits train --draws 2 --out "docs/results/kitchen/heldout/Kitchen-TopBurner-$name.json"
+  done
+}
+draws() {
+  for split in "${SPLITS[@]}"; do
+    for m in dmil em; do
+      $DMIL evaluate "runs/kitchen/$split-$m" --data data/Kitchen --split-of "$split" --splits test --shots 1 \
+        --draw 1 --workers "${WORKERS:-2}" --out "docs/results/kitchen/draws/$split-$m-draw1.json"
+    done
   done
 }
 figure() {
