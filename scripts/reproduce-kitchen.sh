@@ -10,7 +10,7 @@
 #              Kitchen-TopBurner split's training orders (`dmil heldout`, 2 draws), into docs/results/kitchen/heldout/
 #   evaluate   every run above on its split's unseen task, 1 and 3 demonstrations, 20 episodes each, into
 #              docs/results/kitchen/<split>-<method>.json
-#   draws      DMIL and EM 1-shot with another draw of the unseen task's demonstration (--draw 1), into
+#   draws      each method 1-shot with another draw of the unseen task's demonstration (--draw 1), into
 #              docs/results/kitchen/draws/
 #   figure     p(z|s) of the Kitchen-TopBurner DMIL run along its unseen task, docs/img/kitchen-topburner-dmil-skills.png
 #   bundle     the shipped bundles/kitchen: DMIL at K=4 on all 36 orders, and its run on the three unseen orders
@@ -70,7 +70,8 @@ heldout() {
 }
 draws() {
   for split in "${SPLITS[@]}"; do
-    for m in dmil em; do
+    for m in dmil maml-bc bc em; do
+      [ -f "docs/results/kitchen/draws/$split-$m-draw1.json" ] && continue
       $DMIL evaluate "runs/kitchen/$split-$m" --data data/Kitchen --split-of "$split" --splits test --shots 1 \
         --draw 1 --workers "${WORKERS:-2}" --out "docs/results/kitchen/draws/$split-$m-draw1.json"
     done
