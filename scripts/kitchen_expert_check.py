@@ -13,15 +13,8 @@ import time
 import numpy as np
 
 from dmil_deploy.envs.kitchen.adapter import MAX_STEPS, KitchenAdapter
-from dmil_deploy.envs.kitchen.suites import ORDERS, SUBTASKS, SUITES, task_name
+from dmil_deploy.envs.kitchen.suites import SUBTASKS, suite_tasks
 from dmil_deploy.envs.rollout import DEMO_NOISE, ExpertPolicy, run_episode
-
-# The paper's four unseen tasks, then the training orders of every split (dmil_deploy/envs/kitchen/suites.py).
-NAMED_ORDERS = list(dict.fromkeys(task_name(u.order) for u in SUITES.values()))
-
-
-def training_orders() -> list[str]:
-    return [task_name(o) for o in ORDERS]
 
 
 def run(task: str, seeds: range, noise: float | None) -> tuple[int, list[int], list[str]]:
@@ -78,8 +71,8 @@ def main() -> None:
     if args.part in ("alone", "all"):
         report("each sub-task alone, from the start state", list(SUBTASKS), range(args.alone_seeds), noises)
     if args.part in ("sequences", "all"):
-        extra = [o for o in training_orders() if o not in NAMED_ORDERS] if args.orders == "all" else []
-        orders = NAMED_ORDERS + extra
+        kitchen = suite_tasks("Kitchen")  # the paper's unseen tasks first, then every training order
+        orders = kitchen["test"] + (kitchen["train"] if args.orders == "all" else [])
         report("4-task sequences (success: all four in order)", orders, range(args.seeds), noises)
     print(f"\n{time.perf_counter() - start:.0f} s")
 

@@ -292,9 +292,10 @@ def kitchen_table(results: list[dict], key: str, with_paper: bool = True) -> str
     then the paper's columns (its Table 2, one shot; mean ± std over its rollouts, where ours give the standard
     error)."""
     ordered = sorted(results, key=row_order)
-    names = list(dict.fromkeys(unique_names(ordered)))
+    labels = unique_names(ordered)
+    names = list(dict.fromkeys(labels))
     by_name: dict[str, dict[str, str]] = {}
-    for r, name in zip(ordered, unique_names(ordered), strict=True):
+    for r, name in zip(ordered, labels, strict=True):
         cells = [cell(r, "test", k, key) for k in (1, 3)]
         if any(cells):
             by_name.setdefault(name, {})[r["suite"]] = " / ".join(c or "—" for c in cells)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import os
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import TypeVar
 
@@ -58,12 +58,13 @@ class World:
         dist.all_reduce(values)
         return dict(zip(stats, values.tolist(), strict=True))
 
-    def check_same(self, what: str, values: list[float], device: torch.device) -> None:
-        """Raise unless every rank holds the same `values`: ranks that resumed from different checkpoints (an --out
-        that the nodes do not share) would otherwise train on in disagreement, or hang."""
+    def check_same(self, what: str, values: Callable[[], list[float]], device: torch.device) -> None:
+        """Raise unless every rank holds the same `values()`: ranks that resumed from different checkpoints (an --out
+        that the nodes do not share) would otherwise train on in disagreement, or hang. One process computes
+        nothing (the values may be a digest of every weight)."""
         if self.size == 1:
             return
-        mine = torch.tensor(values, dtype=torch.float64, device=device)
+        mine = torch.tensor(values(), dtype=torch.float64, device=device)
         every = [torch.empty_like(mine) for _ in range(self.size)]
         dist.all_gather(every, mine)
         if any(not torch.equal(theirs, every[0]) for theirs in every):

@@ -79,7 +79,7 @@ class Trainer:
             obs_dim = all_demos[0].observations.shape[1]
             floor = min_obs_std_of((extra or {}).get("embodiment"), obs_dim)
             self.norm, self.step = Normalizer.fit(all_demos, min_obs_std=floor), 0
-            self.model = make_model(cfg, all_demos[0].observations.shape[1], all_demos[0].actions.shape[1])
+            self.model = make_model(cfg, obs_dim, all_demos[0].actions.shape[1])
             self.obs_bounds = bounds_from_data([d.observations for d in all_demos])
             self.act_bounds = act_bounds or bounds_from_data([d.actions for d in all_demos])
             self.control_rate_hz, self.extra = control_rate_hz, dict(extra or {})
@@ -91,7 +91,7 @@ class Trainer:
             if "sampler_state" in self.extra:
                 self.sampler.set_state(self.extra["sampler_state"])
             torch.manual_seed(cfg.seed + self.step)
-        self.world.check_same("step and weights", [self.step, digest(self.model.parameters())], self.device)
+        self.world.check_same("step and weights", lambda: [self.step, digest(self.model.parameters())], self.device)
 
     def checkpoint(self) -> Checkpoint:
         self.extra["sampler_state"] = self.sampler.get_state()

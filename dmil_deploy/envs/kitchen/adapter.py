@@ -40,6 +40,7 @@ import os
 
 import numpy as np
 
+from dmil_deploy.deploy.embodiments import FRANKA_KITCHEN
 from dmil_deploy.envs.kitchen.suites import SUBTASKS, parse_task, suite_tasks, task_name
 
 __all__ = ["SUBTASKS", "KitchenAdapter", "parse_task", "stages", "suite_tasks"]
@@ -47,19 +48,17 @@ __all__ = ["SUBTASKS", "KitchenAdapter", "parse_task", "stages", "suite_tasks"]
 MAX_STEPS = 280  # the env's default episode length (D4RL's kitchen)
 JOINT_NOISE = 0.01  # rad, std of the seeded start-state noise on the seven arm joints
 DISTURB_TOL = 0.05  # rad or m: an object the task does not name counts as disturbed past this
-OBJECT_QPOS = range(9, 30)  # the kitchen's object joint readings in qpos (observation[18:39])
 
 
 def stages(task: str, observations: np.ndarray) -> list[tuple[int, str]]:
-    """(step, sub-task) of each sub-task's first completion along recorded observations, in step order: its
-    object's readings (observation[18:39] are qpos[9:30]) within BONUS_THRESH of its goal."""
-    from dmil_deploy.envs.kitchen.experts import BONUS_THRESH, OBS_ELEMENT_GOALS, OBS_ELEMENT_INDICES
+    """(step, sub-task) of each sub-task's first completion along recorded observations, in step order: the first
+    step its object's readings (the observation's object_qpos slot) are within BONUS_THRESH of its goal."""
+    from dmil_deploy.envs.kitchen.experts import BONUS_THRESH, goal_distance
 
-    qpos = np.asarray(observations)[:, 18:39]
+    object_qpos = np.asarray(observations)[:, FRANKA_KITCHEN.slices["object_qpos"]]
     marks = []
     for name in parse_task(task):
-        dist = np.linalg.norm(qpos[:, np.asarray(OBS_ELEMENT_INDICES[name]) - 9] - OBS_ELEMENT_GOALS[name], axis=1)
-        done = np.flatnonzero(dist < BONUS_THRESH)
+        done = np.flatnonzero(goal_distance(object_qpos, name) < BONUS_THRESH)
         if done.size:
             marks.append((int(done[0]), name))
     return sorted(marks)
@@ -68,8 +67,8 @@ def stages(task: str, observations: np.ndarray) -> list[tuple[int, str]]:
 class KitchenAdapter:
     """One ordered sequence of kitchen sub-tasks, a seeded start per episode, with its scripted expert."""
 
-    obs_dim = 59
-    act_dim = 9
+    obs_dim = FRANKA_KITCHEN.obs_dim
+    act_dim = len(FRANKA_KITCHEN.act_names)
 
     def __init__(self, task: str) -> None:
         self.subtasks = parse_task(task)
@@ -104,11 +103,11 @@ class KitchenAdapter:
     def _bystanders(self) -> list[np.ndarray]:
         """The qpos indices of each object the task does not name: the other sub-tasks' objects, and the knobs
         (with their burners) no sub-task reads."""
-        from dmil_deploy.envs.kitchen.experts import OBS_ELEMENT_INDICES
+        from dmil_deploy.envs.kitchen.experts import OBJECT_QPOS, OBS_ELEMENT_INDICES
 
         named = {int(i) for indices in OBS_ELEMENT_INDICES.values() for i in indices}
         others = [np.asarray(OBS_ELEMENT_INDICES[n]) for n in SUBTASKS if n not in self.subtasks]
-        unused = sorted(set(OBJECT_QPOS) - named)
+        unused = sorted(set(range(OBJECT_QPOS.start, OBJECT_QPOS.stop)) - named)
         return others + [np.array(unused[i : i + 2]) for i in range(0, len(unused), 2)]
 
     # ------------------------------------------------------------------ episode

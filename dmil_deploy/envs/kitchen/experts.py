@@ -361,9 +361,19 @@ class SubtaskExpert:
         return Command(pos, rot, grip, joints=target)
 
 
+OBJECT_QPOS = slice(9, 30)  # the objects' joint readings in qpos: the observation's object_qpos slot
+
+
+def goal_distance(object_qpos: np.ndarray, name: str) -> np.ndarray:
+    """The env's own completion measure of sub-task `name`, |qpos[its indices] - goal| (complete below
+    BONUS_THRESH), from the objects' readings qpos[9:30]: one state's, or a [steps, 21] array of them."""
+    indices = np.asarray(OBS_ELEMENT_INDICES[name]) - OBJECT_QPOS.start
+    return np.linalg.norm(np.asarray(object_qpos)[..., indices] - OBS_ELEMENT_GOALS[name], axis=-1)
+
+
 def task_distance(data: mujoco.MjData, name: str) -> float:
-    """The env's own completion measure: |qpos[task indices] - goal| (complete below BONUS_THRESH)."""
-    return float(np.linalg.norm(data.qpos[OBS_ELEMENT_INDICES[name]] - OBS_ELEMENT_GOALS[name]))
+    """goal_distance in the simulator's present state."""
+    return float(goal_distance(data.qpos[OBJECT_QPOS], name))
 
 
 # ----------------------------------------------------------------------------------------------- articulated objects
