@@ -171,8 +171,8 @@ FRANKA_KITCHEN = Embodiment(
     motion_channels=tuple(range(9)),
     gripper_channels=(),
     hold_action=(0.0,) * 9,
-    # The objects' joints move 0.2-1.6 rad or m and 0.5-8 per second when a sub-task works them (their stds over the
-    # 36 training orders: 0.07-0.46 and 0.03-0.13); each split leaves one object unmoved in training.
+    # Each Kitchen split leaves one object unmoved in training; the objects that move have stds of 0.02-0.47
+    # (positions) and 0.03-0.14 (velocities) over the 36 training orders (scripts/kitchen_std_floor.py).
     obs_std_floor=(("object_qpos", 0.1), ("object_qvel", 0.5)),
 )
 
