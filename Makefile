@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-dev
 
-.PHONY: demo test lint bench container-smoke clean
+.PHONY: demo test test-threads lint bench container-smoke clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -18,6 +18,10 @@ test: $(STAMP)
 	$(PY) -m ruff check .
 	$(VENV)/bin/hadolint Dockerfile
 	$(PY) -m pytest -q
+
+# The tests that assert on training or adaptation outcomes, at another thread count (another order of float sums).
+test-threads: $(STAMP)
+	DMIL_TEST_THREADS=2 $(PY) -m pytest -q -m outcome
 
 lint: $(STAMP)
 	$(PY) -m ruff check .

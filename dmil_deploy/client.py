@@ -5,6 +5,7 @@ waits at most `timeout` (default: one control period), discards late replies, an
 "no server serves this robot" returns the model's hold action (zero motion, last gripper command kept) and
 counts the miss. Given the robot's reply key (what `PUT /robots/{id}` and `/adapt` return), it signs its queries
 and accepts only replies signed with that key: a reply from anyone else is dropped and counted (`stats.forged`).
+Without the key it warns (`UnsignedRepliesWarning`) unless told `unsigned=True`: it would apply anyone's actions.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import time
 import urllib.error
 import urllib.parse
 import urllib.request
+import warnings
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any
@@ -38,8 +40,8 @@ from dmil_deploy.protocol import (
 )
 
 __all__ = [
-    "PREFIX", "ActClient", "ActResult", "HTTPError", "NoServer", "RemotePolicy", "ServerClient", "error_reply_reason",
-    "open_session",
+    "PREFIX", "ActClient", "ActResult", "HTTPError", "NoServer", "RemotePolicy", "ServerClient",
+    "UnsignedRepliesWarning", "error_reply_reason", "open_session",
 ]  # fmt: skip
 error_reply_reason = error_reason  # the name this module has always exported
 
@@ -80,6 +82,25 @@ class NoServer(RuntimeError):
     pass
 
 
+class UnsignedRepliesWarning(UserWarning):
+    """An `ActClient` without the robot's reply key: it takes any reply on the act key for the server's, a forger's
+    included (docs/protocol.md, "Who may drive a robot")."""
+
+
+def warn_unsigned(robot_id: str, reply_key: str | None, unsigned: bool) -> None:
+    """Warn (at the caller of `ActClient(...)`) when replies will not be verified and the caller did not say so."""
+    if reply_key is not None and unsigned:
+        raise ValueError("unsigned=True with a reply_key: pass one or the other")
+    if reply_key is None and not unsigned:
+        warnings.warn(
+            f"ActClient for robot {robot_id!r} has no reply_key, so it cannot tell the server's replies from a "
+            "forger's: pass the reply_key that PUT /robots/{id} or POST /adapt returned (or unsigned=True to accept "
+            "unverified replies knowingly)",
+            UnsignedRepliesWarning,
+            stacklevel=3,
+        )
+
+
 def reply_meta(sample) -> dict | None:
     """A reply's attachment; None when it is malformed (a forger's, say), so that the reply is passed over and the
     others are still read."""
@@ -100,7 +121,8 @@ def wait_for_match(querier, deadline: float) -> bool:
 
 class ActClient:
     """One robot's action client: a reusable Zenoh querier with a timeout near the control period. `reply_key`
-    (hex, from `PUT /robots/{id}` or `/adapt`): sign queries and accept only replies signed with it. `embodiment`
+    (hex, from `PUT /robots/{id}` or `/adapt`): sign queries and accept only replies signed with it; without it the
+    client warns (UnsignedRepliesWarning) unless `unsigned=True` says that unverified replies are meant. `embodiment`
     (name/version, e.g. "panda-robosuite/4": what this robot's observations are): refuse (EmbodimentMismatch) a
     robot whose model was made for another."""
 
@@ -113,10 +135,13 @@ class ActClient:
         spec_timeout: float = 2.0,
         reply_key: str | None = None,
         embodiment: str | None = None,
+        unsigned: bool = False,
     ) -> None:
         import zenoh
 
         from dmil_deploy.deploy.embodiments import check_robot
+
+        warn_unsigned(robot_id, reply_key, unsigned)  # first: a client that then finds no server was still unsafe
 
         self.session, self.robot_id, self.reply_key = session, robot_id, reply_key
         self.nonce = secrets.token_hex(8)  # binds the server's signed replies to this client's queries

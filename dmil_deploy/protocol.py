@@ -162,21 +162,53 @@ def query_mac(key, kind: str, robot_id: str, nonce: Any, seq: Any, payload: byte
     return sign(key, kind, robot_id, nonce, seq, payload)
 
 
+# An attachment holds a few short fields (seq, nonce, mac, budget_us, sent_us; a reply's version, skill, ...): a
+# few hundred bytes, one level deep. The bounds are checked before JSON is parsed, so that no attachment can make the
+# parser recurse past Python's limit (a RecursionError, which is no ValueError) or spend long on it.
+MAX_ATTACHMENT_BYTES = 4096
+MAX_ATTACHMENT_DEPTH = 8  # arrays and objects, the attachment's own object included: room for any seq a client echoes
+
+
 def parse_attachment(raw: Any) -> dict[str, Any]:
     """A query's or reply's attachment (bytes, or Zenoh's ZBytes): a UTF-8 JSON object (NaN and infinities
-    refused), or {} when absent. Raises ValueError naming what is wrong."""
+    refused) of at most MAX_ATTACHMENT_BYTES and MAX_ATTACHMENT_DEPTH, or {} when absent. Raises ValueError naming
+    what is wrong."""
     if raw is None:
         return {}
     if not isinstance(raw, bytes):
         raw = raw.to_bytes()
+    if len(raw) > MAX_ATTACHMENT_BYTES:
+        raise ValueError(f"the attachment has {len(raw)} bytes; the size limit is {MAX_ATTACHMENT_BYTES}")
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as err:
         raise ValueError(f"the attachment is not UTF-8 ({err.reason} at byte {err.start})") from None
+    check_depth(raw, MAX_ATTACHMENT_DEPTH)
     meta = _STRICT_JSON.decode(text)
     if not isinstance(meta, dict):
         raise ValueError("the attachment must be a JSON object")
     return meta
+
+
+def check_depth(raw: bytes, limit: int) -> None:
+    """Raise ValueError when JSON text nests arrays and objects deeper than `limit` (brackets inside strings do not
+    count). Linear, without recursion; UTF-8 continuation bytes are never ASCII, so bytes can be scanned as they are."""
+    if raw.count(b"[") + raw.count(b"{") <= limit:
+        return  # the usual attachment: too few brackets to nest deeper, in strings or not
+    depth, in_string, escaped = 0, False, False
+    for byte in raw:
+        if escaped:
+            escaped = False  # the byte after a backslash, in a string
+        elif in_string:
+            escaped, in_string = byte == 0x5C, byte != 0x22  # a backslash escapes the next byte; a quote ends it
+        elif byte == 0x22:
+            in_string = True
+        elif byte in b"[{":
+            depth += 1
+            if depth > limit:
+                raise ValueError(f"the attachment nests deeper than the depth limit of {limit}")
+        elif byte in b"]}":
+            depth -= 1
 
 
 def _no_constant(name: str):

@@ -2,11 +2,11 @@
 
 On a 2-core computer an adaptation run in the server's own process competes with the Zenoh handlers for the
 interpreter lock and for the cores: `act` replies came late while one ran. Here each adaptation runs in a worker
-process (spawned once, at a lower scheduling priority, one torch thread), which loads the bundle from its
-directory once and receives the validated demonstrations and settings; it returns the adapted weights as
-safetensors bytes and the report as plain data (between our own processes on this machine; nothing from outside
-is unpickled). The server builds the acting policy from them and installs it on its own thread, so an install
-never waits behind another robot's adaptation.
+process (spawned once, at a lower scheduling priority, `--adapt-threads` torch threads: one by default), which
+loads the bundle from its directory once and receives the validated demonstrations and settings; it returns the
+adapted weights as safetensors bytes and the report as plain data (between our own processes on this machine;
+nothing from outside is unpickled). The server builds the acting policy from them and installs it on its own
+thread, so an install never waits behind another robot's adaptation.
 """
 
 from __future__ import annotations
@@ -30,12 +30,12 @@ WORKER_NICENESS = 10  # below the server's serving threads
 _BUNDLES: dict[tuple[str, str], Bundle] = {}  # a worker's loaded bundles, by (path, the server's name for it)
 
 
-def _init_worker(server_pid: int) -> None:
+def _init_worker(server_pid: int, threads: int) -> None:
     threading.Thread(target=_exit_with_parent, args=(server_pid,), daemon=True).start()
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    os.environ["OMP_NUM_THREADS"] = str(threads)
     import torch
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(threads)
     with contextlib.suppress(OSError):  # not permitted here: adapt at the same priority
         os.nice(WORKER_NICENESS)
 
@@ -63,15 +63,18 @@ def _ping() -> int:
 
 
 class AdaptationPool:
-    """Worker processes for adaptations (`workers` at a time; the others wait their turn)."""
+    """Worker processes for adaptations (`workers` at a time; the others wait their turn), `threads` torch threads
+    each (the server's --adapt-threads)."""
 
-    def __init__(self, workers: int = 1) -> None:
-        self.workers = max(1, workers)
+    def __init__(self, workers: int = 1, threads: int = 1) -> None:
+        self.workers, self.threads = max(1, workers), max(1, threads)
         self.pool = self._start()
 
     def _start(self) -> ProcessPoolExecutor:
         context = mp.get_context("spawn")
-        pool = ProcessPoolExecutor(self.workers, mp_context=context, initializer=_init_worker, initargs=(os.getpid(),))
+        pool = ProcessPoolExecutor(
+            self.workers, mp_context=context, initializer=_init_worker, initargs=(os.getpid(), self.threads)
+        )
         pool.submit(_ping)  # start the worker now (importing torch takes seconds), not at the first /adapt
         return pool
 

@@ -34,10 +34,13 @@ from dmil_deploy.protocol import zenoh_config
 from server.adaptation import AdaptationPool
 from server.bodies import (
     ADAPT_MULTIPART_SCHEMA,
+    BODY_ERRORS,
     AdaptBody,
+    DrainUnreadBody,
     RegisterBody,
     RollbackBody,
     body_schema,
+    error_responses,
     parse_object,
     read_body,
     validated,
@@ -69,11 +72,16 @@ class ServerSettings:
     body_timeout_s: float = 10.0  # the longest wait for the next chunk of a request body
     server_id: str = field(default_factory=random_server_id)
     adapt_workers: int = 1
+    adapt_threads: int = 1  # torch threads of each adaptation worker
     backend: str = "numpy"  # how policies compute actions: one of BACKENDS (the same after a restart), or auto
     reads: str = "open"  # who may query act / spec: anyone ("open") or only clients holding the reply key ("robots")
 
 
 HTTP_CODES = {404: "not_found", 405: "method_not_allowed"}
+# what the OpenAPI document declares besides success (each with the {error, detail} body)
+ROBOT_ERRORS = error_responses(404, 422)  # an unknown robot, or an id that is none
+CHANGE_ERRORS = error_responses(401, 404, 409, 422)  # a change to a registered robot (409: adapting, set aside)
+REGISTERED = {201: {"description": "registered (200: it already was)"}}
 
 
 def error_response(status: int, code: str, detail: str) -> JSONResponse:
@@ -96,7 +104,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
         zs = ZenohServer(session, registry, metrics, settings.server_id, settings.reads, routed)
         serve_restored(registry, zs)
         app.state.registry, app.state.zenoh = registry, zs
-        app.state.adaptations = AdaptationPool(settings.adapt_workers)
+        app.state.adaptations = AdaptationPool(settings.adapt_workers, settings.adapt_threads)
         failed = sum(r.failure is not None for r in registry.robots.values())
         log.info(
             "serving models %s, %d robots restored (%d set aside as failed), server id %s",
@@ -132,6 +140,8 @@ def create_app(settings: ServerSettings) -> FastAPI:
         return app.openapi_schema
 
     app.openapi = openapi
+    # an early answer (413 on a declared length, 401 to an upload) reaches a client that is still sending its body
+    app.add_middleware(DrainUnreadBody, max_bytes=2 * settings.max_body_bytes, max_s=settings.body_timeout_s)
 
     # ------------------------------------------------------------------------------------------ errors
     @app.exception_handler(ServerError)
@@ -188,7 +198,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
     async def live():
         return {"live": True}
 
-    @app.get("/v2/health/ready")
+    @app.get("/v2/health/ready", responses={503: {"description": 'not ready yet: {"ready": false}'}})
     async def ready(request: Request):
         ok = bool(getattr(request.app.state, "registry", None) and request.app.state.registry.models)
         return JSONResponse({"ready": ok}, status_code=200 if ok else 503)
@@ -197,7 +207,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
     async def models(request: Request):
         return {"models": [model_metadata(b) for b in registry(request).models.values()]}
 
-    @app.get("/v2/models/{name}")
+    @app.get("/v2/models/{name}", responses=error_responses(404, 422))
     async def model(name: str, request: Request):
         return model_metadata(registry(request).models[registry(request).model(name)])
 
@@ -210,7 +220,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
     async def robots(request: Request):
         return {"robots": [r.describe() for r in list(registry(request).robots.values())]}
 
-    @app.get("/robots/{robot_id}")
+    @app.get("/robots/{robot_id}", responses=ROBOT_ERRORS)
     async def get_robot(robot_id: str, request: Request):
         return registry(request).robot(robot_id).describe()
 
@@ -229,7 +239,10 @@ def create_app(settings: ServerSettings) -> FastAPI:
         zs.serve(robot)
         return robot, created
 
-    @app.put("/robots/{robot_id}", openapi_extra=body_schema(RegisterBody))
+    @app.put(
+        "/robots/{robot_id}", openapi_extra=body_schema(RegisterBody),
+        responses=REGISTERED | error_responses(401, 404, 409, 503, *BODY_ERRORS),
+    )  # fmt: skip
     async def put_robot(robot_id: str, request: Request):
         authorize(request)
         body = await json_body(request, RegisterBody, required=False)
@@ -237,7 +250,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
         # the reply key is given only here and by /adapt, to the authenticated caller: never by a GET or over Zenoh
         return JSONResponse({**robot.describe(), "reply_key": robot.reply_key}, status_code=201 if created else 200)
 
-    @app.delete("/robots/{robot_id}")
+    @app.delete("/robots/{robot_id}", responses=CHANGE_ERRORS)
     async def delete_robot(robot_id: str, request: Request):
         authorize(request)
         robot = registry(request).robot(robot_id)
@@ -245,7 +258,10 @@ def create_app(settings: ServerSettings) -> FastAPI:
         await in_thread(request.app.state.zenoh.unserve, robot)  # waits for the network to see the robot go
         return {"deleted": robot_id}
 
-    @app.post("/robots/{robot_id}/rollback", openapi_extra=body_schema(RollbackBody))
+    @app.post(
+        "/robots/{robot_id}/rollback", openapi_extra=body_schema(RollbackBody),
+        responses=error_responses(401, 404, 409, *BODY_ERRORS),
+    )  # fmt: skip
     async def rollback(robot_id: str, request: Request):
         authorize(request)
         body = await json_body(request, RollbackBody)
@@ -259,21 +275,24 @@ def create_app(settings: ServerSettings) -> FastAPI:
         await in_thread(registry(request).set_stopped, robot, stopped)
         return robot.describe()
 
-    @app.post("/robots/{robot_id}/stop")
+    @app.post("/robots/{robot_id}/stop", responses=CHANGE_ERRORS)
     async def stop(robot_id: str, request: Request):
         """The robot gets its hold action (with "stopped": true) until resumed."""
         return await set_stopped(robot_id, request, True)
 
-    @app.post("/robots/{robot_id}/resume")
+    @app.post("/robots/{robot_id}/resume", responses=CHANGE_ERRORS)
     async def resume(robot_id: str, request: Request):
         return await set_stopped(robot_id, request, False)
 
-    @app.get("/robots/{robot_id}/spec")
+    @app.get("/robots/{robot_id}/spec", responses=error_responses(404, 409, 422))
     async def get_spec(robot_id: str, request: Request):
         return robot_spec(registry(request), registry(request).serving(robot_id))
 
     # ------------------------------------------------------------------------------------------ adaptation
-    @app.post("/adapt", openapi_extra=body_schema(AdaptBody, ADAPT_MULTIPART_SCHEMA))
+    @app.post(
+        "/adapt", openapi_extra=body_schema(AdaptBody, ADAPT_MULTIPART_SCHEMA),
+        responses=error_responses(401, 404, 409, 500, 503, *BODY_ERRORS),
+    )  # fmt: skip
     async def post_adapt(request: Request):
         authorize(request)
         reg = registry(request)

@@ -69,6 +69,58 @@ async def read_body(request: Request, limit: int, idle_timeout: float) -> bytes:
     return body
 
 
+def has_body(headers: list[tuple[bytes, bytes]]) -> bool:
+    """Whether a request announces a body (a non-zero Content-Length, or a Transfer-Encoding)."""
+    return any(k == b"transfer-encoding" or (k == b"content-length" and v.strip() != b"0") for k, v in headers)
+
+
+class DrainUnreadBody:
+    """ASGI middleware for a response sent before its request's body was read (a declared length over the limit,
+    a 401 to an upload, a stalled body): the response says `Connection: close`, and the rest of the body is read and
+    discarded (at most `max_bytes`, for at most `max_s` seconds) before the response ends and the connection
+    closes. Closing a socket with unread bytes makes the kernel send a reset, and a client still writing its body
+    would see that reset instead of the answer."""
+
+    def __init__(self, app, max_bytes: int, max_s: float) -> None:
+        self.app, self.max_bytes, self.max_s = app, max_bytes, max_s
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "http" or not has_body(scope["headers"]):
+            await self.app(scope, receive, send)
+            return
+        unread = True
+
+        async def tracked() -> dict:
+            nonlocal unread
+            message = await receive()
+            unread = message["type"] == "http.request" and message.get("more_body", False)
+            return message
+
+        async def early(message: dict) -> None:
+            if unread and message["type"] == "http.response.start":
+                message = {**message, "headers": [*message.get("headers", []), (b"connection", b"close")]}
+            elif unread and message["type"] == "http.response.body" and not message.get("more_body", False):
+                await send({**message, "more_body": True})  # the whole answer, readable at once
+                await self.drain(tracked)
+                message = {"type": "http.response.body", "body": b"", "more_body": False}  # then uvicorn closes
+            await send(message)
+
+        await self.app(scope, tracked, early)
+
+    async def drain(self, receive) -> None:
+        """Read and drop the body's rest until it ends, the client goes, or a bound is reached."""
+        loop = asyncio.get_running_loop()
+        deadline, left = loop.time() + self.max_s, self.max_bytes
+        while left > 0 and loop.time() < deadline:
+            try:
+                message = await asyncio.wait_for(receive(), deadline - loop.time())
+            except TimeoutError:
+                return
+            if message["type"] != "http.request" or not message.get("more_body", False):
+                return
+            left -= len(message.get("body", b""))
+
+
 async def parse_multipart(request: Request, body: bytes, limit: int):
     async def stream():
         yield body
@@ -120,6 +172,33 @@ class AdaptBody(Body):
     model: str | None = None
     demonstrations: list[DemoBody] | None = None
     settings: SettingsBody | None = None
+
+
+class ErrorBody(BaseModel):
+    """Every error answer: `error`, a code (docs/protocol.md lists them by status), and `detail`, what is wrong."""
+
+    error: str
+    detail: str
+
+
+ERROR_STATUSES = {
+    400: "truncated: the body is shorter than its Content-Length; bad_request: a Content-Length that is no byte count",
+    401: "unauthorized: missing or wrong bearer token",
+    404: "unknown_model, unknown_robot, unknown_version",
+    408: "body_timeout: the body stalled (no byte for --body-timeout-s)",
+    409: "adapting, bound_to_other_model, robot_failed, version_unreadable, owned_elsewhere",
+    413: "too_large: a body (declared or counted) or an upload's unpacked contents over --max-body-mb",
+    415: "unsupported_media_type: neither JSON nor multipart, or an upload neither .npz nor .hdf5",
+    422: "a body, field, robot id or demonstration that is not valid (the detail names it)",
+    500: "adaptation_failed, internal: an unexpected failure (logged; the previous version keeps serving)",
+    503: "no_router: a server in client mode has lost its Zenoh router, and the robot is new to it",
+}
+BODY_ERRORS = (400, 408, 413, 415, 422)  # what reading and parsing a request body can answer
+
+
+def error_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
+    """A route's `responses=`: each error status it answers, with the {error, detail} body."""
+    return {status: {"model": ErrorBody, "description": ERROR_STATUSES[status]} for status in sorted(set(statuses))}
 
 
 ADAPT_MULTIPART_SCHEMA = {

@@ -37,6 +37,10 @@ class ServerOptions:
         "fastest, measured at each install)",
         env="DMIL_BACKEND", choices=["auto", *BACKENDS],
     )  # fmt: skip
+    adapt_threads: int = option(
+        1, "torch threads of the adaptation worker (1 leaves the other cores to act replies; another count can end "
+        "an adaptation differently in the last bits, since the order of float sums changes)", env="DMIL_ADAPT_THREADS",
+    )  # fmt: skip
     reads: str = option(
         "open", "who may query a robot's act and spec: anyone (open), or only a client signing its queries with the "
         "robot's reply key (robots; wildcard queries refused)", env="DMIL_READS", choices=["open", "robots"],
@@ -128,6 +132,8 @@ def main(argv: list[str] | None = None) -> int:
     from server.app import ServerSettings, create_app, random_server_id
     from server.models import ROBOT_ID  # a server id is a key chunk like a robot id
 
+    if args.adapt_threads < 1:
+        raise SystemExit(f"dmil-server: --adapt-threads must be at least 1 (got {args.adapt_threads})")
     if args.server_id is not None and not ROBOT_ID.fullmatch(args.server_id):
         raise SystemExit(f"dmil-server: --server-id {args.server_id!r} must match [A-Za-z0-9_-]{{1,64}}")
     settings = ServerSettings(
@@ -142,6 +148,7 @@ def main(argv: list[str] | None = None) -> int:
         max_body_bytes=int(args.max_body_mb * 1024 * 1024),
         body_timeout_s=args.body_timeout_s,
         backend=args.backend,
+        adapt_threads=args.adapt_threads,
         reads=args.reads,
         server_id=args.server_id or random_server_id(),
     )

@@ -90,7 +90,7 @@ def run(cfg: SimConfig, make_adapter, progress=print) -> SimReport:
     )
     # 2. Closed loop over Zenoh.
     session = open_session([cfg.zenoh])
-    client = ActClient(session, cfg.robot_id, reply_key=result.get("reply_key"), embodiment=embodiment)
+    client = ActClient(session, cfg.robot_id, reply_key=result["reply_key"], embodiment=embodiment)
     period = 1.0 / client.spec["control_rate_hz"]
     policy = RemotePolicy(client, deadline_us=period * 1e6)
     successes, steps, files, scores = 0, [], [], []

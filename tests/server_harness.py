@@ -25,11 +25,49 @@ TOKEN = "test-token-123"
 REPO = Path(__file__).resolve().parents[1]
 
 
+def suite_threads() -> int:
+    """The suite's one thread setting, `DMIL_TEST_THREADS` (default 1): torch's threads in pytest, OMP_NUM_THREADS of
+    every process a test starts, and each test server's --adapt-threads. CI runs the tests marked `outcome` a second
+    time at 2, so no test depends on the order of float sums that a thread count decides."""
+    raw = os.environ.get("DMIL_TEST_THREADS", "1")
+    if not raw.isdigit() or int(raw) < 1:
+        raise ValueError(f"DMIL_TEST_THREADS must be a positive integer (got {raw!r})")
+    return int(raw)
+
+
+SUITE_THREADS = suite_threads()
+
+
+def wait_until(condition, timeout: float = 10.0, interval: float = 0.02) -> bool:
+    """Poll `condition` until it holds (True) or `timeout` seconds pass (False): a test waits for what it needs to
+    have happened, never for a fixed time."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(interval)
+    return True
+
+
+def servers_seen(session, timeout: float = 0.5) -> list[str]:
+    """The dmil servers whose liveliness tokens this Zenoh session sees (a query to the network: a round trip that
+    leaves after everything the session declared before it)."""
+    return [str(r.ok.key_expr) for r in session.liveliness().get("dmil/@v1/servers/**", timeout=timeout) if r.ok]
+
+
+def connected(session, timeout: float = 10.0) -> bool:
+    """Whether `session` connects to a router or peer within `timeout`, and a round trip through it (a liveliness
+    query, sent after the session's earlier declarations on the same link) has come back."""
+    linked = wait_until(lambda: bool(list(session.info.routers_zid()) or list(session.info.peers_zid())), timeout)
+    servers_seen(session)
+    return linked
+
+
 def repo_env() -> dict[str, str]:
-    """The environment of a process started by a test: one thread, and this checkout's packages first (not an
-    installed copy's)."""
+    """The environment of a process started by a test: the suite's thread count, and this checkout's packages first
+    (not an installed copy's)."""
     path = os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))
-    return {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": path}
+    return {**os.environ, "OMP_NUM_THREADS": str(SUITE_THREADS), "PYTHONPATH": path}
 
 
 class LoggedProcess:
@@ -80,6 +118,8 @@ class ServerProcess(LoggedProcess):
             str(state_dir),
             "--log-level",
             "warning",
+            "--adapt-threads",
+            str(SUITE_THREADS),
         ]
         for b in bundles:
             args += ["--bundle", b]

@@ -129,6 +129,33 @@ def _edit_weights(d, nan: bool = False, drop: bool = False) -> None:
     save_file(tensors, str(d / "weights.safetensors"))
 
 
+def test_observation_limits_keep_a_least_margin_per_slot_kind_within_the_physical_range() -> None:
+    """A quaternion that never turned in training (std at the 1e-3 floor) gets limits 0.1 past its range, not 0.01;
+    no limit reaches past [-1, 1]; a slot without a kind keeps the training range +- 10 stds."""
+    from dmil_deploy.data.demos import Normalizer
+    from dmil_deploy.deploy.bundle import obs_limits_of
+    from dmil_deploy.deploy.embodiments import Embodiment
+
+    emb = Embodiment("toy", (("pos", 2), ("quat", 4)), ("a",), (0,), (), (0.0,), obs_kinds=(("quat", "quaternion"),))
+    bounds = {"low": [0.0, 0.0, 1.0, -0.02, 0.0, -0.5], "high": [1.0, 0.0, 1.0, 0.05, 0.0, 0.5]}
+    std = np.array([0.2, 0.001, 0.001, 0.001, 0.001, 0.3], np.float32)
+    norm = Normalizer(np.zeros(6, np.float32), std, np.zeros(1, np.float32), np.ones(1, np.float32))
+    lim = obs_limits_of(bounds, norm, 10.0, emb)
+    low, high = np.array(lim["low"]), np.array(lim["high"])
+    np.testing.assert_allclose(low[:2], [-2.0, -0.01], rtol=1e-6)  # no kind: the std rule alone
+    np.testing.assert_allclose(high[:2], [3.0, 0.01], rtol=1e-6)
+    np.testing.assert_allclose(low[2:5], [0.9, -0.12, -0.1], rtol=1e-6)  # the least margin
+    np.testing.assert_allclose(high[2:5], [1.0, 0.15, 0.1], rtol=1e-6)  # ... but never past 1 (the w of identity)
+    np.testing.assert_allclose([low[5], high[5]], [-1.0, 1.0])  # 10 stds would reach -3.5 / 3.5
+    assert lim["kinds"] == {"quat": {"kind": "quaternion", "least_margin": 0.1, "low": -1.0, "high": 1.0}}
+    same = obs_limits_of(bounds, norm, 10.0, None)
+    assert same["low"][:2] == lim["low"][:2] and "kinds" not in same
+    with pytest.raises(ValueError, match="slots it does not have"):
+        Embodiment("toy", (("pos", 2),), ("a",), (0,), (), (0.0,), obs_kinds=(("quat", "quaternion"),))
+    with pytest.raises(ValueError, match="unknown slot kinds"):
+        Embodiment("toy", (("pos", 2),), ("a",), (0,), (), (0.0,), obs_kinds=(("pos", "colour"),))
+
+
 def test_initialised_bundle_loads_and_says_it_is_untrained(tmp_path) -> None:
     """The helper that loop tests and benchmarks serve: a valid bundle of the embodiment's size, marked untrained."""
     path = initialised_bundle(tmp_path / "panda-init", make_config("cpu", hidden=16, depth=1), PANDA_ROBOSUITE)
@@ -178,6 +205,7 @@ def bc_loss(policy, demo: Demo) -> float:
     return float(np.mean((actions - demo.actions) ** 2))
 
 
+@pytest.mark.outcome
 def test_adaptation_lowers_held_out_loss_and_is_deterministic(bundle) -> None:
     support, query = held_out_demos(2)
     policy = adapt(bundle, [support], AdaptSettings(seed=3))
@@ -190,6 +218,39 @@ def test_adaptation_lowers_held_out_loss_and_is_deterministic(bundle) -> None:
     for part in ("high", "skills"):
         a, b = getattr(policy.params, part), getattr(twice.params, part)
         assert all(torch.equal(a[n], b[n]) for n in a)
+
+
+@pytest.mark.parametrize(
+    ("before", "after", "others", "refused"),
+    [
+        ((1.0, 1.0), (0.5, 0.3), (0.1,), False),  # ordinary
+        ((1.0, 1.0), (2.0, 9.9), (), False),  # a re-assignment may raise the loss a little; not divergence
+        ((1.0, 1.0), (1.0, 10.5), (), True),  # more than 10-fold
+        ((1.0, 80.0), (1.0, 1e15), (), True),
+        ((1.0, 1.0), (float("nan"), 0.5), (), True),
+        ((1.0, 1.0), (0.5, 0.5), (float("inf"),), True),  # a non-finite skill usage or switch rate
+    ],
+)
+def test_the_divergence_guard_on_crafted_losses(before, after, others, refused) -> None:
+    from dmil_deploy.deploy.runtime import check_converged
+
+    if not refused:
+        check_converged(before, after, others)
+        return
+    with pytest.raises(InputError, match=r"diverged.*nothing installed") as err:
+        check_converged(before, after, others)
+    assert err.value.code == "diverged"
+
+
+def test_the_divergence_guard_on_crafted_weights(bundle) -> None:
+    from dmil_deploy.deploy.runtime import check_finite_params
+
+    check_finite_params(bundle.params, "the weights")
+    name = next(iter(bundle.params.skills))
+    bad = type(bundle.params)(bundle.params.high, {**bundle.params.skills, name: bundle.params.skills[name] * np.nan})
+    with pytest.raises(InputError, match=rf"skills.{re.escape(name)}.*nothing installed") as err:
+        check_finite_params(bad, "the adapted weights")
+    assert err.value.code == "diverged"
 
 
 def test_adaptation_leaves_the_bundle_unchanged(bundle) -> None:

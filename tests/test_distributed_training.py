@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 import torch
 from safetensors.torch import load_file, save_file
+from server_harness import SUITE_THREADS
 from test_meta_gradient import make_problem
 
 from dmil_deploy import cli
@@ -28,7 +29,7 @@ from dmil_deploy.train.trainer import Trainer, seed_everything
 REPO = Path(__file__).resolve().parents[1]
 # 3 tasks per meta-batch: shards of 2 and 1 tasks, so a per-rank mean instead of the global one would show
 TINY = ["--hidden", "16", "--depth", "1", "--demos-per-task", "3", "--tasks-per-step", "3", "--log-every", "1"]
-LOOPBACK = {"OMP_NUM_THREADS": "1", "GLOO_SOCKET_IFNAME": "lo", "MASTER_ADDR": "127.0.0.1"}
+LOOPBACK = {"OMP_NUM_THREADS": str(SUITE_THREADS), "GLOO_SOCKET_IFNAME": "lo", "MASTER_ADDR": "127.0.0.1"}
 
 
 def free_port() -> int:
@@ -86,6 +87,7 @@ def runs(tmp_path_factory) -> dict[str, Path]:
     return {"step1": root / "step1", "stopped": root / "stopped", "straight": root / "straight"}
 
 
+@pytest.mark.outcome
 def test_two_ranks_take_the_step_of_one_process(runs, tmp_path) -> None:
     """Float32 (the trainer's precision): the gradients and weights agree to its rounding, far below one step's
     size (outer_lr 3e-3); the float64 test below shows the rest is rounding too."""
@@ -101,6 +103,7 @@ def test_resume_under_torchrun_continues_exactly(runs) -> None:
     assert sampler[1] == sampler[2] != sampler[0]
 
 
+@pytest.mark.outcome
 def test_resume_with_another_number_of_ranks(runs, tmp_path) -> None:
     """A 2-rank checkpoint resumed by one process follows the 2-rank run to float tolerance."""
     shutil.copytree(runs["step1"], tmp_path / "one")

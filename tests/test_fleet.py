@@ -16,7 +16,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from server_harness import REPO, RouterProcess, ServerProcess, fleet_server, free_port, post, repo_env
+from server_harness import (
+    REPO,
+    RouterProcess,
+    ServerProcess,
+    connected,
+    fleet_server,
+    free_port,
+    post,
+    repo_env,
+    wait_until,
+)
 
 from dmil_deploy.algo.config import make_config
 from dmil_deploy.client import ActClient, ActResult, HTTPError, open_session
@@ -24,6 +34,8 @@ from dmil_deploy.deploy.bundle import initialised_bundle
 from dmil_deploy.deploy.embodiments import PANDA_ROBOSUITE
 from dmil_deploy.fleet import fleet, owners
 from dmil_deploy.protocol import owner_key, server_key
+
+pytestmark = pytest.mark.server
 
 OBS = np.linspace(-1, 1, PANDA_ROBOSUITE.obs_dim, dtype=np.float32)
 GRIP = list(PANDA_ROBOSUITE.gripper_channels)
@@ -62,15 +74,6 @@ def refusal(call) -> HTTPError:
     with pytest.raises(HTTPError) as info:
         call()
     return info.value
-
-
-def wait_until(condition, timeout: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while not condition():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.05)
-    return True
 
 
 def test_a_robot_has_one_server_and_moves_by_delete_then_put(lab) -> None:
@@ -261,7 +264,7 @@ def test_the_routers_access_control_list_keeps_a_rogue_owner_out(bundle, tmp_pat
         rogue = zenoh.open(zenoh.Config.from_file(str(cfg["rogue"])))
         sessions.append(rogue)
         tokens = [rogue.liveliness().declare_token(k) for k in (owner_key("arm-1", "rogue"), server_key("rogue"))]
-        time.sleep(0.3)  # what the rogue declared has reached the router
+        assert connected(rogue)  # what the rogue declared has reached the router
         key = servers[0].client.register("arm-1")["reply_key"]  # the rogue's owner token was not seen
         err = refusal(lambda: servers[1].client.register("arm-1"))  # the other server's is
         assert err.code == "owned_elsewhere" and "'lab-a'" in err.detail, err

@@ -14,6 +14,8 @@ from dmil_deploy.algo.config import make_config
 from dmil_deploy.deploy.bundle import initialised_bundle
 from dmil_deploy.deploy.embodiments import SAWYER_METAWORLD
 
+pytestmark = pytest.mark.server
+
 TRAINING_SIDE = (
     "dmil_deploy.envs",
     "dmil_deploy.train",

@@ -13,6 +13,8 @@ from dmil_deploy.data.format import load_split, read_task_file, write_task_file
 from dmil_deploy.envs.metaworld.adapter import MetaworldAdapter, suite_tasks
 from dmil_deploy.envs.rollout import SEED_BASE, SEED_RANGE, expert_demos
 
+pytestmark = pytest.mark.sim
+
 pytest.importorskip("metaworld")
 TASKS = "reach-v3,button-press-topdown-v3"
 

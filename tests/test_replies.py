@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from server_harness import ServerProcess, free_port, raw_act
+from server_harness import ServerProcess, connected, free_port, raw_act, servers_seen, wait_until
 
 from dmil_deploy.client import ActClient, NoServer, open_session
 from dmil_deploy.deploy.bundle import load_bundle
@@ -26,6 +26,8 @@ from dmil_deploy.protocol import (
     verify,
     zenoh_config,
 )
+
+pytestmark = pytest.mark.server
 
 OBS = np.array([[-0.9, -0.8], [-0.5, -0.7], [-0.2, 0.1], [0.3, -0.4]], np.float32)
 FORGED = np.array([0.5, 0.5], "<f4")
@@ -56,7 +58,7 @@ class Forger:
 
     def __init__(self, endpoint: str, robot_id: str, mode: str, spec: dict) -> None:
         self.session = zenoh.open(zenoh_config(mode, connect=[endpoint]))
-        self.answered = 0
+        self.robot_id, self.answered = robot_id, 0
 
         def act(q: zenoh.Query) -> None:
             seq = json.loads(q.attachment.to_bytes()).get("seq") if q.attachment is not None else None
@@ -71,6 +73,11 @@ class Forger:
                 spec_key(robot_id), lambda q: q.reply(q.key_expr, json.dumps(forged_spec).encode())
             ),
         ]
+
+    def known_to(self, session) -> bool:
+        """Whether `session` reaches this forger: its spec query gets the forged spec among the replies."""
+        replies = session.get(spec_key(self.robot_id), timeout=0.5, consolidation=zenoh.ConsolidationMode.NONE)
+        return any(r.ok is not None and b"0.9" in r.ok.payload.to_bytes() for r in replies)
 
     def close(self) -> None:
         for q in self.queryables:
@@ -87,7 +94,7 @@ def test_a_forged_reply_is_dropped_and_counted(server, bundle_path, mode) -> Non
     forger = Forger(server.zenoh_endpoint, robot, mode, {**spec, "obs_dim": 2, "act_dim": 2, "control_rate_hz": 10})
     session = open_session([server.zenoh_endpoint])
     try:
-        time.sleep(0.3)  # the forger's queryables are known everywhere
+        assert wait_until(lambda: forger.known_to(session)), "the forger's queryables never reached the client"
         client = ActClient(session, robot, timeout=0.5, reply_key=key)
         assert client.spec["hold_action"] == spec["hold_action"]  # the forged spec (hold 0.9) was not taken
         expected = base_policy(load_bundle(bundle_path))
@@ -109,7 +116,7 @@ def test_a_robot_no_server_owns_takes_nothing_from_a_forger(server) -> None:
     forger = Forger(server.zenoh_endpoint, "nobody-owns-me", "client", spec)
     session = open_session([server.zenoh_endpoint])
     try:
-        time.sleep(0.3)
+        assert wait_until(lambda: forger.known_to(session)), "the forger's queryables never reached the client"
         with pytest.raises(NoServer):
             ActClient(session, "nobody-owns-me", spec_timeout=0.5, reply_key=new_reply_key())
         client = ActClient(session, "nobody-owns-me", spec=spec, timeout=0.5, reply_key=new_reply_key())
@@ -160,7 +167,7 @@ def test_attachments_must_be_utf8_json_without_nan(server) -> None:
 def test_the_first_queries_after_registration_are_answered(server, mode) -> None:
     session = zenoh.open(zenoh_config(mode, connect=[server.zenoh_endpoint]))
     try:
-        time.sleep(0.3)
+        assert wait_until(lambda: bool(servers_seen(session))), "the session never saw the server"
         for i in range(25):  # 50 registrations over both modes
             robot = f"arm-race-{mode}-{i}"
             key = server.client.register(robot)["reply_key"]
@@ -257,8 +264,8 @@ def test_the_access_control_list_refuses_a_rogue_queryable(bundle_path, tmp_path
         forged = rogue.declare_queryable(act_key("arm-1"), lambda q: (answered.append(1), q.reply(q.key_expr, b"x")))
         token = rogue.liveliness().declare_token("dmil/@v1/servers/rogue")
         robot = open_session(config_file=cfg["arm-1"])
-        time.sleep(0.5)
-        client = ActClient(robot, "arm-1", timeout=0.5)
+        assert connected(rogue) and wait_until(lambda: bool(servers_seen(robot)))  # the rogue's queryable declared
+        client = ActClient(robot, "arm-1", timeout=0.5, unsigned=True)
         expected = base_policy(load_bundle(bundle_path))
         for obs in OBS:
             r = client.act(obs)

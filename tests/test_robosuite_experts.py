@@ -12,6 +12,8 @@ from dmil_deploy.envs.robosuite.adapter import OBS_DIM, TASKS, RobosuiteAdapter
 from dmil_deploy.envs.robosuite.rotations import quat_xyzw_to_mat
 from dmil_deploy.envs.rollout import ExpertPolicy, run_episode
 
+pytestmark = pytest.mark.sim
+
 # Seeds every expert solved when measured (of seeds 0..49 the Panda5 experts and Milk solved all, Bread 49,
 # Cereal 48, the round nut 46, none failing on these five); the bound leaves one failure of slack.
 EXPERT_SEEDS = (0, 1, 2, 3, 4)

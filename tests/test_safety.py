@@ -35,6 +35,8 @@ from dmil_deploy.deploy.bundle import initialised_bundle, load_bundle
 from dmil_deploy.deploy.embodiments import PANDA_ROBOSUITE, generic
 from dmil_deploy.deploy.runtime import AdaptSettings, InputError, adapt, base_policy
 
+pytestmark = [pytest.mark.server, pytest.mark.sim]
+
 ROOT = Path(__file__).resolve().parents[1]
 ML45, PANDA = str(ROOT / "bundles" / "metaworld-ml45"), str(ROOT / "bundles" / "panda")
 KITCHEN = str(ROOT / "bundles" / "kitchen")
@@ -121,6 +123,7 @@ def mw_server(tmp_path_factory):
     srv.stop()
 
 
+@pytest.mark.outcome
 def test_a_unusual_demos_are_refused_or_adapt_finitely_and_nothing_bad_is_installed(mw_server, mw_demo) -> None:
     srv, d = mw_server, mw_demo
     c = srv.client
@@ -140,12 +143,14 @@ def test_a_unusual_demos_are_refused_or_adapt_finitely_and_nothing_bad_is_instal
             srv, "/adapt", adapt_body("arm-a", POISON["one value in obj2_quat[1]"](d.observations), d.actions), JSON
         )[1]["detail"]
     )
-    # within the limits but far outside the training range, with a huge step size: the loss explodes -> refused
+    # Within the limits but every value at the upper one, one step at the largest lr: the sub-skills' loss rises
+    # ~1e15-fold (1e7-1e17 over demos, seeds, bundles and thread counts; the guard refuses above 10-fold). One step
+    # leaves no room for chaos: many steps at this lr end either way (dead units give a finite loss) depending on the
+    # order of float sums, so no test relies on them.
     lim = load_bundle(ML45).limits
-    rng = np.random.default_rng(0)
-    wild = rng.uniform(lim.obs_low, lim.obs_high, size=(60, 39)).astype(np.float32)
-    wild_act = rng.uniform(-1, 1, size=(60, 4)).astype(np.float32)
-    status, got = post(srv, "/adapt", adapt_body("arm-a", wild, wild_act, settings={"lr": 1.0, "steps": 50}), JSON)
+    wild = np.tile(lim.obs_high, (60, 1)).astype(np.float32)
+    wild_act = np.random.default_rng(0).uniform(-1, 1, size=(60, 4)).astype(np.float32)
+    status, got = post(srv, "/adapt", adapt_body("arm-a", wild, wild_act, settings={"lr": 1.0, "steps": 1}), JSON)
     assert (status, got["error"]) == (422, "diverged") and "nothing installed" in got["detail"], got
     assert_unchanged(session, "arm-a", probe, before)
     assert adaptations(srv, "refused") == 1 and adaptations(srv, "ok") == ok
@@ -170,7 +175,7 @@ def test_a_spec_replies_carry_the_observation_range_and_limits(mw_server) -> Non
     session = open_session([mw_server.zenoh_endpoint])
     from dmil_deploy.client import ActClient
 
-    spec = ActClient(session, "arm-spec-a", spec_timeout=2).spec
+    spec = ActClient(session, "arm-spec-a", spec_timeout=2, unsigned=True).spec
     session.close()
     for s in (spec, mw_server.client.spec("arm-spec-a")):
         low, high = np.array(s["obs_limits"]["low"]), np.array(s["obs_limits"]["high"])
@@ -240,6 +245,7 @@ def tiny_demo(seed: int = 0, steps: int = 30) -> tuple[np.ndarray, np.ndarray]:
     return rng.uniform(-1, 1, (steps, 3)).astype(np.float32), rng.uniform(-0.5, 0.5, (steps, 2)).astype(np.float32)
 
 
+@pytest.mark.outcome
 def test_property_adaptation_never_installs_a_non_finite_policy(tiny_bundle) -> None:
     bundle = load_bundle(tiny_bundle)
     lim = bundle.limits

@@ -23,12 +23,15 @@ from server_harness import (
     raw_act,
     raw_http,
     request_head,
+    wait_until,
 )
 
 from dmil_deploy.client import PREFIX, ActClient, HTTPError, NoServer, ServerClient, error_reply_reason, open_session
 from dmil_deploy.deploy.bundle import load_bundle
 from dmil_deploy.deploy.runtime import AdaptSettings, adapt
 from dmil_deploy.envs import synthetic
+
+pytestmark = pytest.mark.server
 
 OBS = np.array([[-0.9, -0.8], [-0.5, -0.7], [-0.2, 0.1], [0.3, -0.4]], np.float32)
 
@@ -60,6 +63,7 @@ def session(server):
 # ---------------------------------------------------------------------------------------------------- basics
 
 
+@pytest.mark.outcome
 def test_register_adapt_act_matches_the_library(server, session, bundle_path) -> None:
     c = server.client
     assert c.register("arm-1")["version"] == 0
@@ -88,7 +92,7 @@ def test_health_models_and_metrics(server) -> None:
 
 def test_spec_over_zenoh_and_act_client(server, session) -> None:
     server.client.register("arm-spec")
-    client = ActClient(session, "arm-spec", timeout=0.5)
+    client = ActClient(session, "arm-spec", timeout=0.5, unsigned=True)
     assert client.spec["obs_dim"] == 2 and client.spec["version"] == 0 and client.spec["protocol"] == 1
     r = client.act(OBS[0])
     assert r.fresh and r.version == 0 and r.action.shape == (2,)
@@ -291,7 +295,7 @@ def test_acts_keep_flowing_during_adaptation_and_robots_are_independent(server, 
             target=lambda: result.update(c.adapt("arm-a", [demo_of(1)], settings={"steps": 1500}))
         )
         worker.start()
-        time.sleep(0.5)
+        assert wait_until(lambda: c.robot("arm-a")["state"] == "adapting", timeout=30)
         with pytest.raises(HTTPError) as info:
             c.adapt("arm-a", [demo_of(2)])
         assert info.value.status == 409 and info.value.code == "adapting"
@@ -299,9 +303,7 @@ def test_acts_keep_flowing_during_adaptation_and_robots_are_independent(server, 
         during = len(seen)
         worker.join(120)
         assert result["version"] == 2
-        deadline = time.monotonic() + 5  # let the querying thread see the installed version
-        while (not seen or seen[-1] != 2) and time.monotonic() < deadline:
-            time.sleep(0.01)
+        wait_until(lambda: bool(seen) and seen[-1] == 2, timeout=5)  # the querying thread sees the new version
     finally:
         stop.set()
         t.join()
@@ -342,10 +344,10 @@ def test_rollback_and_delete(server, session) -> None:
 def test_query_for_a_robot_no_server_owns(server, session) -> None:
     start = time.perf_counter()
     with pytest.raises(NoServer, match="no server serves robot 'nobody'"):
-        ActClient(session, "nobody", spec_timeout=0.3)
+        ActClient(session, "nobody", spec_timeout=0.3, unsigned=True)
     # a 1 s timeout: "at once" must mean far sooner than that
     spec = {"obs_dim": 2, "act_dim": 2, "control_rate_hz": 1.0, "channels": {"gripper": []}, "hold_action": [0.0, 0.0]}
-    client = ActClient(session, "nobody", spec=spec)
+    client = ActClient(session, "nobody", spec=spec, unsigned=True)
     start = time.perf_counter()
     r = client.act(OBS[0])
     assert not r.fresh and r.reason == "no_server" and time.perf_counter() - start < 0.25
@@ -358,7 +360,7 @@ def test_a_reply_later_than_the_timeout_counts_as_a_timeout(server, session) -> 
     try:
         spec = {"obs_dim": 2, "act_dim": 2, "control_rate_hz": 20.0, "channels": {"gripper": []},
                 "hold_action": [0.0, 0.0]}  # fmt: skip
-        client = ActClient(session, "slowpoke", spec=spec)
+        client = ActClient(session, "slowpoke", spec=spec, unsigned=True)
         r = client.act(OBS[0])
         assert not r.fresh and r.reason == "timeout" and dict(client.stats.misses) == {"timeout": 1}
     finally:
@@ -387,10 +389,7 @@ def test_restart_and_kill_during_adaptation_keep_the_last_committed_version(bund
         threading.Thread(
             target=lambda: _swallow(lambda: srv.client.adapt("arm-r", [demo_of(1)], settings={"steps": 2000}))
         ).start()
-        deadline = time.monotonic() + 30
-        while srv.client.robot("arm-r")["state"] != "adapting" and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert srv.client.robot("arm-r")["state"] == "adapting"
+        assert wait_until(lambda: srv.client.robot("arm-r")["state"] == "adapting", timeout=30)
     finally:
         srv.stop(signal.SIGKILL)
     srv = ServerProcess([bundle_path], state).wait_ready()
@@ -443,7 +442,7 @@ def test_zenoh_config_file_is_honoured(bundle_path, tmp_path) -> None:
         c.insert_json5("mode", '"client"')
         c.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
         s = zenoh.open(c)
-        assert ActClient(s, "arm-cfg", spec_timeout=5).spec["robot_id"] == "arm-cfg"
+        assert ActClient(s, "arm-cfg", spec_timeout=5, unsigned=True).spec["robot_id"] == "arm-cfg"
         s.close()
     finally:
         srv.stop()
@@ -457,8 +456,10 @@ def test_environment_variables_set_every_option(monkeypatch) -> None:
     monkeypatch.setenv("DMIL_PORT", "9001")
     monkeypatch.setenv("DMIL_BODY_TIMEOUT_S", "2.5")
     monkeypatch.setenv("DMIL_BUNDLES", "a=/x,/y")
+    monkeypatch.setenv("DMIL_ADAPT_THREADS", "2")
     args = parse_options([])
     assert args.insecure is True and args.port == 9001 and args.body_timeout_s == 2.5 and args.bundle == ["a=/x", "/y"]
+    assert args.adapt_threads == 2
     monkeypatch.setenv("DMIL_INSECURE", "0")
     assert parse_options([]).insecure is False
     assert parse_options(["--port", "9002"]).port == 9002  # a flag wins over its variable

@@ -17,16 +17,14 @@ from dmil_deploy.train.trainer import Trainer
 
 @pytest.fixture(scope="module")
 def trained():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # tiny networks: one thread is faster, and the thresholds were measured with one
     cfg = synthetic.synthetic_config(steps=600, seed=0)
     data = synthetic.make_dataset(synthetic.train_tasks(), 30, seed=0)
     trainer = Trainer(cfg, data, progress=False)
     model = trainer.train()
-    torch.set_num_threads(threads)
     return model, trainer.norm, cfg
 
 
+@pytest.mark.outcome
 def test_one_shot_adaptation_on_held_out_tasks(trained) -> None:
     model, norm, cfg = trained
     results = synthetic.evaluate_few_shot(model, norm, cfg, synthetic.test_tasks(), shots=1, queries=5, seed=100)
@@ -51,16 +49,8 @@ def test_segmentation_agreement_is_relabelling_invariant() -> None:
     assert synthetic.segmentation_agreement(np.array([0, 0, 0, 0, 0]), true, 3) == pytest.approx(0.4)
 
 
-@pytest.fixture
-def one_thread():
-    """These networks are tiny: one thread is faster, and the figures below were measured with one."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-def test_continuity_loss_lowers_switch_rate(one_thread) -> None:
+@pytest.mark.outcome
+def test_continuity_loss_lowers_switch_rate() -> None:
     """K=5 (more than the 3 true skills) and noisy demonstrations, so the high level can flicker between skills.
 
     One hierarchy meta-trained with the continuity loss (coefficient 1, the paper's appendix text), adapted on one

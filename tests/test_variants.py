@@ -26,6 +26,7 @@ def changed(before: dict, after: dict) -> bool:
     return any(not torch.equal(before[n], after[n]) for n in before)
 
 
+@pytest.mark.outcome
 @pytest.mark.parametrize("variant", sorted(VARIANTS))
 def test_variant_trains_and_adapts(variant: str, data) -> None:
     tasks, norm = data

@@ -34,7 +34,14 @@ from dmil_deploy.algo.config import TrainConfig
 from dmil_deploy.algo.dmil import LevelParams
 from dmil_deploy.algo.networks import Hierarchy
 from dmil_deploy.data.demos import Normalizer
-from dmil_deploy.deploy.embodiments import Embodiment, EmbodimentMismatch, check_spec
+from dmil_deploy.deploy.embodiments import (
+    EMBODIMENTS,
+    SLOT_KINDS,
+    Embodiment,
+    EmbodimentMismatch,
+    check_spec,
+    parse_key,
+)
 from dmil_deploy.deploy.graph import Limits
 from dmil_deploy.deploy.settings import ADAPT_LEVELS
 
@@ -83,12 +90,21 @@ class Bundle:
         return self.spec.get("obs_names") or [f"obs[{j}]" for j in range(self.obs_dim)]
 
 
-def obs_limits_of(obs_bounds: dict, norm: Normalizer, margin: float = OBS_MARGIN_STD) -> dict[str, Any]:
-    """The observation limits: the training range widened by `margin` training stds on each side."""
+def obs_limits_of(
+    obs_bounds: dict, norm: Normalizer, margin: float = OBS_MARGIN_STD, emb: Embodiment | None = None
+) -> dict[str, Any]:
+    """The observation limits: the training range widened by `margin` training stds on each side, and at least by
+    the least margin of the dimension's slot kind (`emb`), but never past what the value can physically be."""
+    bounds_low, bounds_high = (np.asarray(obs_bounds[k], np.float64) for k in ("low", "high"))
     std = np.asarray(norm.obs_std, np.float64)
-    low = np.asarray(obs_bounds["low"], np.float64) - margin * std
-    high = np.asarray(obs_bounds["high"], np.float64) + margin * std
-    return {"low": low.astype(np.float32).tolist(), "high": high.astype(np.float32).tolist(), "margin_std": margin}
+    low, high = bounds_low - margin * std, bounds_high + margin * std
+    out: dict[str, Any] = {"margin_std": margin}
+    if emb is not None and emb.obs_dim == len(std) and emb.obs_kinds:
+        least, physical_low, physical_high = emb.slot_kinds()
+        low = np.maximum(np.minimum(low, bounds_low - least), np.minimum(physical_low, bounds_low))
+        high = np.minimum(np.maximum(high, bounds_high + least), np.maximum(physical_high, bounds_high))
+        out["kinds"] = {key: {"kind": kind, **vars(SLOT_KINDS[kind])} for key, kind in emb.obs_kinds}
+    return {"low": low.astype(np.float32).tolist(), "high": high.astype(np.float32).tolist(), **out}
 
 
 def spec_limits(spec: dict[str, Any]) -> Limits:
@@ -149,7 +165,7 @@ def build_spec(
         "obs_dim": emb.obs_dim,
         "act_dim": len(emb.act_names),
         "obs_bounds": {"low": list(obs_bounds[0]), "high": list(obs_bounds[1])},
-        "obs_limits": obs_limits_of({"low": obs_bounds[0], "high": obs_bounds[1]}, norm),
+        "obs_limits": obs_limits_of({"low": obs_bounds[0], "high": obs_bounds[1]}, norm, emb=emb),
         "act_bounds": {"low": list(act_bounds[0]), "high": list(act_bounds[1])},
         "num_skills": cfg.num_skills,
         "architecture": {
@@ -223,11 +239,16 @@ def initialised_bundle(
 
 
 def reexport_bundle(source: str | Path, out: str | Path, name: str | None = None) -> Path:
-    """`dmil export BUNDLE`: a bundle written again by this version, weights unchanged (a bundle from before the
-    observation limits gains them in its spec, and its ONNX graph gains the observation clamp)."""
+    """`dmil export BUNDLE`: a bundle written again by this version, weights and normaliser unchanged; its
+    observation limits (and the ONNX graph's observation clamp) are computed again by this version's rule, with the
+    margin the bundle recorded and the slot kinds of its embodiment."""
     bundle = load_bundle(source)
     spec = json.loads(json.dumps(bundle.spec))
-    spec.setdefault("obs_limits", obs_limits_of(spec["obs_bounds"], bundle.normalizer))
+    margin = float((spec.get("obs_limits") or {}).get("margin_std", OBS_MARGIN_STD))
+    emb = EMBODIMENTS.get(parse_key(spec.get("embodiment", "generic"))[0])
+    spec["obs_limits"] = obs_limits_of(spec["obs_bounds"], bundle.normalizer, margin, emb)
+    if emb is not None:
+        spec["obs_kinds"] = dict(emb.obs_kinds)
     spec["name"] = name or spec["name"]
     return write_bundle(out, spec, bundle.model, bundle.params)
 

@@ -11,11 +11,36 @@ what it holds). `hold_action` below is the value before any command was sent.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 MIN_STD = 1e-3  # the normaliser's least std (data/demos.py) where an embodiment sets no floor
+
+
+@dataclass(frozen=True)
+class SlotKind:
+    """What the values of a kind of observation slot can be, for the observation limits: the least margin the limits
+    keep beyond the training range, in the slot's own units, and the range the values physically have (the limits
+    never reach past it)."""
+
+    least_margin: float = 0.0
+    low: float = -math.inf
+    high: float = math.inf
+
+
+# The observation limits are the training range widened by 10 training stds (deploy/bundle.py). Where a channel
+# barely moved in training (an object that never turned) its std is a floor of 1e-3 and the limits are a few
+# hundredths wide, so a cube turned a little more than the training cubes were would be refused; these kinds keep a
+# least margin instead. A unit quaternion's or a rotation matrix's components lie in [-1, 1]; 0.1 past the training
+# range is a turn of about 6-11 degrees more than training saw, while a 30-degree turn of an object that never
+# turned (0.26 on a quaternion component) stays refused. Set on the training tasks' expert demonstrations
+# (experiments/obs-limits).
+SLOT_KINDS = {
+    "quaternion": SlotKind(0.1, -1.0, 1.0),
+    "rotation": SlotKind(0.1, -1.0, 1.0),
+}
 
 
 @dataclass(frozen=True)
@@ -32,6 +57,18 @@ class Embodiment:
     # its motion when a demonstration moves it, and its observation limits (training range +- 10 stds) span that
     # motion: a std of 1e-4 from sensor noise alone would refuse every such demonstration.
     obs_std_floor: tuple[tuple[str, float], ...] = ()
+    # The kind of each slot that has one (SLOT_KINDS): a least margin and a physical range for its limits.
+    obs_kinds: tuple[tuple[str, str], ...] = ()
+
+    def __post_init__(self) -> None:
+        slots = {key for key, _ in self.obs_keys}
+        for what, pairs in (("obs_std_floor", self.obs_std_floor), ("obs_kinds", self.obs_kinds)):
+            unknown = sorted({key for key, _ in pairs} - slots)
+            if unknown:
+                raise ValueError(f"embodiment {self.name}: {what} names slots it does not have: {unknown}")
+        bad = sorted({kind for _, kind in self.obs_kinds} - set(SLOT_KINDS))
+        if bad:
+            raise ValueError(f"embodiment {self.name}: unknown slot kinds {bad}; known: {sorted(SLOT_KINDS)}")
 
     @property
     def key(self) -> str:
@@ -55,6 +92,12 @@ class Embodiment:
         floor = dict(self.obs_std_floor)
         return np.concatenate([np.full(dim, floor.get(key, MIN_STD), np.float64) for key, dim in self.obs_keys])
 
+    def slot_kinds(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per observation dimension, from its slot's kind: (least margin, physical low, physical high)."""
+        kinds = dict(self.obs_kinds)
+        rows = [SLOT_KINDS.get(kinds.get(key, ""), SlotKind()) for key, dim in self.obs_keys for _ in range(dim)]
+        return tuple(np.array([getattr(r, f) for r in rows], np.float64) for f in ("least_margin", "low", "high"))
+
     @property
     def obs_names(self) -> list[str]:
         return [f"{key}[{i}]" if dim > 1 else key for key, dim in self.obs_keys for i in range(dim)]
@@ -67,6 +110,7 @@ class Embodiment:
             "act_names": list(self.act_names),
             "channels": {"motion": list(self.motion_channels), "gripper": list(self.gripper_channels)},
             "hold_action": list(self.hold_action),
+            "obs_kinds": dict(self.obs_kinds),
         }
 
 
@@ -92,6 +136,7 @@ SAWYER_METAWORLD = Embodiment(
     motion_channels=(0, 1, 2),
     gripper_channels=(3,),
     hold_action=(0.0, 0.0, 0.0, -1.0),
+    obs_kinds=tuple((f"{prev}obj{i}_quat", "quaternion") for prev in ("", "prev_") for i in (1, 2)),
 )
 
 PANDA_ROBOSUITE = Embodiment(
@@ -127,6 +172,10 @@ PANDA_ROBOSUITE = Embodiment(
     # 2: this layout (52-d) without the two object_*_rot_in_eef slots; 3: this layout with zeros in an absent
     # object's slots (4 repeats object A there)
     version=4,
+    obs_kinds=tuple(
+        (key, "quaternion" if key.endswith("quat") else "rotation")
+        for key in ("robot0_eef_rot", "object_a_quat", "object_a_rot_in_eef", "object_b_quat", "object_b_rot_in_eef")
+    ),
 )
 
 # Retired: the first Panda layout (robosuite's 50-d proprio-state, then the object slots), which bundles named

@@ -166,11 +166,14 @@ def check_obs_range(bundle: Bundle, obs: np.ndarray, where: str) -> None:
             f"[{limits.obs_low[j]:.4g}, {limits.obs_high[j]:.4g}]"
         )
     more = f" and {len(dims) - 5} more" if len(dims) > 5 else ""
-    margin = (bundle.spec.get("obs_limits") or {}).get("margin_std", OBS_MARGIN_STD)
+    recorded = bundle.spec.get("obs_limits") or {}
+    least = {k["kind"]: k["least_margin"] for k in (recorded.get("kinds") or {}).values()}
+    kinds = "".join(f", {kind} slots by at least {value:g}" for kind, value in sorted(least.items()))
     raise InputError(
         "out_of_range",
-        f"{where}: observations outside the model's limits (its training range widened by {margin:g} training "
-        f"stds) in {len(dims)} dimension(s): " + "; ".join(parts) + more,
+        f"{where}: observations outside the model's limits (its training range widened by "
+        f"{recorded.get('margin_std', OBS_MARGIN_STD):g} training stds{kinds}) in {len(dims)} dimension(s): "
+        + "; ".join(parts) + more + "; to adapt on such states, train the model on demonstrations that reach them",
     )
 
 
@@ -254,7 +257,16 @@ def adapt(
         levels=settings.levels or "variant",
         outside_training_range=outside_training_range(bundle, demos),
     )
-    if not all(math.isfinite(v) for v in (*before, *after, report.switch_rate, *report.skill_usage)):
+    check_converged(before, after, (report.switch_rate, *report.skill_usage))
+    policy = AdaptedPolicy(bundle, lam, report, backend=backend)
+    policy.check_on(np.concatenate([d.observations for d in demos]))
+    return policy
+
+
+def check_converged(before: tuple[float, float], after: tuple[float, float], others: tuple[float, ...] = ()) -> None:
+    """Raise InputError("diverged") unless the (high, low) losses before and after adaptation and the `others` it
+    reports are finite and the sub-skills' loss ended below DIVERGED_LOSS_RATIO times where it started."""
+    if not all(math.isfinite(v) for v in (*before, *after, *others)):
         raise InputError("diverged", f"adaptation diverged: non-finite losses {before} -> {after}; nothing installed")
     if after[1] > DIVERGED_LOSS_RATIO * before[1] + 1e-6:
         raise InputError(
@@ -262,9 +274,6 @@ def adapt(
             f"adaptation diverged: the sub-skills' imitation loss on the demonstrations rose from {before[1]:.4g} "
             f"to {after[1]:.4g} (lower the lr or the steps); nothing installed",
         )
-    policy = AdaptedPolicy(bundle, lam, report, backend=backend)
-    policy.check_on(np.concatenate([d.observations for d in demos]))
-    return policy
 
 
 def check_finite_params(params: LevelParams, what: str) -> None:
