@@ -296,11 +296,13 @@ def test_acts_keep_flowing_during_adaptation_and_robots_are_independent(server, 
         )
         worker.start()
         assert wait_until(lambda: c.robot("arm-a")["state"] == "adapting", timeout=30)
+        start = len(seen)
         with pytest.raises(HTTPError) as info:
             c.adapt("arm-a", [demo_of(2)])
         assert info.value.status == 409 and info.value.code == "adapting"
-        assert c.robot("arm-a")["state"] == "adapting"
-        during = len(seen)
+        assert wait_until(lambda: len(seen) >= start + 20, timeout=10)  # acts keep flowing...
+        assert c.robot("arm-a")["state"] == "adapting"  # ... while the robot adapts
+        during = len(seen) - start
         worker.join(120)
         assert result["version"] == 2
         wait_until(lambda: bool(seen) and seen[-1] == 2, timeout=5)  # the querying thread sees the new version
@@ -308,7 +310,7 @@ def test_acts_keep_flowing_during_adaptation_and_robots_are_independent(server, 
         stop.set()
         t.join()
         own.close()
-    assert not errors and during > 20, (len(errors), during)
+    assert not errors and during >= 20, (len(errors), during)
     assert seen == sorted(seen) and seen[0] == 1 and seen[-1] == 2
     np.testing.assert_array_equal(act_ok(session, "arm-b", OBS[2])[0], b0)  # arm-b untouched
 

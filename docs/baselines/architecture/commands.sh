@@ -14,3 +14,5 @@ w = csv.DictWriter(sys.stdout, [f for f in r.fieldnames if f != 'seconds'], extr
 w.writeheader(); w.writerows(r)" > "$OUT/train_log.csv"
 .venv/bin/dmil evaluate runs/baseline-arch --data data/ML10-b20 --out "$OUT/eval.json" --shots 1 --episodes 5 \
   --splits test --workers 1 --max-steps 300
+# the server path: one POST /adapt through a real dmil-server, then Zenoh act replies
+.venv/bin/python docs/baselines/architecture/server_trace.py data/ML10-b20 "$OUT/server_trace.json"

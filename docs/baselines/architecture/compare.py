@@ -1,5 +1,6 @@
-"""Compare a rerun of commands.sh with the recorded baseline: the loss curve row by row and every evaluation
-episode's outcome, first-success step and adaptation losses. Exit 1 on any difference.
+"""Compare a rerun of commands.sh with the recorded baseline: the loss curve row by row, every evaluation
+episode's outcome, first-success step and adaptation losses, and the server trace (the adaptation report and every
+act reply's action bytes, version and skill). Exit 1 on any difference.
 
     OUT=/tmp/rerun docs/baselines/architecture/commands.sh && python docs/baselines/architecture/compare.py /tmp/rerun
 """
@@ -33,7 +34,13 @@ def main() -> int:
     n = sum(len(v[0]) for v in base.values())
     print(f"loss curve: {len(base_curve)} rows, {'identical' if curve_same else 'DIFFERENT'}")
     print(f"evaluation: {len(base)} (task, k) cells, {n} episodes; cells that differ: {differ or 'none'}")
-    return 0 if curve_same and not differ and set(base) == set(new) else 1
+    same_trace = True
+    if (HERE / "server_trace.json").is_file():  # the server path: one POST /adapt, then act replies
+        base_trace, new_trace = (json.loads((d / "server_trace.json").read_text()) for d in (HERE, other))
+        same_trace = base_trace == new_trace
+        verdict = "identical" if same_trace else "DIFFERENT"
+        print(f"server trace: the adaptation report and {len(base_trace['acts'])} act replies, {verdict}")
+    return 0 if curve_same and same_trace and not differ and set(base) == set(new) else 1
 
 
 if __name__ == "__main__":
