@@ -31,9 +31,10 @@ import torch
 from dmil_deploy.algo.config import make_config
 from dmil_deploy.data.demos import Demo, Normalizer
 from dmil_deploy.data.format import load_split
+from dmil_deploy.deploy.adaptation import adapt
 from dmil_deploy.deploy.bundle import initialised_bundle, load_bundle
-from dmil_deploy.deploy.embodiments import SAWYER_METAWORLD
-from dmil_deploy.deploy.runtime import adapt, base_policy
+from dmil_deploy.deploy.hierarchy_policy import meta_trained_policy
+from dmil_deploy.embodiments import SAWYER_METAWORLD
 
 DATA = Path("data/ML10")
 
@@ -79,7 +80,7 @@ def interleaved(fns: dict, states: np.ndarray, calls: int) -> dict[str, tuple[fl
 
 def measure(preset: str, norm: Normalizer, demos, states, calls: int, root: Path) -> dict:
     bundle = make_bundle(preset, norm, root)
-    policy = base_policy(bundle)
+    policy = meta_trained_policy(bundle)
     out: dict = {"backend": policy.backend}
     cfg = make_config(preset)
     print(f"{preset} size: {cfg.depth}x{cfg.hidden}, K={cfg.num_skills}; backend chosen: {policy.backend}")

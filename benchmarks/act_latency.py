@@ -49,9 +49,9 @@ def echo_server(endpoint: str, bundle: str) -> None:
     import zenoh
 
     from dmil_deploy.deploy.bundle import load_bundle
-    from dmil_deploy.deploy.policy import base_policy
+    from dmil_deploy.deploy.hierarchy_policy import meta_trained_policy
 
-    policy = base_policy(load_bundle(bundle), "numpy")
+    policy = meta_trained_policy(load_bundle(bundle), "numpy")
 
     cfg = zenoh.Config()
     cfg.insert_json5("mode", '"peer"')
@@ -165,7 +165,7 @@ class Adapting:
 def make_bundles(root: Path) -> list[str]:
     from dmil_deploy.algo.config import make_config
     from dmil_deploy.deploy.bundle import initialised_bundle
-    from dmil_deploy.deploy.embodiments import SAWYER_METAWORLD
+    from dmil_deploy.embodiments import SAWYER_METAWORLD
 
     return [
         f"{preset}={initialised_bundle(root / preset, make_config(preset), SAWYER_METAWORLD)}"

@@ -73,7 +73,7 @@ def paced(client: ActClient, obs: np.ndarray, record: Record, count: int, period
 def make_bundle(root: Path) -> str:
     from dmil_deploy.algo.config import make_config
     from dmil_deploy.deploy.bundle import initialised_bundle
-    from dmil_deploy.deploy.embodiments import SAWYER_METAWORLD
+    from dmil_deploy.embodiments import SAWYER_METAWORLD
 
     return str(initialised_bundle(root / "cpu", make_config("cpu"), SAWYER_METAWORLD))  # latency, not skill
 

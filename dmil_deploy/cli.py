@@ -10,7 +10,7 @@ from pathlib import Path
 
 from dmil_deploy.algo.config import PRESETS, VARIANTS, TrainConfig, make_config
 from dmil_deploy.cli_args import add_options, build, given, list_argument
-from dmil_deploy.data.collect import CollectConfig
+from dmil_deploy.envs.collect import CollectConfig
 from dmil_deploy.envs.registry import SIMULATORS
 from dmil_deploy.eval.fewshot import EvalConfig
 from dmil_deploy.eval.heldout import HeldoutConfig
@@ -171,7 +171,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     from dmil_deploy.train.trainer import Trainer
 
     if args.data:
-        from dmil_deploy.data.format import load_split, read_manifest, task_split
+        from dmil_deploy.data.format import load_split, read_manifest
+        from dmil_deploy.envs.registry import task_split
 
         cfg = config_from_args(args, args.preset or "cpu")
         manifest = read_manifest(args.data)
@@ -207,7 +208,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
-    from dmil_deploy.data.collect import collect
+    from dmil_deploy.envs.collect import collect
 
     cfg = build(CollectConfig, args, env=args.env)
     manifest = collect(cfg)
@@ -315,7 +316,7 @@ def cmd_heldout(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from dmil_deploy.envs.synthetic import run_demo
+    from dmil_deploy.eval.synthetic import run_demo
 
     run_demo(steps=args.steps, seed=args.seed)
     return 0

@@ -1,6 +1,6 @@
 """The one command-line mechanism of `dmil`, `dmil-server` and `dmil-sim`: a command's options are the fields of a
-typed dataclass, with their `--help` text, choices and environment variable in the field's metadata (`option`),
-parsed by the standard library's argparse.
+typed dataclass, with their `--help` text, choices and environment variable in the field's metadata
+(`options.option`), parsed by the standard library's argparse.
 
 - one `--flag-name` per field; a nested dataclass's fields get its name as prefix (`--adapt-steps`); a bool takes
   `--x` / `--no-x`;
@@ -26,12 +26,6 @@ import warnings
 from typing import Any
 
 TRUE, FALSE = ("1", "true", "yes", "on"), ("0", "false", "no", "off", "")
-
-
-def option(default: Any = dataclasses.MISSING, help: str = "", *, factory: Any = dataclasses.MISSING, **meta: Any):
-    """A dataclass field with its command-line metadata: help, and optionally env (a variable read when the flag
-    is not given), choices and positional (an argument, not a --flag)."""
-    return dataclasses.field(default=default, default_factory=factory, metadata={"help": help, **meta})
 
 
 def _kind(hint: Any) -> tuple[Any, bool]:

@@ -139,7 +139,7 @@ class ActClient:
     ) -> None:
         import zenoh
 
-        from dmil_deploy.deploy.embodiments import check_robot
+        from dmil_deploy.embodiments import check_robot
 
         warn_unsigned(robot_id, reply_key, unsigned)  # first: a client that then finds no server was still unsafe
 
@@ -259,8 +259,8 @@ class ActClient:
 
 
 class RemotePolicy:
-    """A robot's `ActClient` as a policy (`base_policy.BasePolicy`): `act(obs) -> (action, skill)`, the hold action
-    (skill -1) on a miss. `late` counts fresh replies that took longer than `deadline_us`; `last` is the last
+    """A robot's `ActClient` as a policy (`policy_interface.Policy`): `act(obs) -> (action, skill)`, the hold
+    action (skill -1) on a miss. `late` counts fresh replies that took longer than `deadline_us`; `last` is the last
     `ActResult` (version, latency, why it held)."""
 
     def __init__(self, client: ActClient, deadline_us: float | None = None) -> None:
@@ -341,7 +341,7 @@ class ServerClient:
     def check_embodiment(self, embodiment: str, model: str | None = None) -> None:
         """Refuse (EmbodimentMismatch) to drive this robot with a model made for other observations: `model`
         (default: the only one served) must be for `embodiment` (name/version, what the robot produces)."""
-        from dmil_deploy.deploy.embodiments import check_robot
+        from dmil_deploy.embodiments import check_robot
 
         models = self.models()
         chosen = [m for m in models if m["name"] == model] if model else models

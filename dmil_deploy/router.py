@@ -13,7 +13,8 @@ import sys
 import threading
 from dataclasses import dataclass
 
-from dmil_deploy.cli_args import add_options, build, option
+from dmil_deploy.cli_args import add_options, build
+from dmil_deploy.options import option
 from dmil_deploy.protocol import DEFAULT_ENDPOINT, zenoh_config
 
 

@@ -21,9 +21,10 @@ import torch
 
 import dmil_deploy.algo.dmil as dmil
 from dmil_deploy.data.format import load_split
+from dmil_deploy.deploy.adaptation import MAX_GRAD_NORM, adapt
 from dmil_deploy.deploy.bundle import load_bundle
-from dmil_deploy.deploy.runtime import MAX_GRAD_NORM, AdaptSettings, InputError, adapt
 from dmil_deploy.eval.fewshot import choose_demos
+from dmil_deploy.settings import AdaptSettings, InputError
 
 
 def excess_std(bundle, obs: np.ndarray) -> float:

@@ -13,7 +13,8 @@ import argparse
 import numpy as np
 
 from dmil_deploy.data.format import read_task_file
-from dmil_deploy.deploy.runtime import adapt, base_policy
+from dmil_deploy.deploy.adaptation import adapt
+from dmil_deploy.deploy.hierarchy_policy import meta_trained_policy
 from dmil_deploy.envs.kitchen.adapter import KitchenAdapter
 from dmil_deploy.envs.rollout import eval_seed, run_episode
 from dmil_deploy.train.export import bundle_from_checkpoint
@@ -33,7 +34,7 @@ def main() -> None:
     adapter = KitchenAdapter(args.task)
     model, data = adapter.kitchen.model, adapter.kitchen.data
     site = HANDLE_SITE.get(adapter.subtasks[0])
-    for name, policy in (("unadapted", base_policy(bundle)), ("1-shot", adapt(bundle, demos[:1]))):
+    for name, policy in (("unadapted", meta_trained_policy(bundle)), ("1-shot", adapt(bundle, demos[:1]))):
         held_out = demos[1]
         predicted, _ = policy.act_batch(held_out.observations)
         norm = bundle.normalizer.norm_act

@@ -13,10 +13,11 @@ import argparse
 import numpy as np
 
 from dmil_deploy.data.demos import Normalizer
-from dmil_deploy.data.format import load_split, read_manifest, task_split
+from dmil_deploy.data.format import load_split, read_manifest
 from dmil_deploy.deploy.bundle import obs_limits_of
-from dmil_deploy.deploy.embodiments import FRANKA_KITCHEN
+from dmil_deploy.embodiments import FRANKA_KITCHEN
 from dmil_deploy.envs.kitchen.suites import SUITES
+from dmil_deploy.envs.registry import task_split
 
 
 def observations(demos) -> np.ndarray:

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dmil_deploy.deploy.embodiments import PANDA_ROBOSUITE
+from dmil_deploy.embodiments import PANDA_ROBOSUITE
 
 S = PANDA_ROBOSUITE.slices
 PAIRS = [(S[f"object_a_{k}"], S[f"object_b_{k}"]) for k in ("pos", "quat", "to_eef_pos", "rot_in_eef")]
@@ -43,11 +43,11 @@ def probe(job: tuple) -> dict:
     os.environ.setdefault("MUJOCO_GL", "egl")
     from dmil_deploy.data.demos import Demo
     from dmil_deploy.data.format import read_task_file
-    from dmil_deploy.deploy.runtime import adapt
-    from dmil_deploy.deploy.settings import AdaptSettings
+    from dmil_deploy.deploy.adaptation import adapt
     from dmil_deploy.envs.robosuite.adapter import RobosuiteAdapter
     from dmil_deploy.envs.rollout import eval_seed, run_episode
     from dmil_deploy.eval.fewshot import choose_demos
+    from dmil_deploy.settings import AdaptSettings
     from dmil_deploy.train.export import bundle_from_checkpoint
 
     class FilledAdapter(RobosuiteAdapter):

@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dmil_deploy.deploy.embodiments import PANDA_ROBOSUITE_V1 as V1
+from dmil_deploy.embodiments import PANDA_ROBOSUITE_V1 as V1
 
 S = V1.slices  # the choices are made from the first layout, which data/Panda5 was collected with
 VEL_ACC = np.r_[S["robot0_joint_vel"], S["robot0_joint_acc"], S["robot0_gripper_qvel"]]
@@ -118,7 +118,7 @@ def run_one(job: tuple) -> dict:
     from dmil_deploy.algo.config import make_config
     from dmil_deploy.data.demos import Demo
     from dmil_deploy.data.format import read_task_file
-    from dmil_deploy.deploy.policy import base_policy
+    from dmil_deploy.deploy.hierarchy_policy import meta_trained_policy
     from dmil_deploy.envs.registry import SIMULATORS
     from dmil_deploy.envs.rollout import eval_seed, run_episode
     from dmil_deploy.train.export import bundle_from_checkpoint
@@ -133,7 +133,7 @@ def run_one(job: tuple) -> dict:
     start = time.perf_counter()
     Trainer(cfg, {task: demos}, out_dir=run, control_rate_hz=20.0, progress=False).train()
     train_s = time.perf_counter() - start
-    policy = base_policy(bundle_from_checkpoint(run), "numpy")
+    policy = meta_trained_policy(bundle_from_checkpoint(run), "numpy")
     env = first_layout_adapter(task) if first_layout else SIMULATORS["robosuite"].make_adapter(task)
     adapter = FeatureAdapter(env, choice)
     rows = [run_episode(adapter, policy, eval_seed(i)) for i in range(episodes)]

@@ -27,13 +27,13 @@ import numpy as np
 
 def classify(run: str, task: str, episodes: int) -> list[dict]:
     os.environ.setdefault("MUJOCO_GL", "egl")
-    from dmil_deploy.deploy.policy import base_policy
+    from dmil_deploy.deploy.hierarchy_policy import meta_trained_policy
+    from dmil_deploy.envs.geometry import quat_xyzw_to_mat, wrap, yaw_of
     from dmil_deploy.envs.robosuite.adapter import RobosuiteAdapter
-    from dmil_deploy.envs.robosuite.rotations import quat_xyzw_to_mat, wrap, yaw_of
     from dmil_deploy.envs.rollout import eval_seed
     from dmil_deploy.train.export import bundle_from_checkpoint
 
-    policy = base_policy(bundle_from_checkpoint(run), "numpy")
+    policy = meta_trained_policy(bundle_from_checkpoint(run), "numpy")
     adapter = RobosuiteAdapter(task)
     table_z = adapter.env.table_offset[2]
     rows = []

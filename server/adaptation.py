@@ -5,8 +5,9 @@ interpreter lock and for the cores: `act` replies came late while one ran. Here 
 process (spawned once, at a lower scheduling priority, `--adapt-threads` torch threads: one by default), which
 loads the bundle from its directory once and receives the validated demonstrations and settings; it returns the
 adapted weights as safetensors bytes and the report as plain data (between our own processes on this machine;
-nothing from outside is unpickled). The server builds the acting policy from them and installs it on its own
-thread, so an install never waits behind another robot's adaptation.
+nothing from outside is unpickled). The server builds the one policy that will serve from them, checks its actions
+on the demonstrations' states, and installs it on its own thread (so an install never waits behind another robot's
+adaptation), writing the weights as the worker returned them.
 """
 
 from __future__ import annotations
@@ -19,12 +20,14 @@ import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
-from typing import Any
 
 from dmil_deploy.algo.dmil import LevelParams
 from dmil_deploy.data.demos import Demo
+from dmil_deploy.deploy.adaptation import adapt_validated, checked_policy
+from dmil_deploy.deploy.adaptation_report import AdaptationReport
 from dmil_deploy.deploy.bundle import Bundle, load_bundle
-from dmil_deploy.deploy.runtime import AdaptationReport, AdaptedPolicy, AdaptSettings, adapt
+from dmil_deploy.deploy.hierarchy_policy import HierarchyPolicy
+from dmil_deploy.settings import AdaptSettings
 
 WORKER_NICENESS = 10  # below the server's serving threads
 _BUNDLES: dict[tuple[str, str], Bundle] = {}  # a worker's loaded bundles, by (path, the server's name for it)
@@ -47,15 +50,15 @@ def _exit_with_parent(parent: int) -> None:
     os._exit(0)
 
 
-def _adapt_in_worker(path: str, name: str, demos: list[tuple[Any, Any]], settings: dict) -> tuple[bytes, dict]:
+def _adapt_in_worker(path: str, name: str, demos: list[Demo], settings: dict, clipped: int) -> tuple[bytes, dict]:
     from safetensors.torch import save
 
     bundle = _BUNDLES.get((path, name))
     if bundle is None:
         bundle = _BUNDLES[(path, name)] = load_bundle(path)
         bundle.spec["name"] = name
-    policy = adapt(bundle, [Demo(o, a) for o, a in demos], AdaptSettings(**settings), backend="numpy")
-    return save(policy.params.flat()), policy.report.to_dict()
+    params, report = adapt_validated(bundle, demos, AdaptSettings(**settings), clipped)
+    return save(params.flat()), report.to_dict()
 
 
 def _ping() -> int:
@@ -78,23 +81,29 @@ class AdaptationPool:
         pool.submit(_ping)  # start the worker now (importing torch takes seconds), not at the first /adapt
         return pool
 
-    async def adapt(self, bundle: Bundle, demos: list[Demo], settings: AdaptSettings, backend: str) -> AdaptedPolicy:
-        """`runtime.adapt` in a worker; the InputError it raises (bad input, divergence) comes back as it is."""
+    async def adapt(
+        self, bundle: Bundle, demos: list[Demo], settings: AdaptSettings, clipped: int, backend: str
+    ) -> tuple[HierarchyPolicy, bytes]:
+        """`deploy.adaptation.adapt_validated` in a worker, on demonstrations the server validated (clipping
+        `clipped` action values); the InputError it raises (divergence) comes back as it is. Returns the policy
+        that will serve, checked on the demonstrations' states, and its weights as the worker wrote them."""
         from safetensors.torch import load
 
         if bundle.path is None:
             raise ValueError("a bundle served by the server has a directory")
         loop = asyncio.get_running_loop()
-        plain = [(d.observations, d.actions) for d in demos]
         try:
             raw, report = await loop.run_in_executor(
-                self.pool, _adapt_in_worker, str(bundle.path), bundle.name, plain, vars(settings)
+                self.pool, _adapt_in_worker, str(bundle.path), bundle.name, demos, vars(settings), clipped
             )
         except BrokenProcessPool:  # a worker died (killed, out of memory): the next adaptation gets a new one
             self.pool = self._start()
             raise
         params = LevelParams.from_flat(load(raw))
-        return await loop.run_in_executor(None, AdaptedPolicy, bundle, params, AdaptationReport(**report), backend)
+        policy = await loop.run_in_executor(
+            None, checked_policy, bundle, params, AdaptationReport(**report), demos, backend
+        )
+        return policy, raw
 
     def close(self) -> None:
         processes = list(getattr(self.pool, "_processes", {}).values())  # an adaptation under way is abandoned

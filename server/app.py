@@ -9,13 +9,10 @@ with bounds and validated against the schema the OpenAPI document shows; every e
 
 from __future__ import annotations
 
-import asyncio
 import hmac
 import json
 import logging
-import time
 import uuid
-from collections.abc import Callable
 from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,7 +26,6 @@ from fastapi.responses import JSONResponse, PlainTextResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from dmil_deploy.deploy.bundle import Bundle
-from dmil_deploy.deploy.runtime import InputError, clips_actions, validate_demos
 from dmil_deploy.protocol import zenoh_config
 from server.adaptation import AdaptationPool
 from server.bodies import (
@@ -45,10 +41,13 @@ from server.bodies import (
     read_body,
     validated,
 )
+from server.errors import ServerError
 from server.metrics import Metrics
-from server.models import Registry, Robot, ServerError, check_robot_id
+from server.registry import Registry
+from server.service import RobotService, serve_restored
+from server.spec import model_metadata, robot_spec
 from server.uploads import parse_adapt_request
-from server.zenoh_io import ZenohServer, obs_limits_dict, robot_spec
+from server.zenoh_io import ZenohServer
 
 log = logging.getLogger("dmil.server")
 
@@ -103,8 +102,9 @@ def create_app(settings: ServerSettings) -> FastAPI:
         session = zenoh.open(cfg)
         zs = ZenohServer(session, registry, metrics, settings.server_id, settings.reads, routed)
         serve_restored(registry, zs)
-        app.state.registry, app.state.zenoh = registry, zs
-        app.state.adaptations = AdaptationPool(settings.adapt_workers, settings.adapt_threads)
+        pool = AdaptationPool(settings.adapt_workers, settings.adapt_threads)
+        app.state.registry, app.state.zenoh, app.state.adaptations = registry, zs, pool
+        app.state.service = RobotService(registry, zs, pool, metrics, settings.backend)
         failed = sum(r.failure is not None for r in registry.robots.values())
         log.info(
             "serving models %s, %d robots restored (%d set aside as failed), server id %s",
@@ -180,9 +180,8 @@ def create_app(settings: ServerSettings) -> FastAPI:
     def registry(request: Request) -> Registry:
         return request.app.state.registry
 
-    async def in_thread(fn: Callable, *args):
-        """Lifecycle operations write files and wait for a robot's lock: off the event loop."""
-        return await asyncio.get_running_loop().run_in_executor(None, fn, *args)
+    def service(request: Request) -> RobotService:
+        return request.app.state.service
 
     async def json_body(request: Request, schema: type, required: bool = True):
         body = await read_body(request, settings.max_body_bytes, settings.body_timeout_s)
@@ -224,21 +223,6 @@ def create_app(settings: ServerSettings) -> FastAPI:
     async def get_robot(robot_id: str, request: Request):
         return registry(request).robot(robot_id).describe()
 
-    async def register(request: Request, robot_id: str, model: str | None) -> tuple[Robot, bool]:
-        """Register (or find) a robot and serve it. A robot new here is claimed on the Zenoh network first: one
-        that another server owns is refused (409 owned_elsewhere, naming it), and nothing changes."""
-        reg, zs = registry(request), request.app.state.zenoh
-        check_robot_id(robot_id)  # before a key is built from it
-        if robot_id not in reg.robots:
-            await in_thread(claim_on_network, zs, robot_id)
-        try:
-            robot, created = await in_thread(reg.register, robot_id, model)
-        except Exception:
-            zs.release(robot_id)  # the claim, unless the robot is served here (a concurrent registration)
-            raise
-        zs.serve(robot)
-        return robot, created
-
     @app.put(
         "/robots/{robot_id}", openapi_extra=body_schema(RegisterBody),
         responses=REGISTERED | error_responses(401, 404, 409, 503, *BODY_ERRORS),
@@ -246,16 +230,14 @@ def create_app(settings: ServerSettings) -> FastAPI:
     async def put_robot(robot_id: str, request: Request):
         authorize(request)
         body = await json_body(request, RegisterBody, required=False)
-        robot, created = await register(request, robot_id, body.model)
+        robot, created = await service(request).register(robot_id, body.model)
         # the reply key is given only here and by /adapt, to the authenticated caller: never by a GET or over Zenoh
         return JSONResponse({**robot.describe(), "reply_key": robot.reply_key}, status_code=201 if created else 200)
 
     @app.delete("/robots/{robot_id}", responses=CHANGE_ERRORS)
     async def delete_robot(robot_id: str, request: Request):
         authorize(request)
-        robot = registry(request).robot(robot_id)
-        await in_thread(registry(request).delete, robot)
-        await in_thread(request.app.state.zenoh.unserve, robot)  # waits for the network to see the robot go
+        await service(request).delete(robot_id)
         return {"deleted": robot_id}
 
     @app.post(
@@ -265,15 +247,11 @@ def create_app(settings: ServerSettings) -> FastAPI:
     async def rollback(robot_id: str, request: Request):
         authorize(request)
         body = await json_body(request, RollbackBody)
-        robot = registry(request).serving(robot_id)
-        await in_thread(registry(request).rollback, robot, body.version)
-        return robot.describe()
+        return (await service(request).rollback(robot_id, body.version)).describe()
 
     async def set_stopped(robot_id: str, request: Request, stopped: bool) -> dict[str, Any]:
         authorize(request)
-        robot = registry(request).serving(robot_id)
-        await in_thread(registry(request).set_stopped, robot, stopped)
-        return robot.describe()
+        return (await service(request).set_stopped(robot_id, stopped)).describe()
 
     @app.post("/robots/{robot_id}/stop", responses=CHANGE_ERRORS)
     async def stop(robot_id: str, request: Request):
@@ -295,114 +273,9 @@ def create_app(settings: ServerSettings) -> FastAPI:
     )  # fmt: skip
     async def post_adapt(request: Request):
         authorize(request)
-        reg = registry(request)
         robot_id, model_name, demos, opts = await parse_adapt_request(
-            request, reg, settings.max_body_bytes, settings.body_timeout_s
+            request, registry(request), settings.max_body_bytes, settings.body_timeout_s
         )
-        existing = reg.robots.get(robot_id)
-        if existing is not None:
-            reg.serving(robot_id)  # a robot set aside at start-up must be deleted first
-        name = reg.model_for(robot_id, model_name)
-        if existing is not None and existing.model != name:
-            raise ServerError(
-                409, "bound_to_other_model", f"robot {robot_id!r} is bound to model {existing.model!r}, not {name!r}"
-            )
-        bundle = reg.models[name]
-        try:
-            validate_demos(bundle, demos, clips_actions(bundle, opts))  # cheap, before registering anything
-        except InputError as err:
-            raise ServerError(422, err.code, err.detail) from err
-        robot, _ = await register(request, robot_id, name)
-        claim(robot)
-        start = time.perf_counter()
-        try:
-            policy = await request.app.state.adaptations.adapt(bundle, demos, opts, settings.backend)
-            report = policy.report.to_dict()  # install persists it as strict JSON (no NaN), or installs nothing
-            version = await in_thread(reg.install, robot, policy, report)  # never behind another's adaptation
-        except InputError as err:
-            metrics.adaptation("refused" if err.code == "diverged" else "rejected")
-            raise ServerError(422, err.code, err.detail) from err
-        except ServerError:
-            metrics.adaptation("failed")
-            raise
-        except Exception:
-            metrics.adaptation("failed")
-            log.exception("adaptation of robot %s failed; the previous policy keeps serving", robot_id)
-            raise ServerError(
-                500, "adaptation_failed", "adaptation failed; the previous policy keeps serving"
-            ) from None
-        finally:
-            robot.adapting = False
-        metrics.adaptation("ok", time.perf_counter() - start)
-        return {"robot_id": robot_id, "model": name, "version": version, "report": report, "reply_key": robot.reply_key}
+        return await service(request).adapt(robot_id, model_name, demos, opts)
 
     return app
-
-
-def claim_on_network(zs: ZenohServer, robot_id: str) -> None:
-    """Make this server the robot's owner on the Zenoh network, or refuse: another server owns it (409), or this
-    server has lost the router it would see the others through (503)."""
-    if not zs.sees_the_fleet():
-        raise ServerError(
-            503, "no_router",
-            f"this server has lost its Zenoh router, so it cannot tell whether another server owns robot {robot_id!r}: "
-            "try again when the router is back",
-        )  # fmt: skip
-    owner = zs.claim(robot_id)
-    if owner is not None:
-        raise ServerError(
-            409, "owned_elsewhere",
-            f"robot {robot_id!r} is served by server {owner!r}: to move it, DELETE it there, then register it here",
-        )  # fmt: skip
-
-
-def serve_restored(registry: Registry, zs: ZenohServer) -> None:
-    """Serve every robot restored from the state directory, except one that another server owns now (it moved
-    there while this server was down): that one is set aside, so that it is never served twice."""
-    for robot in registry.robots.values():
-        owner = zs.claim(robot.robot_id)
-        if owner is None:
-            zs.serve(robot)
-            continue
-        robot.failure = f"server {owner!r} serves it now (it was registered there while this server was down)"
-        log.warning("robot %r set aside (state: failed): %s; DELETE it here to drop this copy", robot.robot_id,
-                    robot.failure)  # fmt: skip
-
-
-def claim(robot: Robot) -> None:
-    with robot.lock:
-        if robot.adapting:
-            raise ServerError(409, "adapting", f"robot {robot.robot_id!r} is already adapting; one at a time")
-        robot.adapting = True
-
-
-def model_metadata(bundle: Bundle) -> dict[str, Any]:
-    spec = bundle.spec
-    return {
-        "name": spec["name"],
-        "versions": ["1"],
-        "platform": "dmil-hierarchy",
-        "inputs": [{"name": "observation", "datatype": "FP32", "shape": [-1, spec["obs_dim"]]}],
-        "outputs": [
-            {"name": "action", "datatype": "FP32", "shape": [-1, spec["act_dim"]]},
-            {"name": "skill", "datatype": "INT64", "shape": [-1]},
-            {"name": "skill_probs", "datatype": "FP32", "shape": [-1, spec["num_skills"]]},
-        ],
-        "parameters": {
-            **{
-                k: spec[k]
-                for k in (
-                    "embodiment",
-                    "control_rate_hz",
-                    "num_skills",
-                    "obs_keys",
-                    "channels",
-                    "hold_action",
-                    "obs_bounds",
-                    "act_bounds",
-                    "adaptation",
-                )
-            },
-            "obs_limits": obs_limits_dict(bundle),
-        },
-    }

@@ -14,14 +14,10 @@ from pydantic import BaseModel, ConfigDict, ValidationError
 from starlette.datastructures import Headers
 from starlette.formparsers import MultiPartException, MultiPartParser
 
-from dmil_deploy.deploy.settings import AdaptSettings, InputError
-from server.models import ServerError
+from dmil_deploy.settings import AdaptSettings, InputError
+from server.errors import ServerError, bad
 
 MAX_NUMBER_CHARS = 100  # a JSON number literal longer than this is refused (no robot sends one)
-
-
-def bad(code: str, detail: str) -> ServerError:
-    return ServerError(422, code, detail)
 
 
 # ---------------------------------------------------------------------------------------------- reading

@@ -10,8 +10,9 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from dmil_deploy.cli_args import add_options, build, option
-from dmil_deploy.deploy.settings import BACKENDS
+from dmil_deploy.cli_args import add_options, build
+from dmil_deploy.options import option
+from dmil_deploy.settings import BACKENDS
 
 DEFAULT_ZENOH_LISTEN = "tcp/127.0.0.1:7447"
 
@@ -130,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     import uvicorn
 
     from server.app import ServerSettings, create_app, random_server_id
-    from server.models import ROBOT_ID  # a server id is a key chunk like a robot id
+    from server.registry import ROBOT_ID  # a server id is a key chunk like a robot id
 
     if args.adapt_threads < 1:
         raise SystemExit(f"dmil-server: --adapt-threads must be at least 1 (got {args.adapt_threads})")

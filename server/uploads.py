@@ -17,9 +17,11 @@ import numpy as np
 from fastapi import Request
 
 from dmil_deploy.data.demos import Demo
-from dmil_deploy.deploy.runtime import InputError, as_demo
-from server.bodies import AdaptBody, DemoBody, adapt_settings, bad, parse_multipart, parse_object, read_body, validated
-from server.models import Registry, ServerError
+from dmil_deploy.deploy.adaptation import as_demo
+from dmil_deploy.settings import InputError
+from server.bodies import AdaptBody, DemoBody, adapt_settings, parse_multipart, parse_object, read_body, validated
+from server.errors import ServerError, bad
+from server.registry import Registry
 
 NPZ_KEY = re.compile(r"(observations|actions)(?:_([0-9]{1,4}))?\.npy", re.ASCII)
 

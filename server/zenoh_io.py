@@ -18,10 +18,8 @@ from typing import TYPE_CHECKING, Any
 
 import zenoh
 
-from dmil_deploy.deploy.runtime import InputError
 from dmil_deploy.fleet import owners, servers
 from dmil_deploy.protocol import (
-    PROTOCOL,
     act_key,
     act_reply_mac,
     decode_floats,
@@ -36,13 +34,12 @@ from dmil_deploy.protocol import (
     spec_reply_mac,
     verify,
 )
-
-__all__ = ["ZenohServer", "obs_limits_dict", "robot_spec"]
+from dmil_deploy.settings import InputError
+from server.spec import robot_spec
 
 if TYPE_CHECKING:
-    from dmil_deploy.deploy.bundle import Bundle
     from server.metrics import Metrics
-    from server.models import Registry, Robot
+    from server.registry import Registry, Robot
 
 
 class Staleness:
@@ -245,39 +242,3 @@ class ZenohServer:
             self._error(query, "bad_request", str(err))
         except Exception as err:
             self._error(query, "internal", f"{type(err).__name__}: {err}")
-
-
-def robot_spec(registry: Registry, robot: Robot) -> dict:
-    """What a robot needs to talk to the server: dims, bounds, observation range and limits, hold action,
-    control rate, version."""
-    bundle = registry.models[robot.model]
-    spec = bundle.spec
-    keys = (
-        "name",
-        "embodiment",
-        "obs_dim",
-        "act_dim",
-        "obs_keys",
-        "obs_names",
-        "act_names",
-        "obs_bounds",
-        "act_bounds",
-        "channels",
-        "hold_action",
-        "control_rate_hz",
-        "num_skills",
-    )
-    return {
-        "protocol": PROTOCOL,
-        "robot_id": robot.robot_id,
-        "model": robot.model,
-        "version": robot.active.version,
-        "stopped": robot.stopped,
-        **{k: spec[k] for k in keys},
-        "obs_limits": obs_limits_dict(bundle),
-    }
-
-
-def obs_limits_dict(bundle: Bundle) -> dict[str, list[float]]:
-    """The observations a demonstration may hold, and what `act` clamps observations to."""
-    return {"low": bundle.limits.obs_low.tolist(), "high": bundle.limits.obs_high.tolist()}

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 from dmil_deploy.cli_args import add_options, build
-from dmil_deploy.deploy.embodiments import EmbodimentMismatch
+from dmil_deploy.embodiments import EmbodimentMismatch
 from dmil_deploy.envs.registry import SIMULATORS, simulator
 
 from .runner import SimConfig, run

@@ -14,11 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
-from dmil_deploy.cli_args import option
 from dmil_deploy.client import ActClient, RemotePolicy, ServerClient, open_session
-from dmil_deploy.deploy.embodiments import EMBODIMENTS
+from dmil_deploy.embodiments import EMBODIMENTS
 from dmil_deploy.envs.registry import SIMULATORS
 from dmil_deploy.envs.rollout import eval_seed, fewshot_demos, run_episode
+from dmil_deploy.options import option
 
 
 @dataclass

@@ -17,10 +17,12 @@ from server_harness import ServerProcess
 from dmil_deploy.algo.config import make_config
 from dmil_deploy.algo.dmil import hierarchy_actions
 from dmil_deploy.data.demos import Demo, demos_to_batch
+from dmil_deploy.deploy.adaptation import adapt
 from dmil_deploy.deploy.bundle import BundleError, initialised_bundle, load_bundle
-from dmil_deploy.deploy.embodiments import FRANKA_KITCHEN, PANDA_ROBOSUITE, PANDA_ROBOSUITE_V1
-from dmil_deploy.deploy.runtime import AdaptSettings, InputError, adapt, base_policy
+from dmil_deploy.deploy.hierarchy_policy import meta_trained_policy
+from dmil_deploy.embodiments import FRANKA_KITCHEN, PANDA_ROBOSUITE, PANDA_ROBOSUITE_V1
 from dmil_deploy.envs import synthetic
+from dmil_deploy.settings import AdaptSettings, InputError
 from dmil_deploy.train.export import export_checkpoint
 
 
@@ -60,7 +62,7 @@ def test_spec_carries_what_the_protocol_needs(bundle) -> None:
 
 
 def test_round_trip_and_onnx_match_torch(bundle, bundle_dir) -> None:
-    policy = base_policy(bundle)
+    policy = meta_trained_policy(bundle)
     demo = held_out_demos(1)[0]
     rng = np.random.default_rng(0)
     states = np.concatenate([demo.observations, rng.uniform(-1.5, 1.5, (200, 2)).astype(np.float32)])
@@ -77,12 +79,12 @@ def test_round_trip_and_onnx_match_torch(bundle, bundle_dir) -> None:
         fwd = policy.raw_forward(backend)
         got = np.array([fwd(s)[0] for s in states])
         np.testing.assert_allclose(got, a_ref, atol=1e-5, err_msg=backend)
-    again = base_policy(load_bundle(bundle_dir))
+    again = meta_trained_policy(load_bundle(bundle_dir))
     assert np.array_equal(again.act_batch(states)[0], policy.act_batch(states)[0])
 
 
 def test_actions_are_clipped_to_the_bounds(bundle) -> None:
-    policy = base_policy(bundle)
+    policy = meta_trained_policy(bundle)
     far = np.array([[50.0, -50.0], [-80.0, 90.0]], np.float32)
     for obs in far:
         action, _ = policy.act(obs)
@@ -134,7 +136,7 @@ def test_observation_limits_keep_a_least_margin_per_slot_kind_within_the_physica
     no limit reaches past [-1, 1]; a slot without a kind keeps the training range +- 10 stds."""
     from dmil_deploy.data.demos import Normalizer
     from dmil_deploy.deploy.bundle import obs_limits_of
-    from dmil_deploy.deploy.embodiments import Embodiment
+    from dmil_deploy.embodiments import Embodiment
 
     emb = Embodiment("toy", (("pos", 2), ("quat", 4)), ("a",), (0,), (), (0.0,), obs_kinds=(("quat", "quaternion"),))
     bounds = {"low": [0.0, 0.0, 1.0, -0.02, 0.0, -0.5], "high": [1.0, 0.0, 1.0, 0.05, 0.0, 0.5]}
@@ -162,7 +164,7 @@ def test_initialised_bundle_loads_and_says_it_is_untrained(tmp_path) -> None:
     loaded = load_bundle(path)
     assert loaded.spec["name"] == "panda-init" and loaded.spec["provenance"]["initialised_weights"] is True
     assert (loaded.spec["obs_dim"], loaded.spec["act_dim"]) == (PANDA_ROBOSUITE.obs_dim, len(PANDA_ROBOSUITE.act_names))
-    action, _ = base_policy(loaded).act(np.zeros(PANDA_ROBOSUITE.obs_dim, np.float32))
+    action, _ = meta_trained_policy(loaded).act(np.zeros(PANDA_ROBOSUITE.obs_dim, np.float32))
     assert action.shape == (len(PANDA_ROBOSUITE.act_names),) and np.all(np.abs(action) <= 1.0)
 
 
@@ -209,7 +211,7 @@ def bc_loss(policy, demo: Demo) -> float:
 def test_adaptation_lowers_held_out_loss_and_is_deterministic(bundle) -> None:
     support, query = held_out_demos(2)
     policy = adapt(bundle, [support], AdaptSettings(seed=3))
-    assert bc_loss(policy, query) < 0.5 * bc_loss(base_policy(bundle), query)
+    assert bc_loss(policy, query) < 0.5 * bc_loss(meta_trained_policy(bundle), query)
     report = policy.report
     assert report.high_loss_after < report.high_loss_before and report.low_loss_after < report.low_loss_before
     assert report.demos == 1 and report.demo_steps == len(support) and report.wall_time_s > 0
@@ -232,7 +234,7 @@ def test_adaptation_lowers_held_out_loss_and_is_deterministic(bundle) -> None:
     ],
 )
 def test_the_divergence_guard_on_crafted_losses(before, after, others, refused) -> None:
-    from dmil_deploy.deploy.runtime import check_converged
+    from dmil_deploy.deploy.adaptation import check_converged
 
     if not refused:
         check_converged(before, after, others)
@@ -243,7 +245,7 @@ def test_the_divergence_guard_on_crafted_losses(before, after, others, refused) 
 
 
 def test_the_divergence_guard_on_crafted_weights(bundle) -> None:
-    from dmil_deploy.deploy.runtime import check_finite_params
+    from dmil_deploy.deploy.adaptation import check_finite_params
 
     check_finite_params(bundle.params, "the weights")
     name = next(iter(bundle.params.skills))
@@ -319,7 +321,7 @@ def test_out_of_bounds_actions_can_be_clipped_with_a_warning(bundle) -> None:
 
 
 def test_bad_observations_are_refused(bundle) -> None:
-    policy = base_policy(bundle)
+    policy = meta_trained_policy(bundle)
     with pytest.raises(InputError, match=r"expected \(2,\)") as info:
         policy.act(np.zeros(3))
     assert info.value.code == "bad_size"
@@ -329,12 +331,12 @@ def test_bad_observations_are_refused(bundle) -> None:
 
 
 def test_backend_is_measured_and_can_be_overridden(bundle) -> None:
-    policy = base_policy(bundle)
+    policy = meta_trained_policy(bundle)
     assert set(policy.backend_timings_us) == {"numpy", "onnxruntime", "torch"}
     assert policy.backend == min(policy.backend_timings_us, key=policy.backend_timings_us.get)
-    assert base_policy(bundle, backend="torch").backend == "torch"
+    assert meta_trained_policy(bundle, backend="torch").backend == "torch"
     with pytest.raises(ValueError, match="unknown backend"):
-        base_policy(bundle, backend="tpu")
+        meta_trained_policy(bundle, backend="tpu")
 
 
 def test_adapted_policy_saves_as_a_bundle_that_onnxruntime_runs_alone(bundle, tmp_path) -> None:
@@ -349,13 +351,13 @@ def test_adapted_policy_saves_as_a_bundle_that_onnxruntime_runs_alone(bundle, tm
     expected, expected_skills = policy.act_batch(query.observations)
     np.testing.assert_allclose(actions, expected, atol=1e-5)
     assert (skills == expected_skills).all()
-    reloaded = base_policy(load_bundle(out))
+    reloaded = meta_trained_policy(load_bundle(out))
     np.testing.assert_array_equal(reloaded.act_batch(query.observations)[0], expected)
 
 
 def test_real_demo_states_batch_helper_matches(bundle) -> None:
     """act() on each state equals act_batch() on all of them (the two code paths agree)."""
-    policy = base_policy(bundle)
+    policy = meta_trained_policy(bundle)
     demo = held_out_demos(1)[0]
     single = np.array([policy.act(o)[0] for o in demo.observations])
     np.testing.assert_allclose(single, policy.act_batch(demo.observations)[0], atol=1e-5)

@@ -13,7 +13,7 @@ from server_harness import ServerProcess
 from dmil_deploy.algo.config import make_config
 from dmil_deploy.client import ActClient, UnsignedRepliesWarning, open_session
 from dmil_deploy.deploy.bundle import initialised_bundle
-from dmil_deploy.deploy.embodiments import generic
+from dmil_deploy.embodiments import generic
 
 pytestmark = pytest.mark.server
 

@@ -14,9 +14,9 @@ from dmil_deploy.algo.dmil import LevelParams, hierarchy_actions
 from dmil_deploy.cli import build_parser, config_from_args
 from dmil_deploy.cli_args import build
 from dmil_deploy.data.demos import Demo, demos_to_batch
-from dmil_deploy.deploy.settings import AdaptSettings, InputError
 from dmil_deploy.envs import synthetic
 from dmil_deploy.eval.fewshot import EvalConfig
+from dmil_deploy.settings import AdaptSettings, InputError
 from dmil_deploy.train.checkpoint import load_checkpoint
 from dmil_deploy.train.trainer import Trainer
 

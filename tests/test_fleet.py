@@ -31,7 +31,7 @@ from server_harness import (
 from dmil_deploy.algo.config import make_config
 from dmil_deploy.client import ActClient, ActResult, HTTPError, open_session
 from dmil_deploy.deploy.bundle import initialised_bundle
-from dmil_deploy.deploy.embodiments import PANDA_ROBOSUITE
+from dmil_deploy.embodiments import PANDA_ROBOSUITE
 from dmil_deploy.fleet import fleet, owners
 from dmil_deploy.protocol import owner_key, server_key
 

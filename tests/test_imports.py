@@ -12,7 +12,7 @@ from server_harness import TOKEN, ServerProcess
 
 from dmil_deploy.algo.config import make_config
 from dmil_deploy.deploy.bundle import initialised_bundle
-from dmil_deploy.deploy.embodiments import SAWYER_METAWORLD
+from dmil_deploy.embodiments import SAWYER_METAWORLD
 
 pytestmark = pytest.mark.server
 
@@ -20,7 +20,7 @@ TRAINING_SIDE = (
     "dmil_deploy.envs",
     "dmil_deploy.train",
     "dmil_deploy.eval",
-    "dmil_deploy.data.collect",
+    "dmil_deploy.envs.collect",
     "metaworld",
     "robosuite",
     "mujoco",

@@ -9,8 +9,11 @@ import pytest
 
 pytest.importorskip("gymnasium_robotics")
 
+from gymnasium_robotics.envs.franka_kitchen.kitchen_env import OBS_ELEMENT_INDICES
+
 from dmil_deploy.envs.kitchen.adapter import KitchenAdapter, stages
-from dmil_deploy.envs.kitchen.experts import OBS_ELEMENT_INDICES, SUBTASK_EXPERTS, Jitter, SequenceExpert
+from dmil_deploy.envs.kitchen.experts import SUBTASK_EXPERTS, SequenceExpert
+from dmil_deploy.envs.kitchen.subtask import Jitter
 from dmil_deploy.envs.kitchen.suites import (
     ORDERS,
     SUBTASKS,
@@ -202,7 +205,7 @@ def test_an_object_no_training_demonstration_moves_stays_within_the_limits(adapt
     microwave demonstration; with the default floor (sensor noise only) it would be refused."""
     from dmil_deploy.data.demos import Normalizer
     from dmil_deploy.deploy.bundle import obs_limits_of
-    from dmil_deploy.deploy.embodiments import FRANKA_KITCHEN
+    from dmil_deploy.embodiments import FRANKA_KITCHEN
 
     def demo(task: str) -> np.ndarray:
         ad = adapters(task)

@@ -7,9 +7,9 @@ import sys
 import numpy as np
 import pytest
 
-from dmil_deploy.data.collect import CollectConfig, collect
 from dmil_deploy.data.demos import Demo
 from dmil_deploy.data.format import load_split, read_task_file, write_task_file
+from dmil_deploy.envs.collect import CollectConfig, collect
 from dmil_deploy.envs.metaworld.adapter import MetaworldAdapter, suite_tasks
 from dmil_deploy.envs.rollout import SEED_BASE, SEED_RANGE, expert_demos
 

@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from dmil_deploy.deploy.adaptation import check_obs_range
 from dmil_deploy.deploy.bundle import load_bundle, obs_limits_of
-from dmil_deploy.deploy.embodiments import EMBODIMENTS, parse_key
-from dmil_deploy.deploy.runtime import check_obs_range
+from dmil_deploy.embodiments import EMBODIMENTS, parse_key
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = sorted(p for p in (ROOT / "bundles").iterdir() if (p / "spec.json").is_file())
@@ -44,11 +44,11 @@ def test_an_ordinary_lift_demonstration_the_old_limits_refused_is_admitted() -> 
     """Few-shot seed block 40 of Lift (held out of the Panda bundle): the expert turns the cube a little more than
     the training cubes were (object_b_quat[0] = -0.028, the old limits stopped at -0.0239)."""
     pytest.importorskip("robosuite")
-    from dmil_deploy.data.collect import make_adapter
+    from dmil_deploy.envs.registry import simulator
     from dmil_deploy.envs.rollout import fewshot_demos
 
     bundle = load_bundle(ROOT / "bundles" / "panda")
-    adapter = make_adapter("robosuite", "Lift")
+    adapter = simulator("robosuite").make_adapter("Lift")
     try:
         demo = fewshot_demos(adapter, 1, block=40)[0]
     finally:

@@ -26,7 +26,7 @@ from server_harness import TOKEN, ServerProcess, http
 
 from dmil_deploy.algo.config import make_config
 from dmil_deploy.deploy.bundle import initialised_bundle
-from dmil_deploy.deploy.embodiments import generic
+from dmil_deploy.embodiments import generic
 
 pytestmark = pytest.mark.server
 

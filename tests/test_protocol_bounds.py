@@ -15,7 +15,7 @@ from server_harness import ServerProcess, act_ok
 from dmil_deploy.algo.config import make_config
 from dmil_deploy.client import open_session
 from dmil_deploy.deploy.bundle import initialised_bundle
-from dmil_deploy.deploy.embodiments import generic
+from dmil_deploy.embodiments import generic
 from dmil_deploy.protocol import (
     MAX_ATTACHMENT_BYTES,
     MAX_ATTACHMENT_DEPTH,

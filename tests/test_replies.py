@@ -16,7 +16,7 @@ from server_harness import ServerProcess, connected, free_port, raw_act, servers
 
 from dmil_deploy.client import ActClient, NoServer, open_session
 from dmil_deploy.deploy.bundle import load_bundle
-from dmil_deploy.deploy.runtime import base_policy
+from dmil_deploy.deploy.hierarchy_policy import meta_trained_policy
 from dmil_deploy.protocol import (
     act_key,
     act_reply_mac,
@@ -97,7 +97,7 @@ def test_a_forged_reply_is_dropped_and_counted(server, bundle_path, mode) -> Non
         assert wait_until(lambda: forger.known_to(session)), "the forger's queryables never reached the client"
         client = ActClient(session, robot, timeout=0.5, reply_key=key)
         assert client.spec["hold_action"] == spec["hold_action"]  # the forged spec (hold 0.9) was not taken
-        expected = base_policy(load_bundle(bundle_path))
+        expected = meta_trained_policy(load_bundle(bundle_path))
         for i in range(40):
             obs = OBS[i % len(OBS)]
             r = client.act(obs)
@@ -266,7 +266,7 @@ def test_the_access_control_list_refuses_a_rogue_queryable(bundle_path, tmp_path
         robot = open_session(config_file=cfg["arm-1"])
         assert connected(rogue) and wait_until(lambda: bool(servers_seen(robot)))  # the rogue's queryable declared
         client = ActClient(robot, "arm-1", timeout=0.5, unsigned=True)
-        expected = base_policy(load_bundle(bundle_path))
+        expected = meta_trained_policy(load_bundle(bundle_path))
         for obs in OBS:
             r = client.act(obs)
             assert r.fresh and r.version == 0

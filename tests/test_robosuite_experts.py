@@ -7,9 +7,9 @@ import pytest
 
 pytest.importorskip("robosuite")
 
-from dmil_deploy.deploy.embodiments import PANDA_ROBOSUITE
+from dmil_deploy.embodiments import PANDA_ROBOSUITE
+from dmil_deploy.envs.geometry import quat_xyzw_to_mat
 from dmil_deploy.envs.robosuite.adapter import OBS_DIM, TASKS, RobosuiteAdapter
-from dmil_deploy.envs.robosuite.rotations import quat_xyzw_to_mat
 from dmil_deploy.envs.rollout import ExpertPolicy, run_episode
 
 pytestmark = pytest.mark.sim

@@ -31,9 +31,11 @@ from server_harness import ServerProcess, act_err, act_ok, http, multipart, npz_
 
 from dmil_deploy.algo.config import make_config
 from dmil_deploy.client import open_session
+from dmil_deploy.deploy.adaptation import adapt
 from dmil_deploy.deploy.bundle import initialised_bundle, load_bundle
-from dmil_deploy.deploy.embodiments import PANDA_ROBOSUITE, generic
-from dmil_deploy.deploy.runtime import AdaptSettings, InputError, adapt, base_policy
+from dmil_deploy.deploy.hierarchy_policy import meta_trained_policy
+from dmil_deploy.embodiments import PANDA_ROBOSUITE, generic
+from dmil_deploy.settings import AdaptSettings, InputError
 
 pytestmark = [pytest.mark.server, pytest.mark.sim]
 
@@ -78,10 +80,10 @@ def assert_unchanged(
 @pytest.fixture(scope="module")
 def mw_demo():
     """One real Meta-world demonstration of door-unlock-v3 (an ML45 meta-test task), by the scripted expert."""
-    from dmil_deploy.data.collect import make_adapter
+    from dmil_deploy.envs.registry import simulator
     from dmil_deploy.envs.rollout import expert_demos
 
-    adapter = make_adapter("metaworld", "door-unlock-v3")
+    adapter = simulator("metaworld").make_adapter("door-unlock-v3")
     demos, _, _ = expert_demos(adapter, range(123, 124), 1, 0.1, 10)
     adapter.close()
     assert len(demos) == 1 and len(demos[0]) >= 50
@@ -218,7 +220,7 @@ def test_b_acts_are_finite_and_in_bounds_for_every_finite_observation(mw_server,
 @pytest.mark.parametrize("path", [ML45, PANDA, KITCHEN])
 def test_b_property_every_backend_acts_finitely_on_random_finite_observations(path) -> None:
     bundle = load_bundle(path)
-    policies = [base_policy(bundle, backend) for backend in ("numpy", "onnxruntime", "torch")]
+    policies = [meta_trained_policy(bundle, backend) for backend in ("numpy", "onnxruntime", "torch")]
     finite32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
 
     @settings(max_examples=70, deadline=None, suppress_health_check=[HealthCheck.too_slow])

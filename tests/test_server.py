@@ -27,9 +27,10 @@ from server_harness import (
 )
 
 from dmil_deploy.client import PREFIX, ActClient, HTTPError, NoServer, ServerClient, error_reply_reason, open_session
+from dmil_deploy.deploy.adaptation import adapt
 from dmil_deploy.deploy.bundle import load_bundle
-from dmil_deploy.deploy.runtime import AdaptSettings, adapt
 from dmil_deploy.envs import synthetic
+from dmil_deploy.settings import AdaptSettings
 
 pytestmark = pytest.mark.server
 

@@ -15,7 +15,7 @@ from server_harness import TOKEN, ServerProcess, wait_until
 from dmil_deploy.algo.config import make_config
 from dmil_deploy.client import ActClient, open_session
 from dmil_deploy.deploy.bundle import initialised_bundle
-from dmil_deploy.deploy.embodiments import FRANKA_KITCHEN, PANDA_ROBOSUITE, SAWYER_METAWORLD, EmbodimentMismatch
+from dmil_deploy.embodiments import FRANKA_KITCHEN, PANDA_ROBOSUITE, SAWYER_METAWORLD, EmbodimentMismatch
 
 pytestmark = [pytest.mark.server, pytest.mark.sim]
 

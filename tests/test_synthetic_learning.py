@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from dmil_deploy.envs import synthetic
+from dmil_deploy.eval import synthetic as synthetic_eval
 from dmil_deploy.train.trainer import Trainer
 
 
@@ -27,7 +28,7 @@ def trained():
 @pytest.mark.outcome
 def test_one_shot_adaptation_on_held_out_tasks(trained) -> None:
     model, norm, cfg = trained
-    results = synthetic.evaluate_few_shot(model, norm, cfg, synthetic.test_tasks(), shots=1, queries=5, seed=100)
+    results = synthetic_eval.evaluate_few_shot(model, norm, cfg, synthetic.test_tasks(), shots=1, queries=5, seed=100)
     before = np.mean([r.loss_before for r in results])
     after = np.mean([r.loss_after for r in results])
     agreement = [r.agreement for r in results]
@@ -45,8 +46,8 @@ def test_held_out_tasks_are_really_new() -> None:
 
 def test_segmentation_agreement_is_relabelling_invariant() -> None:
     true = np.array([0, 0, 1, 1, 2])
-    assert synthetic.segmentation_agreement(np.array([2, 2, 0, 0, 1]), true, 3) == 1.0
-    assert synthetic.segmentation_agreement(np.array([0, 0, 0, 0, 0]), true, 3) == pytest.approx(0.4)
+    assert synthetic_eval.segmentation_agreement(np.array([2, 2, 0, 0, 1]), true, 3) == 1.0
+    assert synthetic_eval.segmentation_agreement(np.array([0, 0, 0, 0, 0]), true, 3) == pytest.approx(0.4)
 
 
 @pytest.mark.outcome
@@ -65,7 +66,7 @@ def test_continuity_loss_lowers_switch_rate() -> None:
     rates = {}
     for coef in (0.0, 1.0):
         adapt_cfg = dataclasses.replace(cfg, continuity=coef, adapt=dataclasses.replace(cfg.adapt, steps=100))
-        results = synthetic.evaluate_few_shot(model, trainer.norm, adapt_cfg, synthetic.test_tasks(), noise=0.03)
+        results = synthetic_eval.evaluate_few_shot(model, trainer.norm, adapt_cfg, synthetic.test_tasks(), noise=0.03)
         rates[coef] = float(np.mean([r.switch_rate for r in results]))
     assert rates[1.0] < 0.85 * rates[0.0], rates
 

@@ -6,8 +6,8 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
-from dmil_deploy.cli_args import option
-from dmil_deploy.deploy.settings import AdaptSettings
+from dmil_deploy.options import option
+from dmil_deploy.settings import AdaptSettings
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from dmil_deploy.algo.batch import Batch, TaskBatches
-from dmil_deploy.deploy.settings import InputError
+from dmil_deploy.settings import InputError
 
 if TYPE_CHECKING:
     pass

@@ -74,28 +74,6 @@ def load_split(root: str | Path, split: str = "train", tasks: list[str] | None =
     return {p.stem: read_task_file(p) for p in files}
 
 
-def task_split(manifest: dict, split_of: str | None = None) -> dict[str, list[str]]:
-    """The collected tasks' split ({"train": [...], "test": [...]}): the manifest's, or that of the suite `split_of`
-    of the data's simulator, which must be a subset of the collected tasks (one Kitchen collection serves the four
-    Kitchen splits)."""
-    if not split_of:
-        return manifest.get("split", {})
-    from dmil_deploy.envs.registry import simulator
-
-    env = manifest.get("env")
-    if not env:
-        raise ValueError(f"--split-of {split_of}: the data's manifest names no simulator")
-    split = simulator(env).suite_tasks(split_of)
-    collected = set(manifest.get("tasks", {}))
-    missing = [t for tasks in split.values() for t in tasks if t not in collected]
-    if missing:
-        raise ValueError(
-            f"suite {split_of!r} needs tasks this data does not hold: {missing} (collect them: "
-            f"`dmil collect {env} --suite {split_of}`)"
-        )
-    return split
-
-
 def read_manifest(root: str | Path) -> dict:
     path = Path(root) / "manifest.json"
     return json.loads(path.read_text()) if path.is_file() else {}

@@ -1,2 +1,2 @@
-"""What runs on the robot computer: bundles (read and write), the inference graph, the embodiments, the adaptation
-runtime and the adapted policy that acts."""
+"""What the policy server runs (torch; not the robot computer): bundles (read and write), the inference graph,
+test-time adaptation and its report, and the hierarchy policy that acts."""

@@ -34,16 +34,9 @@ from dmil_deploy.algo.config import TrainConfig
 from dmil_deploy.algo.dmil import LevelParams
 from dmil_deploy.algo.networks import Hierarchy
 from dmil_deploy.data.demos import Normalizer
-from dmil_deploy.deploy.embodiments import (
-    EMBODIMENTS,
-    SLOT_KINDS,
-    Embodiment,
-    EmbodimentMismatch,
-    check_spec,
-    parse_key,
-)
 from dmil_deploy.deploy.graph import Limits
-from dmil_deploy.deploy.settings import ADAPT_LEVELS
+from dmil_deploy.embodiments import EMBODIMENTS, SLOT_KINDS, Embodiment, EmbodimentMismatch, check_spec, parse_key
+from dmil_deploy.settings import ADAPT_LEVELS
 
 FORMAT = "dmil-bundle/1"
 FILES = ("spec.json", "weights.safetensors", "hierarchy.onnx")

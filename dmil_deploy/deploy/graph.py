@@ -5,7 +5,7 @@ widened by a margin, `Bundle.limits`), so the normalised input of every layer is
 value a robot sends; inside the limits the clamp is the identity. It then folds the normalisation into the first
 and last layers (so a forward pass is exactly the networks' matmuls), runs the high level, picks
 `z = argmax p(z|s)`, runs every skill in one batched matmul, gathers skill z's action and clips it to the action
-bounds. It is what `hierarchy.onnx` contains, and the torch backend of the runtime.
+bounds. It is what `hierarchy.onnx` contains, and the torch backend of `HierarchyPolicy`.
 """
 
 from __future__ import annotations

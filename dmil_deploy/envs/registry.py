@@ -14,7 +14,7 @@ class Simulator:
     description: str
     module: str  # holds `suite_tasks(suite)` and the adapter class
     adapter: str
-    embodiment: str  # the name of its robot's embodiment (deploy/embodiments.py), which bundles record
+    embodiment: str  # the name of its robot's embodiment (embodiments.py), which bundles record
 
     def _module(self):
         return importlib.import_module(self.module)
@@ -67,3 +67,23 @@ def simulator(name: str) -> Simulator:
     if name not in SIMULATORS:
         raise ValueError(f"unknown simulator {name!r}; choose one of {sorted(SIMULATORS)}")
     return SIMULATORS[name]
+
+
+def task_split(manifest: dict, split_of: str | None = None) -> dict[str, list[str]]:
+    """The collected tasks' split ({"train": [...], "test": [...]}): the manifest's, or that of the suite `split_of`
+    of the data's simulator, which must be a subset of the collected tasks (one Kitchen collection serves the four
+    Kitchen splits)."""
+    if not split_of:
+        return manifest.get("split", {})
+    env = manifest.get("env")
+    if not env:
+        raise ValueError(f"--split-of {split_of}: the data's manifest names no simulator")
+    split = simulator(env).suite_tasks(split_of)
+    collected = set(manifest.get("tasks", {}))
+    missing = [t for tasks in split.values() for t in tasks if t not in collected]
+    if missing:
+        raise ValueError(
+            f"suite {split_of!r} needs tasks this data does not hold: {missing} (collect them: "
+            f"`dmil collect {env} --suite {split_of}`)"
+        )
+    return split

@@ -15,8 +15,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from dmil_deploy.base_policy import BasePolicy
 from dmil_deploy.envs.base import EnvAdapter
+from dmil_deploy.policy_interface import Policy
 
 SEED_BASE = {"train": 0, "fewshot": 1_000_000, "eval": 2_000_000}
 SEED_RANGE = 1_000_000
@@ -70,7 +70,7 @@ class ExpertPolicy:
 
 def run_episode(
     adapter: EnvAdapter,
-    policy: BasePolicy,
+    policy: Policy,
     seed: int,
     max_steps: int | None = None,
     noise: float | None = None,

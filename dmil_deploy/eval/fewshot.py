@@ -1,7 +1,7 @@
 """`dmil evaluate`: the paper's few-shot protocol on Meta-world.
 
 For each task of a split and each k in `shots`: draw k demonstrations from the task's few-shot file (seeds from the
-few-shot range), adapt (the runtime's `adapt`, the same function the server calls), then roll out `episodes`
+few-shot range), adapt (`deploy.adaptation.adapt`, the same function the server calls), then roll out `episodes`
 evaluation episodes on fresh variations (seeds from the evaluation range), up to `max_steps` steps; an episode
 succeeds if `info["success"]` is ever true. Success within 300 steps (the authors' limit) is recorded as well.
 Each (task, k) runs in its own worker process.
@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from dmil_deploy.data.collect import make_adapter
-from dmil_deploy.deploy.settings import AdaptSettings, adapt_option
+from dmil_deploy.envs.registry import simulator
 from dmil_deploy.envs.rollout import Episode, eval_seed, run_episode
+from dmil_deploy.settings import AdaptSettings, adapt_option
 
 AUTHORS_LIMIT = 300
 SPLIT_OF_HELP = (
@@ -89,14 +89,14 @@ def eval_job(args: tuple) -> dict:
 
     torch.set_num_threads(1)
     from dmil_deploy.data.format import read_task_file
-    from dmil_deploy.deploy.runtime import adapt
+    from dmil_deploy.deploy.adaptation import adapt
     from dmil_deploy.train.export import bundle_from_checkpoint
 
     bundle = bundle_from_checkpoint(checkpoint)
     demos = choose_demos(read_task_file(Path(data) / "fewshot" / f"{task}.npz"), k, cfg.draw, task)
     settings = replace(cfg.adapt, seed=cfg.draw if cfg.adapt.seed is None else cfg.adapt.seed)
     policy = adapt(bundle, demos, settings, backend="numpy")
-    adapter = make_adapter(env, task)
+    adapter = simulator(env).make_adapter(task)
     start = time.perf_counter()
     episodes = [episode_row(run_episode(adapter, policy, eval_seed(i), cfg.max_steps)) for i in range(cfg.episodes)]
     adapter.close()
@@ -118,7 +118,8 @@ def few_shot_plan(
 ) -> tuple[dict, list[str], list[tuple[str, str]], list[int]]:
     """The collected suite's manifest, the chosen splits, their (split, task) pairs and the k values (lists, or the
     comma-separated strings of configs recorded before). split_of: another suite's split of the same data."""
-    from dmil_deploy.data.format import read_manifest, task_split
+    from dmil_deploy.data.format import read_manifest
+    from dmil_deploy.envs.registry import task_split
 
     manifest = read_manifest(data)
     if not manifest:

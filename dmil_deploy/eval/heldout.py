@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from dmil_deploy.deploy.settings import AdaptSettings, adapt_option
 from dmil_deploy.eval.fewshot import SPLIT_OF_HELP
+from dmil_deploy.settings import AdaptSettings, adapt_option
 
 
 @dataclass
@@ -46,7 +46,8 @@ def action_mse(policy, demos: list, normalizer) -> float:
 
 def heldout(checkpoint: str | Path, data: str | Path, cfg: HeldoutConfig, progress: bool = True) -> dict:
     from dmil_deploy.data.format import read_task_file
-    from dmil_deploy.deploy.runtime import adapt, base_policy
+    from dmil_deploy.deploy.adaptation import adapt
+    from dmil_deploy.deploy.hierarchy_policy import meta_trained_policy
     from dmil_deploy.eval.fewshot import choose_demos, few_shot_plan
     from dmil_deploy.train.export import bundle_from_checkpoint
 
@@ -62,7 +63,7 @@ def heldout(checkpoint: str | Path, data: str | Path, cfg: HeldoutConfig, progre
                 rest = [d for d in demos if not any(d is c for c in chosen)]
                 settings = replace(cfg.adapt, seed=draw if cfg.adapt.seed is None else cfg.adapt.seed)
                 # k = 0: unadapted. act_batch runs the batched torch graph whatever the backend
-                policy = adapt(bundle, chosen, settings, backend="torch") if k else base_policy(bundle)
+                policy = adapt(bundle, chosen, settings, backend="torch") if k else meta_trained_policy(bundle)
                 errors.append(action_mse(policy, rest, bundle.normalizer))
             rows.append({"task": task, "split": split, "k": k, "mse": float(np.mean(errors)), "per_draw": errors})
     summary = {

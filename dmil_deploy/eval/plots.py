@@ -40,7 +40,7 @@ def plot_skill_probabilities(checkpoint: str | Path, data: str | Path, tasks: li
     import torch
 
     from dmil_deploy.data.format import read_manifest, read_task_file
-    from dmil_deploy.deploy.runtime import adapt
+    from dmil_deploy.deploy.adaptation import adapt
     from dmil_deploy.envs.registry import SIMULATORS
     from dmil_deploy.train.export import bundle_from_checkpoint
 

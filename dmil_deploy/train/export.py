@@ -9,7 +9,7 @@ from typing import Any
 from dmil_deploy.algo.dmil import LevelParams
 from dmil_deploy.algo.networks import Hierarchy
 from dmil_deploy.deploy.bundle import Bundle, BundleError, build_spec, bundle_from_parts, code_version, write_bundle
-from dmil_deploy.deploy.embodiments import EMBODIMENTS, generic, parse_key
+from dmil_deploy.embodiments import EMBODIMENTS, generic, parse_key
 from dmil_deploy.envs.registry import EMBODIMENT_OF
 from dmil_deploy.train.checkpoint import load_checkpoint
 

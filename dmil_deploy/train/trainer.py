@@ -17,7 +17,7 @@ from dmil_deploy.algo.config import TrainConfig
 from dmil_deploy.algo.dmil import meta_step, skill_assignment, switch_rate
 from dmil_deploy.algo.networks import Hierarchy
 from dmil_deploy.data.demos import Demo, Normalizer, TaskSampler
-from dmil_deploy.deploy.embodiments import min_obs_std_of
+from dmil_deploy.embodiments import min_obs_std_of
 from dmil_deploy.train.checkpoint import (
     Checkpoint,
     bounds_from_data,

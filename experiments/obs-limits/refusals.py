@@ -25,9 +25,9 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np
 
 from dmil_deploy.data.format import read_task_file, write_task_file
+from dmil_deploy.deploy.adaptation import check_obs_range
 from dmil_deploy.deploy.bundle import Bundle, load_bundle
-from dmil_deploy.deploy.runtime import check_obs_range
-from dmil_deploy.deploy.settings import InputError
+from dmil_deploy.settings import InputError
 
 ROOT = Path(__file__).resolve().parents[2]
 BUNDLES = ["metaworld-ml45", "metaworld-ml10", "panda", "kitchen"]
@@ -36,13 +36,13 @@ ENV_OF = {"sawyer-metaworld": "metaworld", "panda-robosuite": "robosuite", "fran
 
 def collect(job: tuple[str, str, int, int, str]) -> str:
     """The first expert demonstration of each of `count` few-shot seed blocks from `first`, cached."""
-    from dmil_deploy.data.collect import make_adapter
+    from dmil_deploy.envs.registry import simulator
     from dmil_deploy.envs.rollout import fewshot_demos
 
     env, task, first, count, cache = job
     path = Path(cache) / env / f"{task.replace(' ', '_')}-{first}-{count}.npz"
     if not path.exists():
-        adapter = make_adapter(env, task)
+        adapter = simulator(env).make_adapter(task)
         demos = [fewshot_demos(adapter, 1, block)[0] for block in range(first, first + count)]
         adapter.close()
         write_task_file(path, demos)
@@ -50,10 +50,10 @@ def collect(job: tuple[str, str, int, int, str]) -> str:
 
 
 def suite_of(bundle: Bundle) -> tuple[str, dict[str, list[str]]]:
-    from dmil_deploy.data.collect import suite_split
+    from dmil_deploy.envs.registry import simulator
 
     env = ENV_OF[bundle.spec["embodiment"].partition("/")[0]]
-    return env, suite_split(env, bundle.spec["provenance"]["suite"])
+    return env, simulator(env).suite_tasks(bundle.spec["provenance"]["suite"])
 
 
 def refusal(bundle: Bundle, obs: np.ndarray) -> str | None:

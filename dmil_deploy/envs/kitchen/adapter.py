@@ -40,7 +40,8 @@ import os
 
 import numpy as np
 
-from dmil_deploy.deploy.embodiments import FRANKA_KITCHEN
+from dmil_deploy.embodiments import FRANKA_KITCHEN
+from dmil_deploy.envs.kitchen.completion import bystanders, goal_distance, is_complete, task_distance
 from dmil_deploy.envs.kitchen.suites import SUBTASKS, parse_task, suite_tasks, task_name
 
 __all__ = ["SUBTASKS", "KitchenAdapter", "parse_task", "stages", "suite_tasks"]
@@ -53,19 +54,22 @@ DISTURB_TOL = 0.05  # rad or m: an object the task does not name counts as distu
 def stages(task: str, observations: np.ndarray) -> list[tuple[int, str]]:
     """(step, sub-task) of each sub-task's first completion along recorded observations, in step order: the first
     step its object's readings (the observation's object_qpos slot) are within BONUS_THRESH of its goal."""
-    from dmil_deploy.envs.kitchen.experts import BONUS_THRESH, goal_distance
-
     object_qpos = np.asarray(observations)[:, FRANKA_KITCHEN.slices["object_qpos"]]
     marks = []
     for name in parse_task(task):
-        done = np.flatnonzero(goal_distance(object_qpos, name) < BONUS_THRESH)
+        done = np.flatnonzero(is_complete(goal_distance(object_qpos, name)))
         if done.size:
             marks.append((int(done[0]), name))
     return sorted(marks)
 
 
 class KitchenAdapter:
-    """One ordered sequence of kitchen sub-tasks, a seeded start per episode, with its scripted expert."""
+    """One ordered sequence of kitchen sub-tasks, a seeded start per episode, with its scripted expert.
+
+    gymnasium-robotics, MuJoCo and the modules that import them (the arm's controller, the experts) are imported
+    when an adapter is built, not with this module (as completion.py loads the env's goal table on first use):
+    MuJoCo picks its GL backend from MUJOCO_GL when first imported, which is set here first, and naming the tasks
+    needs none of them."""
 
     obs_dim = FRANKA_KITCHEN.obs_dim
     act_dim = len(FRANKA_KITCHEN.act_names)
@@ -77,7 +81,7 @@ class KitchenAdapter:
         import gymnasium as gym
         import gymnasium_robotics
 
-        from dmil_deploy.envs.kitchen.experts import ArmController
+        from dmil_deploy.envs.kitchen.control import ArmController
 
         gym.register_envs(gymnasium_robotics)
         self.max_steps = MAX_STEPS
@@ -97,23 +101,14 @@ class KitchenAdapter:
         self.expert = None
         self.steps = 0
         self.first_completion: dict[str, int | None] = {}
-        self.bystanders = self._bystanders()
+        self.bystanders = bystanders(self.subtasks)
         self.start_qpos = self.kitchen.data.qpos.copy()
-
-    def _bystanders(self) -> list[np.ndarray]:
-        """The qpos indices of each object the task does not name: the other sub-tasks' objects, and the knobs
-        (with their burners) no sub-task reads."""
-        from dmil_deploy.envs.kitchen.experts import OBJECT_QPOS, OBS_ELEMENT_INDICES
-
-        named = {int(i) for indices in OBS_ELEMENT_INDICES.values() for i in indices}
-        others = [np.asarray(OBS_ELEMENT_INDICES[n]) for n in SUBTASKS if n not in self.subtasks]
-        unused = sorted(set(range(OBJECT_QPOS.start, OBJECT_QPOS.stop)) - named)
-        return others + [np.array(unused[i : i + 2]) for i in range(0, len(unused), 2)]
 
     # ------------------------------------------------------------------ episode
 
     def reset(self, seed: int) -> np.ndarray:
-        from dmil_deploy.envs.kitchen.experts import Jitter, SequenceExpert
+        from dmil_deploy.envs.kitchen.experts import SequenceExpert
+        from dmil_deploy.envs.kitchen.subtask import Jitter
 
         self.env.reset(seed=seed)
         rng = np.random.default_rng(seed)
@@ -147,10 +142,8 @@ class KitchenAdapter:
         return self._observe(raw), self.completed_in_order == len(self.subtasks)
 
     def _track_completions(self) -> None:
-        from dmil_deploy.envs.kitchen.experts import BONUS_THRESH, task_distance
-
         for name in self.subtasks:
-            if self.first_completion[name] is None and task_distance(self.kitchen.data, name) < BONUS_THRESH:
+            if self.first_completion[name] is None and is_complete(task_distance(self.kitchen.data, name)):
                 self.first_completion[name] = self.steps
 
     @property

@@ -9,7 +9,7 @@ Actions (7-d, in [-1, 1]): [dx dy dz drx dry drz grip]. Position deltas are scal
 rotation deltas (axis-angle, world/base frame) to 0.5 rad per unit; grip +1 closes the fingers, -1 opens them.
 
 Observation (float32, one layout for every task so one network serves the family): the embodiment's
-(`PANDA_ROBOSUITE` in deploy/embodiments.py, version 4), every slot computed here from the simulator:
+(`PANDA_ROBOSUITE` in embodiments.py, version 4), every slot computed here from the simulator:
 
     robot0_joint_pos        the arm's 7 joint angles (rad)
     robot0_eef_pos          the grip site's position (world frame, m)
@@ -40,7 +40,8 @@ in the first observation after a reset in PickPlace and NutAssembly, so they are
 Version 1 of the embodiment (66-d: robosuite's proprio-state with joint velocities and accelerations, then the
 object poses) is what the first Panda bundles were trained on; a bundle that names it is refused.
 
-Success is robosuite's own `_check_success()`. The scripted experts are in `experts.py` (one class per task).
+Success is robosuite's own `_check_success()`. The scripted experts are in experts.py (one class per task, on
+control.py's shared machinery); each reads its task through this adapter as a `Scene` (scene.py).
 """
 
 from __future__ import annotations
@@ -50,9 +51,9 @@ import os
 
 import numpy as np
 
-from dmil_deploy.deploy.embodiments import PANDA_ROBOSUITE
+from dmil_deploy.embodiments import PANDA_ROBOSUITE
+from dmil_deploy.envs.geometry import quat_xyzw_to_mat
 from dmil_deploy.envs.robosuite.experts import EXPERTS
-from dmil_deploy.envs.robosuite.rotations import quat_xyzw_to_mat
 
 TASKS = tuple(EXPERTS)
 
@@ -112,7 +113,8 @@ def _quiet_robosuite() -> None:
 
 
 class RobosuiteAdapter:
-    """One robosuite Panda task, a seeded placement per episode, with its scripted expert."""
+    """One robosuite Panda task, a seeded placement per episode, with its scripted expert (to which it is the
+    expert's `Scene`)."""
 
     obs_keys = OBS_KEYS  # what `_obs` fills, in order
     obs_dim = OBS_DIM

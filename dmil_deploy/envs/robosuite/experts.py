@@ -1,15 +1,6 @@
-"""The scripted experts of the Panda tasks, one class per task (`EXPERTS`), apart from the adapter they read.
+"""The scripted experts of the Panda tasks, one class per task (`EXPERTS`), each a `PandaExpert` (control.py: the
+phases, the P control of the grip site, the top-down pick) reading its task through a `Scene` (scene.py).
 
-Each expert reads the simulator through its adapter (object poses, the grip site) and keeps a phase state machine,
-cleared by `reset()` (the adapter calls it on every episode reset). Every phase ends on a condition the
-observation shows (a position reached, the fingers settled), not on a count of steps the observation cannot
-show: closing ends when both fingers have stopped (closed on the object), opening when they have stopped open.
-A step count remains only as a fallback bound on each phase. They P-control the grip site position,
-`clip(10 * (target - eef))`, and its orientation by the axis-angle error `log(R_target R_site^T)`; the fingers
-close along the x-axis of the grip site (`robot0_eef_quat_site`) and its z-axis is the approach direction. There
-is no integral term: its accumulated error is a state the observation cannot show, and without it single-task BC
-imitated Stack better (0.65 against 0.40 of 20 episodes, docs/results.md) while every expert still solved seeds
-0-49.
 Recipes:
 
     Lift               top-down over the cube (closing yaw along a cube face), descend, close, lift 20 cm
@@ -27,119 +18,23 @@ Recipes:
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, ClassVar
+from typing import ClassVar
 
 import numpy as np
 
-from dmil_deploy.envs.robosuite.rotations import frame, log_rot, quat_xyzw_to_mat, rot_y, top_down, wrap, yaw_of
+from dmil_deploy.envs.geometry import frame, quat_xyzw_to_mat, rot_y, top_down, yaw_of
+from dmil_deploy.envs.robosuite.control import CLOSE, OPEN, PandaExpert
 
-if TYPE_CHECKING:
-    from dmil_deploy.envs.robosuite.adapter import RobosuiteAdapter
-
-POS_GAIN = 10.0
-ROT_GAIN = 2.0
-OPEN, CLOSE = -1.0, 1.0
 NUT_MIN_YAW = np.radians(105.0)
 Q7_SAFE = 2.5  # rad; the Panda's wrist joint stops at +-2.9
 Q7_STOP = 2.75  # rad; the nut's carrying turn stops here
 Q7_PER_YAW = 1.2  # measured: q7 moves ~1.15 rad the other way per rad of top-down hand yaw
-SETTLED = 0.01  # rad/s: both finger joints slower than this have stopped (closed on the object, or fully open)
-GRIP_MIN, GRIP_MAX = 3, 25  # steps a closing or opening phase lasts at least (to start moving) and at most
 STALL = 120  # steps after which a carry that the wrist's limits stop short of its target ends where it is
-
-
-class PandaExpert:
-    """The shared machinery: phases, P control of the grip site, and the top-down pick."""
-
-    def __init__(self, adapter: RobosuiteAdapter) -> None:
-        self.adapter, self.env, self.sim = adapter, adapter.env, adapter.sim
-        self.reset()
-
-    def reset(self) -> None:
-        self.goto(0)
-        self.r: np.ndarray | None = None  # the grasp rotation, chosen once per episode
-        self.hold: np.ndarray | None = None  # the grip site where the hand closed (or opened)
-
-    def action(self) -> np.ndarray:
-        act = self.policy()
-        self.phase_t += 1
-        return np.clip(act, -1.0, 1.0).astype(np.float32)
-
-    def policy(self) -> np.ndarray:
-        raise NotImplementedError
-
-    def goto(self, phase: int) -> None:
-        self.phase, self.phase_t = phase, 0
-
-    def fingers_settled(self) -> bool:
-        """The fingers have stopped moving since this phase began commanding them (the observation's finger
-        velocities show it), or the phase has lasted GRIP_MAX steps."""
-        qvel = self.sim.data.qvel[self.adapter.finger_qvel_addrs]
-        return (self.phase_t >= GRIP_MIN and float(np.abs(qvel).max()) < SETTLED) or self.phase_t >= GRIP_MAX
-
-    def eef(self) -> np.ndarray:
-        return np.array(self.sim.data.site_xpos[self.adapter.site_id])
-
-    def eef_rot(self) -> np.ndarray:
-        return np.array(self.sim.data.site_xmat[self.adapter.site_id]).reshape(3, 3)
-
-    def rot_err(self, r_target: np.ndarray) -> float:
-        return float(np.linalg.norm(log_rot(r_target @ self.eef_rot().T)))
-
-    def act(
-        self, target: np.ndarray, r_target: np.ndarray | None, grip: float, rot_max: float = 1.0, pos_max: float = 1.0
-    ) -> np.ndarray:
-        """P control of the grip site to `target` / `r_target`."""
-        a = np.zeros(7)
-        a[:3] = np.clip(POS_GAIN * (target - self.eef()), -pos_max, pos_max)
-        if r_target is not None:
-            a[3:6] = np.clip(ROT_GAIN * log_rot(r_target @ self.eef_rot().T), -rot_max, rot_max)
-        a[6] = grip
-        return a
-
-    def nearer_twin(self, yaw: float) -> float:
-        """The fingers are symmetric: of `yaw` and `yaw + pi`, the one nearer the hand's current closing yaw."""
-        cur = yaw_of(self.eef_rot())
-        return cur + wrap(yaw - cur, np.pi)
-
-    def grasp_yaw(self, obj_rot: np.ndarray, axis: int, period: float) -> float:
-        """Closing yaw along the object's `axis` (mod `period`) nearest the gripper's current closing yaw (mod pi)."""
-        cur = yaw_of(self.eef_rot())
-        d = wrap(yaw_of(obj_rot, axis) - cur, period)
-        d = wrap(d, np.pi)
-        return cur + d
-
-    def pick(self, obj_pos: np.ndarray, r_grasp: np.ndarray, z_grasp: float, above: float = 0.08) -> np.ndarray | None:
-        """Phases 0-2 of a top-down pick: hover, descend, close. Returns an action, or None once grasped."""
-        eef = self.eef()
-        if self.phase == 0:  # above the object, open, aligned
-            target = np.array([obj_pos[0], obj_pos[1], z_grasp + above])
-            if (
-                np.linalg.norm((target - eef)[:2]) < 0.01
-                and abs(target[2] - eef[2]) < 0.02
-                and self.rot_err(r_grasp) < 0.08
-            ) or self.phase_t > 60:
-                self.goto(1)
-            else:
-                return self.act(target, r_grasp, OPEN)
-        if self.phase == 1:  # straight down
-            target = np.array([obj_pos[0], obj_pos[1], z_grasp])
-            if np.linalg.norm(target - eef) < 0.008 or self.phase_t > 40:
-                self.goto(2)
-                self.hold = eef.copy()
-            else:
-                return self.act(target, r_grasp, OPEN)
-        if self.phase == 2:  # close in place
-            if self.fingers_settled():
-                self.goto(3)
-                return None
-            return self.act(self.hold, r_grasp, CLOSE)
-        return None
 
 
 class LiftExpert(PandaExpert):
     def policy(self) -> np.ndarray:
-        pos, quat = self.adapter.pose(self.adapter.a_id)
+        pos, quat = self.scene.pose(self.scene.a_id)
         if self.r is None:
             self.r = top_down(self.grasp_yaw(quat_xyzw_to_mat(quat), 0, np.pi / 2))
         r = self.r
@@ -155,8 +50,8 @@ class LiftExpert(PandaExpert):
 class StackExpert(PandaExpert):
     def policy(self) -> np.ndarray:
         env = self.env
-        a_pos, a_quat = self.adapter.pose(self.adapter.a_id)
-        b_pos, _ = self.adapter.pose(self.adapter.b_id)
+        a_pos, a_quat = self.scene.pose(self.scene.a_id)
+        b_pos, _ = self.scene.pose(self.scene.b_id)
         if self.r is None:
             yaw = self.grasp_yaw(quat_xyzw_to_mat(a_quat), 0, np.pi / 2)
             to_b = b_pos[:2] - a_pos[:2]
@@ -223,7 +118,7 @@ class PickPlaceExpert(PandaExpert):
     def drop_point(self, height: float = 1.0) -> np.ndarray:
         centre, half = self.quadrant()
         inner = half - self.INSET
-        base = np.array(self.sim.data.body_xpos[self.adapter.base_id])[:2]
+        base = np.array(self.sim.data.body_xpos[self.scene.base_id])[:2]
         return np.array([*np.clip(base, centre - inner, centre + inner), height])
 
     def over_quadrant(self, pos: np.ndarray) -> bool:
@@ -244,7 +139,7 @@ class PickPlaceExpert(PandaExpert):
         return top_down(yaw)
 
     def policy(self) -> np.ndarray:
-        pos, quat = self.adapter.pose(self.adapter.a_id)
+        pos, quat = self.scene.pose(self.scene.a_id)
         axis, period, dz, speed, height = self.GRASP[self.env.objects[self.env.object_id].name]
         if self.r is None:
             self.r = self.grasp_rotation(pos, quat, axis, period)
@@ -282,9 +177,9 @@ class DoorExpert(PandaExpert):
 
     def policy(self) -> np.ndarray:
         env, sim = self.env, self.sim
-        l_pos = np.array(sim.data.body_xpos[self.adapter.a_id])
-        l_rot = np.array(sim.data.body_xmat[self.adapter.a_id]).reshape(3, 3)
-        d_rot = np.array(sim.data.body_xmat[self.adapter.b_id]).reshape(3, 3)
+        l_pos = np.array(sim.data.body_xpos[self.scene.a_id])
+        l_rot = np.array(sim.data.body_xmat[self.scene.a_id]).reshape(3, 3)
+        d_rot = np.array(sim.data.body_xmat[self.scene.b_id]).reshape(3, 3)
         lever = float(sim.data.qpos[env.handle_qpos_addr])
         if self.g is None:
             cands = [frame(np.array([0.0, 0.0, s]), np.array([0.0, 1.0, 0.0])) for s in (-1.0, 1.0)]
@@ -340,7 +235,7 @@ class NutAssemblyExpert(PandaExpert):
         self.lifted = False  # the nut cleared the peg once
 
     def q7(self) -> float:
-        return float(self.sim.data.qpos[self.adapter.q7_addr])
+        return float(self.sim.data.qpos[self.scene.q7_addr])
 
     def plan_turn(self, n_rot: np.ndarray) -> float:
         """The hand's yaw turn while carrying the nut, once grasped.
@@ -362,9 +257,9 @@ class NutAssemblyExpert(PandaExpert):
         return 0.0
 
     def policy(self) -> np.ndarray:
-        n_pos, n_quat = self.adapter.pose(self.adapter.a_id)
+        n_pos, n_quat = self.scene.pose(self.scene.a_id)
         n_rot = quat_xyzw_to_mat(n_quat)
-        peg = np.array(self.sim.data.body_xpos[self.adapter.b_id])
+        peg = np.array(self.sim.data.body_xpos[self.scene.b_id])
         grip = self.HANDLE[self.env.nuts[self.env.nut_id].name]
         handle = n_pos + n_rot @ np.array([grip, 0.0, 0.0])
         if self.r is None:

@@ -1,4 +1,4 @@
-"""Loaded models (bundles) and robots: the server's state, persisted in a state directory.
+"""The registry: loaded models (bundles) and robots, the server's state, persisted in a state directory.
 
     <state>/robots/<robot_id>/robot.json        model, current version, stopped, history, reply key (written
                                                 atomically, readable by the server's user only)
@@ -20,29 +20,25 @@ import re
 import shutil
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
 
 from dmil_deploy.deploy.bundle import Bundle, bundle_from_parts
-from dmil_deploy.deploy.runtime import BACKENDS, AdaptedPolicy, base_policy
+from dmil_deploy.deploy.hierarchy_policy import HierarchyPolicy, meta_trained_policy
 from dmil_deploy.files import atomic_write
 from dmil_deploy.protocol import new_reply_key
+from dmil_deploy.settings import BACKENDS
+from server.errors import ServerError
 from server.robot_json import StateError, read_json_quietly, read_robot_json
 
 ROBOT_ID = re.compile(r"[A-Za-z0-9_-]{1,64}")  # matched with fullmatch (`$` would let a final newline through)
-
-
-class ServerError(Exception):
-    """An error with an HTTP status and a machine-readable code."""
-
-    def __init__(self, status: int, code: str, detail: str) -> None:
-        super().__init__(detail)
-        self.status, self.code, self.detail = status, code, detail
 
 
 @dataclass
@@ -50,7 +46,7 @@ class Active:
     """What a robot is served by, swapped as one reference (atomic under the GIL)."""
 
     version: int
-    policy: AdaptedPolicy
+    policy: HierarchyPolicy
 
 
 @dataclass
@@ -67,6 +63,18 @@ class Robot:
     deleted: bool = False
     lock: threading.Lock = field(default_factory=threading.Lock)  # the adapting claim
     ops: threading.Lock = field(default_factory=threading.Lock)  # one lifecycle operation at a time
+
+    @contextmanager
+    def adapting_claim(self) -> Iterator[None]:
+        """One adaptation of this robot at a time: a second one while the first runs is refused (409 adapting)."""
+        with self.lock:
+            if self.adapting:
+                raise ServerError(409, "adapting", f"robot {self.robot_id!r} is already adapting; one at a time")
+            self.adapting = True
+        try:
+            yield
+        finally:
+            self.adapting = False
 
     @property
     def state(self) -> str:
@@ -96,7 +104,7 @@ class Registry:
         self, models: dict[str, Bundle], state_dir: str | Path, keep_versions: int = 5, backend: str = "numpy"
     ) -> None:
         self.models = models
-        self.base = {name: base_policy(b, backend) for name, b in models.items()}
+        self.base = {name: meta_trained_policy(b, backend) for name, b in models.items()}
         self.state_dir = Path(state_dir)
         self.keep_versions = max(1, keep_versions)
         self.robots: dict[str, Robot] = {}
@@ -117,11 +125,18 @@ class Registry:
         return name
 
     def model_for(self, robot_id: str, name: Any) -> str:
-        """The model a request about this robot means: the one named, else the robot's own, else the only one."""
+        """The model a request about this robot means: the one named, else the robot's own, else the only one. A
+        registered robot stays bound to its model: naming another is refused (409 bound_to_other_model)."""
         robot = self.robots.get(robot_id)
         if name is None and robot is not None and robot.model is not None:
             return robot.model
-        return self.model(name)
+        resolved = self.model(name)
+        if robot is not None and robot.model is not None and robot.model != resolved:
+            raise ServerError(
+                409, "bound_to_other_model",
+                f"robot {robot_id!r} is bound to model {robot.model!r}, not {resolved!r}; delete it to rebind",
+            )  # fmt: skip
+        return resolved
 
     def robot(self, robot_id: str) -> Robot:
         check_robot_id(robot_id)
@@ -138,17 +153,12 @@ class Registry:
     def register(self, robot_id: str, model: str | None) -> tuple[Robot, bool]:
         """Bind a robot to a model (the binding persists). Returns (robot, created)."""
         check_robot_id(robot_id)
-        name = self.model(model)
         with self.lock:
             robot = self.robots.get(robot_id)
             if robot is not None:
                 usable(robot)
-                if model is not None and robot.model != name:
-                    raise ServerError(
-                        409,
-                        "bound_to_other_model",
-                        f"robot {robot_id!r} is bound to model {robot.model!r}; delete it to rebind",
-                    )
+            name = self.model_for(robot_id, model)
+            if robot is not None:
                 return robot, False
             robot = Robot(robot_id, name, Active(0, self.base[name]))
             self._dir(robot_id).mkdir(exist_ok=True)
@@ -156,13 +166,13 @@ class Registry:
             self.robots[robot_id] = robot
             return robot, True
 
-    def install(self, robot: Robot, policy: AdaptedPolicy, report: dict[str, Any]) -> int:
-        """Persist the adapted weights, then switch the robot to them."""
+    def install(self, robot: Robot, policy: HierarchyPolicy, weights: bytes, report: dict[str, Any]) -> int:
+        """Persist the adapted weights (`weights`: the policy's parameters as safetensors bytes, written as they
+        came from the adaptation), then switch the robot to them."""
         with robot.ops:
             self._alive(robot)
             version = max([h["version"] for h in robot.history], default=0) + 1
-            tensors = policy.params.flat()
-            atomic_write(self._dir(robot.robot_id) / f"v{version}.safetensors", lambda p: save_file(tensors, str(p)))
+            atomic_write(self._dir(robot.robot_id) / f"v{version}.safetensors", lambda p: p.write_bytes(weights))
             # the backend is kept, so that a restart serves this version bit for bit as it was served
             entry = {"version": version, "created": time.time(), "backend": policy.backend, "report": report}
             self._commit(robot, history=[*robot.history, entry], active=Active(version, policy))
@@ -252,7 +262,7 @@ class Registry:
         for v in drop:
             (self._dir(robot.robot_id) / f"v{v}.safetensors").unlink(missing_ok=True)
 
-    def _policy(self, robot_id: str, model: str, version: int, history: list[dict] | None = None) -> AdaptedPolicy:
+    def _policy(self, robot_id: str, model: str, version: int, history: list[dict] | None = None) -> HierarchyPolicy:
         """The policy of a robot's version, checked (raises StateError saying why it cannot be served), on the
         backend it was installed with when the history says which."""
         if version == 0:
@@ -265,7 +275,7 @@ class Registry:
         bundle = self.models[model]
         try:
             adapted = bundle_from_parts(bundle.spec, load_file(str(path)))
-            return AdaptedPolicy(bundle, adapted.params, backend=backend)
+            return HierarchyPolicy(bundle, adapted.params, backend=backend)
         except (SafetensorError, OSError, ValueError) as err:  # BundleError and InputError are ValueErrors
             raise StateError(f"{path.name} cannot be served with model {model!r}: {err}") from err
 

@@ -11,7 +11,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from dmil_deploy.cli_args import option
+from dmil_deploy.options import option
 
 BACKENDS = ("numpy", "onnxruntime", "torch")  # how an adapted policy computes actions (a server setting)
 # AdaptSettings.levels -> (adapt the high level, adapt the sub-skills); None: the variant's, as the spec records.

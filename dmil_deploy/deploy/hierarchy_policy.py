@@ -1,7 +1,7 @@
-"""The adapted hierarchy, ready to act: `AdaptedPolicy` (the bundle's base hierarchy, or one that `runtime.adapt`
-returned). Every observation is validated and clamped to the bundle's observation limits, the fastest of three
-backends (numpy, onnxruntime, torch; chosen by a quick measurement) computes the action, and an action that is
-not finite is never returned.
+"""A hierarchy ready to act: `HierarchyPolicy`, the bundle's meta-trained hierarchy (`meta_trained_policy`) or one
+that `deploy.adaptation.adapt` returned. Every observation is validated and clamped to the bundle's observation
+limits, the fastest of three backends (numpy, onnxruntime, torch; chosen by a quick measurement) computes the
+action, and an action that is not finite is never returned.
 """
 
 from __future__ import annotations
@@ -11,22 +11,20 @@ import datetime as dt
 import math
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from dmil_deploy.algo.dmil import LevelParams
+from dmil_deploy.deploy.adaptation_report import AdaptationReport
 from dmil_deploy.deploy.bundle import Bundle, code_version, write_bundle
 from dmil_deploy.deploy.graph import InferenceHierarchy, folded_layers
-from dmil_deploy.deploy.settings import BACKENDS, InputError, check_backend
-
-if TYPE_CHECKING:
-    from dmil_deploy.deploy.runtime import AdaptationReport
+from dmil_deploy.settings import BACKENDS, InputError, check_backend
 
 
-class AdaptedPolicy:
-    """The adapted hierarchy (or the bundle's base hierarchy when `report` is None), ready to act."""
+class HierarchyPolicy:
+    """A hierarchy with these parameters, ready to act: adapted (with the `report` of its adaptation) or the
+    bundle's meta-trained one (`report` None)."""
 
     def __init__(
         self, bundle: Bundle, params: LevelParams, report: AdaptationReport | None = None, backend: str = "auto"
@@ -176,6 +174,6 @@ class AdaptedPolicy:
         return write_bundle(out, spec, self.bundle.model, self.params)
 
 
-def base_policy(bundle: Bundle, backend: str = "auto") -> AdaptedPolicy:
+def meta_trained_policy(bundle: Bundle, backend: str = "auto") -> HierarchyPolicy:
     """The bundle's meta-trained hierarchy, unadapted (what a robot gets before its first /adapt)."""
-    return AdaptedPolicy(bundle, bundle.params, None, backend)
+    return HierarchyPolicy(bundle, bundle.params, None, backend)

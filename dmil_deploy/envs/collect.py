@@ -23,7 +23,7 @@ from pathlib import Path
 
 from dmil_deploy.data.demos import Demo, Normalizer
 from dmil_deploy.data.format import read_task_file, write_task_file
-from dmil_deploy.deploy.embodiments import EMBODIMENTS, min_obs_std_of
+from dmil_deploy.embodiments import EMBODIMENTS, min_obs_std_of
 from dmil_deploy.envs.registry import simulator
 from dmil_deploy.envs.rollout import DEMO_NOISE, DEMO_TRIM, SEED_BASE, SEED_BLOCK, SEED_RANGE, expert_demos
 
@@ -68,18 +68,10 @@ class Chunk:
         return root / ".chunks" / self.split / self.task / f"{self.index:04d}.npz"
 
 
-def make_adapter(env: str, task: str):
-    return simulator(env).make_adapter(task)
-
-
-def suite_split(env: str, suite: str) -> dict[str, list[str]]:
-    return simulator(env).suite_tasks(suite)
-
-
 def run_chunk(args: tuple[Chunk, str, float, int]) -> dict:
     chunk, root, noise, trim = args
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    adapter = make_adapter(chunk.env, chunk.task)
+    adapter = simulator(chunk.env).make_adapter(chunk.task)
     demos, attempts, steps = expert_demos(adapter, chunk.seeds, chunk.count, noise, trim)
     adapter.close()
     if len(demos) < chunk.count:
@@ -104,7 +96,7 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict:
     from tqdm import tqdm  # here, not at the top: the simulated arms import this module on a robot computer
 
     root = Path(cfg.out)
-    split = suite_split(cfg.env, cfg.suite)
+    split = simulator(cfg.env).suite_tasks(cfg.suite)
     tasks = split["train"] + split["test"]
     chunks = plan_chunks(cfg, tasks)
     todo = [c for c in chunks if not Path(str(c.path(root)) + ".json").is_file()]
@@ -180,7 +172,7 @@ def merge_chunks(cfg: CollectConfig, root: Path, chunks: list[Chunk], split: dic
 
 
 def _adapter_info(env: str, task: str) -> dict:
-    adapter = make_adapter(env, task)
+    adapter = simulator(env).make_adapter(task)
     info = {
         "act_low": adapter.act_low.tolist(),
         "act_high": adapter.act_high.tolist(),

@@ -1,9 +1,9 @@
-"""The on-device adaptation runtime: `adapt(bundle, demonstrations, settings) -> AdaptedPolicy`.
+"""Test-time adaptation: `adapt(bundle, demonstrations, settings) -> HierarchyPolicy`.
 
 Here: the checks of a demonstration (`as_demo`, `validate_demos`), and `adapt` itself, the library's test-time
 inner loop (`dmil.adapt_params`: HI then LI on the demonstrations, the same code meta-training's inner loop runs),
-whose result is checked before it is returned. Its settings are `deploy.settings.AdaptSettings`; the policy that
-acts is `deploy.policy.AdaptedPolicy` (both re-exported here).
+whose result is checked before it is returned. Its settings are `dmil_deploy.settings.AdaptSettings`, its report
+`deploy.adaptation_report.AdaptationReport`; the policy that acts is `deploy.hierarchy_policy.HierarchyPolicy`.
 """
 
 from __future__ import annotations
@@ -12,7 +12,6 @@ import hashlib
 import math
 import time
 import warnings
-from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -22,14 +21,10 @@ from dmil_deploy.algo import dmil
 from dmil_deploy.algo.config import LossConfig
 from dmil_deploy.algo.dmil import LevelParams
 from dmil_deploy.data.demos import Demo, demos_to_batch
+from dmil_deploy.deploy.adaptation_report import AdaptationReport
 from dmil_deploy.deploy.bundle import OBS_MARGIN_STD, Bundle
-from dmil_deploy.deploy.policy import AdaptedPolicy, base_policy
-from dmil_deploy.deploy.settings import ADAPT_LEVELS, BACKENDS, AdaptSettings, InputError, check_backend
-
-__all__ = [
-    "BACKENDS", "AdaptSettings", "AdaptationReport", "AdaptedPolicy", "InputError", "adapt", "as_demo", "as_demos",
-    "base_policy", "clips_actions", "validate_demos",
-]  # fmt: skip
+from dmil_deploy.deploy.hierarchy_policy import HierarchyPolicy
+from dmil_deploy.settings import ADAPT_LEVELS, AdaptSettings, InputError, check_backend
 
 # The bound on each test-time step's gradient norm (per level). Ordinary adaptations stay below it, so they are
 # bit-identical to unbounded ones; demonstrations at the edge of the observation limits diverge without it
@@ -39,30 +34,6 @@ MAX_GRAD_NORM = 500.0
 # diverged. Over the evaluation draws after/before is at most 0.79 on the training tasks and 1.32 on the others (a
 # re-assignment of states between skills can raise it); an adaptation that blows up exceeds it (docs/bundle.md).
 DIVERGED_LOSS_RATIO = 10.0
-
-
-@dataclass
-class AdaptationReport:
-    steps: int
-    lr: float
-    seed: int
-    demos: int
-    demo_steps: int
-    high_loss_before: float
-    high_loss_after: float
-    low_loss_before: float
-    low_loss_after: float
-    skill_usage: list[float]
-    switch_rate: float
-    wall_time_s: float
-    demo_digest: str
-    clipped_actions: int = 0
-    levels: str = "variant"  # which levels were adapted: the variant's choice, or "both" / "high" / "low"
-    # observation dimensions (names) where the demonstrations left the training range (within the limits)
-    outside_training_range: list[str] = field(default_factory=list)
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -209,13 +180,25 @@ def _losses(bundle: Bundle, params: LevelParams, batch, losses: LossConfig) -> t
 
 def adapt(
     bundle: Bundle, demonstrations: list, settings: AdaptSettings | None = None, backend: str = "auto"
-) -> AdaptedPolicy:
+) -> HierarchyPolicy:
     """HI then LI on one (or a few) demonstrations. Deterministic for a given seed. Bad input raises InputError
     before any work, and nothing about the bundle changes. The result is checked before it is returned: an
     adaptation that diverged (non-finite weights, losses or actions) raises InputError("diverged"). `backend`:
     how the adapted policy computes actions (auto: the fastest, measured)."""
     settings = (settings or AdaptSettings()).check()
     check_backend(backend)
+    demos, clipped = validate_demos(bundle, as_demos(demonstrations), clips_actions(bundle, settings))
+    params, report = adapt_validated(bundle, demos, settings, clipped)
+    return checked_policy(bundle, params, report, demos, backend)
+
+
+def adapt_validated(
+    bundle: Bundle, demos: list[Demo], settings: AdaptSettings, clipped: int = 0
+) -> tuple[LevelParams, AdaptationReport]:
+    """The adaptation itself, on demonstrations that `validate_demos` has checked (and clipped `clipped` action
+    values of): the adapted parameters and the report, checked for divergence (non-finite weights or losses, a loss
+    that rose). The server validates a request's demonstrations once, then runs this in its adaptation worker."""
+    settings = settings.check()
     defaults = bundle.spec["adaptation"]
     steps = int(defaults["steps"] if settings.steps is None else settings.steps)
     lr = float(defaults["lr"] if settings.lr is None else settings.lr)
@@ -226,7 +209,6 @@ def adapt(
         adapt_low = bool(defaults.get("adapt_low", bundle.config.adapt_low))
     else:
         adapt_high, adapt_low = ADAPT_LEVELS[settings.levels]
-    demos, clipped = validate_demos(bundle, as_demos(demonstrations), clips_actions(bundle, settings))
     # Everything adaptation reads comes from the spec's adaptation section; the training config (provenance) is
     # the fallback for bundles written before a value was recorded there.
     temperature = defaults.get("soft_temperature", bundle.config.soft_temperature)
@@ -258,7 +240,14 @@ def adapt(
         outside_training_range=outside_training_range(bundle, demos),
     )
     check_converged(before, after, (report.switch_rate, *report.skill_usage))
-    policy = AdaptedPolicy(bundle, lam, report, backend=backend)
+    return lam, report
+
+
+def checked_policy(
+    bundle: Bundle, params: LevelParams, report: AdaptationReport, demos: list[Demo], backend: str
+) -> HierarchyPolicy:
+    """The policy that will act, checked on the demonstrations' states (finite actions, InputError otherwise)."""
+    policy = HierarchyPolicy(bundle, params, report, backend=backend)
     policy.check_on(np.concatenate([d.observations for d in demos]))
     return policy
 

@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# "One demonstration is enough": the data and the validation runs, by section. Every run trains with one thread;
+# at most two run at a time on a 2-core machine. Validation tasks are TRAINING tasks, fixed before the first run
+# (README.md here); no section evaluates a meta-test task.
+# Usage: experiments/one-demo/run.sh SECTION...   sections: data reference
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+export OMP_NUM_THREADS=1
+DMIL=.venv/bin/dmil
+OUT=experiments/one-demo/results
+# ML45's validation tasks: sorted training tasks 0, 9, 18, 27, 36 (none is an ML10 meta-test task)
+ML45_VAL="assembly-v3 dial-turn-v3 handle-press-side-v3 pick-place-wall-v3 reach-wall-v3"
+ML10_VAL="basketball-v3 drawer-close-v3 push-v3"
+
+dev_tasks() {  # the suite's training tasks less its validation tasks
+  .venv/bin/python -c "import json, sys; m = json.load(open('$1/manifest.json')); val = set(sys.argv[1:]); \
+print(' '.join(t for t in m['split']['train'] if t not in val))" $2
+}
+
+data() {
+  $DMIL collect metaworld --suite ML10 --out data/ML10 --workers 1
+  $DMIL collect metaworld --suite ML45 --out data/ML45 --workers 1
+}
+reference() {  # the shipped ML45 recipe (scripts/reproduce-metaworld.sh ml45), on the development tasks only
+  # shellcheck disable=SC2046
+  $DMIL train --data data/ML45 --out runs/one-demo/ml45-dev-reference --tasks $(dev_tasks data/ML45 "$ML45_VAL") \
+    --steps 5000 --inner-lr 0.05 --outer-lr 1e-3 --adapt-lr 0.05 --adapt-steps 50 --checkpoint-every 100 \
+    --log-every 25
+}
+
+for section in "$@"; do "$section"; done
