@@ -34,11 +34,9 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-from server_harness import ServerProcess, free_port
-
 from dmil_deploy.client import open_session
 from dmil_deploy.protocol import act_key, query_mac, verify
+from server.launch import ServerProcess, free_port
 
 OBS_DIM, ACT_DIM, PERIOD, DEADLINE = 39, 4, 0.010, 0.010
 

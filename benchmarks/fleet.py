@@ -17,8 +17,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import secrets
 import signal
-import sys
 import tempfile
 import threading
 import time
@@ -27,10 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-from server_harness import RouterProcess, fleet_server
-
 from dmil_deploy.client import ActClient, open_session
+from server.launch import RouterProcess, fleet_server
 
 DEADLINE = 0.100
 ROBOTS = ("arm-a", "arm-b")  # on server 1 and server 2
@@ -89,7 +87,8 @@ def main() -> None:
         root = Path(tmp)
         bundle = make_bundle(root)
         router = RouterProcess(root)
-        servers = [fleet_server([bundle], root / name, router, name) for name in ("s1", "s2")]
+        token = secrets.token_hex(16)
+        servers = [fleet_server([bundle], root / name, router, name, token=token) for name in ("s1", "s2")]
         sessions, robot_a = [], None
         try:
             for s in servers:

@@ -141,7 +141,7 @@ SAWYER_METAWORLD = Embodiment(
 
 PANDA_ROBOSUITE = Embodiment(
     name="panda-robosuite",
-    # robosuite 1.5 Panda, OSC_POSE, made for imitation (docs/results.md, the Panda diagnosis): the arm's joint
+    # robosuite 1.5 Panda, OSC_POSE, made for imitation (docs/results/panda.md, the Panda diagnosis): the arm's joint
     # angles, the grip site's pose (its rotation matrix: a quaternion of the top-down hand flips sign), the fingers,
     # then per object slot its pose and its position and rotation relative to the grip site (the rotation shows the
     # turn a grasp needs, which policies failed to read from the two absolute orientations; envs/robosuite/adapter.py
@@ -178,35 +178,6 @@ PANDA_ROBOSUITE = Embodiment(
     ),
 )
 
-# Retired: the first Panda layout (robosuite's 50-d proprio-state, then the object slots), which bundles named
-# "panda-robosuite" before embodiments had versions. Kept to read the data collected with it; bundles naming it
-# are refused.
-PANDA_ROBOSUITE_V1 = Embodiment(
-    name="panda-robosuite",
-    obs_keys=(
-        ("robot0_joint_pos", 7),
-        ("robot0_joint_pos_cos", 7),
-        ("robot0_joint_pos_sin", 7),
-        ("robot0_joint_vel", 7),
-        ("robot0_joint_acc", 7),
-        ("robot0_eef_pos", 3),
-        ("robot0_eef_quat", 4),
-        ("robot0_eef_quat_site", 4),
-        ("robot0_gripper_qpos", 2),
-        ("robot0_gripper_qvel", 2),
-        ("object_a_pos", 3),
-        ("object_a_quat", 4),
-        ("object_b_pos", 3),
-        ("object_b_quat", 4),
-        ("articulation", 2),
-    ),
-    act_names=PANDA_ROBOSUITE.act_names,
-    motion_channels=PANDA_ROBOSUITE.motion_channels,
-    gripper_channels=PANDA_ROBOSUITE.gripper_channels,
-    hold_action=PANDA_ROBOSUITE.hold_action,
-    version=1,
-)
-
 FRANKA_KITCHEN = Embodiment(
     name="franka-kitchen",
     # gymnasium-robotics FrankaKitchen-v1, its 59-d `observation` as it is (no goal, no task information): the 9
@@ -221,7 +192,7 @@ FRANKA_KITCHEN = Embodiment(
     gripper_channels=(),
     hold_action=(0.0,) * 9,
     # Each Kitchen split leaves one object unmoved in training; the objects that move have stds of 0.02-0.47
-    # (positions) and 0.03-0.14 (velocities) over the 36 training orders (scripts/kitchen_std_floor.py).
+    # (positions) and 0.03-0.14 (velocities) over the 36 training orders (experiments/kitchen-std-floor/measure.py).
     obs_std_floor=(("object_qpos", 0.1), ("object_qvel", 0.5)),
 )
 

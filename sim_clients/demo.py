@@ -7,15 +7,12 @@ from __future__ import annotations
 import argparse
 import os
 import secrets
-import signal
-import socket
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
-from dmil_deploy.client import ServerClient
+from server.launch import ServerProcess
 
 ROOT = Path(__file__).resolve().parent.parent
 # One arm per simulator: the first shipped bundle of each, with a task it was not trained on.
@@ -24,12 +21,6 @@ ARMS = [
     ("bundles/metaworld-ml10", "metaworld", "drawer-open-v3"),  # an ML10 meta-test task
     ("bundles/panda", "robosuite", "Lift"),  # held out of the Panda family's training tasks
 ]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def main() -> int:
@@ -47,36 +38,15 @@ def main() -> int:
     if not arms:
         print("no shipped bundle found under bundles/ (see README: dmil export)", file=sys.stderr)
         return 1
-    token, http_port, zenoh_port = secrets.token_hex(16), free_port(), free_port()
-    url, zenoh = f"http://127.0.0.1:{http_port}", f"tcp/127.0.0.1:{zenoh_port}"
-    env = {**os.environ, "DMIL_TOKEN": token, "OMP_NUM_THREADS": "1"}
+    token = secrets.token_hex(16)
     with tempfile.TemporaryDirectory(prefix="dmil-demo-") as state:
-        cmd = [
-            sys.executable,
-            "-m",
-            "server.cli",
-            "--host",
-            "127.0.0.1",
-            "--port",
-            str(http_port),
-            "--zenoh-listen",
-            zenoh,
-            "--state-dir",
-            state,
-            "--log-level",
-            "warning",
-        ]
-        for bundle, _, _ in arms:
-            cmd += ["--bundle", str(bundle)]
-        print(f"starting dmil-server on {url} (Zenoh {zenoh}) with {[b.name for b, _, _ in arms]}")
-        server = subprocess.Popen(cmd, env=env)
+        print(f"starting dmil-server with {[b.name for b, _, _ in arms]}")
+        server = ServerProcess([str(b) for b, _, _ in arms], Path(state) / "state", token=token)
+        url, zenoh = server.url, server.zenoh_endpoint
+        env = {**os.environ, "DMIL_TOKEN": token, "OMP_NUM_THREADS": "1"}
         try:
-            client = ServerClient(url, token)
-            deadline = time.monotonic() + 90
-            while not client.ready():
-                if server.poll() is not None or time.monotonic() > deadline:
-                    raise RuntimeError("dmil-server did not come up")
-                time.sleep(0.3)
+            server.wait_ready(timeout=90)
+            print(f"dmil-server is up on {url} (Zenoh {zenoh})")
             results = []
             for bundle, sim, task in arms:
                 spec_name = bundle.name
@@ -115,12 +85,11 @@ def main() -> int:
         except KeyboardInterrupt:
             print("interrupted", file=sys.stderr)
             return 130
+        except (RuntimeError, TimeoutError) as err:  # the server did not come up: its log says why
+            print(f"dmil-server failed: {err}", file=sys.stderr)
+            return 1
         finally:
-            server.send_signal(signal.SIGTERM)
-            try:
-                server.wait(20)
-            except subprocess.TimeoutExpired:
-                server.kill()
+            server.stop()
             print("dmil-server stopped")
 
 

@@ -2,15 +2,19 @@ import os
 import sys
 from pathlib import Path
 
+# The suite's thread setting (server_harness.suite_threads checks it), before numpy or torch is loaded: both read
+# OMP_NUM_THREADS when they load, and every process a test starts inherits it.
+os.environ["OMP_NUM_THREADS"] = os.environ.get("DMIL_TEST_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).parent))  # the test harness module
-
-from server_harness import SUITE_THREADS
-
-os.environ["OMP_NUM_THREADS"] = str(SUITE_THREADS)  # every process a test starts inherits it; torch reads it
 
 import pytest
 import torch
+from server_harness import SUITE_THREADS, ServerProcess
+from serving import ML45, PANDA, tiny_demo
 
+from dmil_deploy.algo.config import make_config
+from dmil_deploy.deploy.bundle import initialised_bundle
+from dmil_deploy.embodiments import generic
 from dmil_deploy.envs import synthetic
 from dmil_deploy.train.export import export_checkpoint
 from dmil_deploy.train.trainer import Trainer
@@ -44,3 +48,44 @@ def synthetic_bundle(tmp_path_factory):
         return built[key]
 
     return build
+
+
+# ---------------------------------------------------------------------------------------------------- served bundles
+# The servers and bundles of the server-safety tests (test_demo_poisoning, test_finite_actions, test_state_files,
+# test_lifecycle_races, test_malformed_requests, test_request_limits): module-scoped, one per module that asks.
+
+
+@pytest.fixture(scope="module")
+def mw_demo():
+    """One real Meta-world demonstration of door-unlock-v3 (an ML45 meta-test task), by the scripted expert."""
+    from dmil_deploy.envs.registry import simulator
+    from dmil_deploy.envs.rollout import expert_demos
+
+    adapter = simulator("metaworld").make_adapter("door-unlock-v3")
+    demos, _, _ = expert_demos(adapter, range(123, 124), 1, 0.1, 10)
+    adapter.close()
+    assert len(demos) == 1 and len(demos[0]) >= 50
+    return demos[0]
+
+
+@pytest.fixture(scope="module")
+def mw_server(tmp_path_factory):
+    state = tmp_path_factory.mktemp("safety-mw")
+    srv = ServerProcess([ML45, PANDA], state / "s").wait_ready()
+    yield srv
+    srv.stop()
+
+
+@pytest.fixture(scope="module")
+def tiny_bundle(tmp_path_factory) -> str:
+    cfg = make_config("synthetic", hidden=16, depth=2, adapt={"steps": 20, "lr": 0.05})
+    return str(initialised_bundle(tmp_path_factory.mktemp("tiny") / "tiny", cfg, generic(3, 2), obs_bound=1.0))
+
+
+@pytest.fixture(scope="module")
+def tiny_server(tiny_bundle, tmp_path_factory):
+    state = tmp_path_factory.mktemp("safety-tiny") / "s"
+    srv = ServerProcess([tiny_bundle], state, extra=["--max-body-mb", "1", "--body-timeout-s", "1"]).wait_ready()
+    srv.client.adapt("bystander", [tiny_demo(9)])
+    yield srv
+    srv.stop()

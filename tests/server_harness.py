@@ -1,4 +1,5 @@
-"""Start real `dmil-server` processes on 127.0.0.1 for tests (real uvicorn, real Zenoh), and stop them."""
+"""What the tests share: the suite's thread setting, waits for a condition, the package's server launcher
+(server/launch.py) with the suite's defaults, and requests written by hand (raw Zenoh queries, raw HTTP)."""
 
 from __future__ import annotations
 
@@ -6,23 +7,18 @@ import io
 import json
 import os
 import re
-import signal
 import socket
-import subprocess
-import sys
 import time
 import urllib.error
 import urllib.request
 from pathlib import Path
-from typing import IO
 
 import numpy as np
 
-from dmil_deploy.client import ServerClient
-from sim_clients.demo import free_port  # one helper for the demo, the tests and the benchmarks
+from server import launch
+from server.launch import RouterProcess, child_env
 
 TOKEN = "test-token-123"
-REPO = Path(__file__).resolve().parents[1]
 
 
 def suite_threads() -> int:
@@ -64,119 +60,20 @@ def connected(session, timeout: float = 10.0) -> bool:
 
 
 def repo_env() -> dict[str, str]:
-    """The environment of a process started by a test: the suite's thread count, and this checkout's packages first
-    (not an installed copy's)."""
-    path = os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))
-    return {**os.environ, "OMP_NUM_THREADS": str(SUITE_THREADS), "PYTHONPATH": path}
+    """The environment of a process a test starts: the suite's thread count, this checkout's packages first."""
+    return child_env(SUITE_THREADS)
 
 
-class LoggedProcess:
-    """A child process whose output goes to a log file: read it, stop the process."""
+class ServerProcess(launch.ServerProcess):
+    """The package's launcher with the suite's defaults: the test token and the suite's thread count."""
 
-    proc: subprocess.Popen
-    log: IO[str]
-
-    def output(self) -> str:
-        if not self.log.closed:
-            self.log.flush()
-        return Path(self.log.name).read_text()[-3000:]
-
-    def stop(self, sig: int = signal.SIGTERM, timeout: float = 20.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout)
-        self.log.close()
-        return self.proc.returncode
-
-
-class ServerProcess(LoggedProcess):
-    def __init__(
-        self,
-        bundles: list[str],
-        state_dir: Path,
-        extra: list[str] | None = None,
-        token: str | None = TOKEN,
-        zenoh_port: int | None = None,
-    ) -> None:
-        self.http_port = free_port()
-        self.zenoh_port = zenoh_port or free_port()
-        self.url = f"http://127.0.0.1:{self.http_port}"
-        self.zenoh_endpoint = f"tcp/127.0.0.1:{self.zenoh_port}"
-        args = [
-            sys.executable,
-            "-m",
-            "server.cli",
-            "--host",
-            "127.0.0.1",
-            "--port",
-            str(self.http_port),
-            "--state-dir",
-            str(state_dir),
-            "--log-level",
-            "warning",
-            "--adapt-threads",
-            str(SUITE_THREADS),
-        ]
-        for b in bundles:
-            args += ["--bundle", b]
-        if not any(a.startswith(("--zenoh-config", "--zenoh-connect")) for a in extra or []):
-            args += ["--zenoh-listen", self.zenoh_endpoint]
-        args += extra or []
-        env = repo_env()
-        env.pop("DMIL_TOKEN", None)
-        if token:
-            env["DMIL_TOKEN"] = token
-        self.args, self.env, self.state_dir = args, env, state_dir
-        self.log = open(state_dir.parent / f"server-{self.http_port}.log", "w")  # noqa: SIM115
-        self.proc = subprocess.Popen(args, stdout=self.log, stderr=subprocess.STDOUT, env=env, cwd=REPO)
-        self.client = ServerClient(self.url, token=token)
-
-    def restart(self) -> ServerProcess:
-        """Stop (gracefully) and start again with the same arguments, ports and state directory."""
-        assert self.stop() in (0, -signal.SIGTERM), self.output()
-        return self.start().wait_ready()
-
-    def start(self) -> ServerProcess:
-        """Start the stopped server again with the same arguments, ports and state directory (not yet ready)."""
-        self.log = open(self.log.name, "a")  # noqa: SIM115
-        self.proc = subprocess.Popen(self.args, stdout=self.log, stderr=subprocess.STDOUT, env=self.env, cwd=REPO)
-        return self
-
-    def wait_ready(self, timeout: float = 60.0) -> ServerProcess:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"dmil-server exited with {self.proc.returncode}: {self.output()}")
-            if self.client.ready():
-                return self
-            time.sleep(0.2)
-        raise TimeoutError(f"dmil-server not ready in {timeout} s: {self.output()}")
-
-
-class RouterProcess(LoggedProcess):
-    """A real `dmil-router` (`python -m dmil_deploy.router`) listening on a free port of 127.0.0.1, or as a Zenoh
-    config file says (then `endpoint` is the one the file listens on)."""
-
-    def __init__(self, log_dir: Path, config: Path | None = None, endpoint: str | None = None) -> None:
-        self.endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
-        self.log = open(log_dir / "router.log", "w")  # noqa: SIM115
-        where = ["--config", str(config)] if config else ["--listen", self.endpoint]
-        args = [sys.executable, "-m", "dmil_deploy.router", *where]
-        self.proc = subprocess.Popen(args, stdout=self.log, stderr=subprocess.STDOUT, env=repo_env(), cwd=REPO)
-        deadline = time.monotonic() + 30.0
-        while "listening on" not in self.output():
-            if self.proc.poll() is not None or time.monotonic() > deadline:
-                self.stop()
-                raise RuntimeError(f"dmil-router did not start: {self.output()}")
-            time.sleep(0.05)
+    def __init__(self, bundles: list[str], state_dir: Path, extra: list[str] | None = None,
+                 token: str | None = TOKEN, zenoh_port: int | None = None) -> None:  # fmt: skip
+        super().__init__(bundles, state_dir, extra, token, zenoh_port, threads=SUITE_THREADS)
 
 
 def fleet_server(bundles: list[str], state_dir: Path, router: RouterProcess, server_id: str) -> ServerProcess:
-    """A dmil-server of a fleet: a Zenoh client of the router, named `server_id` (not yet ready)."""
+    """A dmil-server of a fleet (a Zenoh client of the router, named `server_id`) with the suite's defaults."""
     extra = ["--server-id", server_id, "--zenoh-mode", "client", "--zenoh-connect", router.endpoint]
     return ServerProcess(bundles, state_dir, extra=extra)
 

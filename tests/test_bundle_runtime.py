@@ -20,7 +20,7 @@ from dmil_deploy.data.demos import Demo, demos_to_batch
 from dmil_deploy.deploy.adaptation import adapt
 from dmil_deploy.deploy.bundle import BundleError, initialised_bundle, load_bundle
 from dmil_deploy.deploy.hierarchy_policy import meta_trained_policy
-from dmil_deploy.embodiments import FRANKA_KITCHEN, PANDA_ROBOSUITE, PANDA_ROBOSUITE_V1
+from dmil_deploy.embodiments import FRANKA_KITCHEN, PANDA_ROBOSUITE
 from dmil_deploy.envs import synthetic
 from dmil_deploy.settings import AdaptSettings, InputError
 from dmil_deploy.train.export import export_checkpoint
@@ -171,7 +171,8 @@ def test_initialised_bundle_loads_and_says_it_is_untrained(tmp_path) -> None:
 def test_a_bundle_for_another_layout_of_its_embodiment_is_refused(tmp_path) -> None:
     """A bundle with the old Panda layout (unversioned, as bundles were written before) is refused by the loader and
     by the server, naming both versions; one naming the current version with other obs_keys names the slot."""
-    old = PANDA_ROBOSUITE_V1
+    first = (("robot0_proprio-state", 50), ("object_a_pose", 7), ("object_b_pose", 7), ("articulation", 2))
+    old = replace(PANDA_ROBOSUITE, version=1, obs_keys=first, obs_kinds=())  # the first Panda bundles: 66-d
     path = initialised_bundle(tmp_path / "panda-v1", make_config("cpu", hidden=16, depth=1), old)
     spec = json.loads((path / "spec.json").read_text())
     (path / "spec.json").write_text(json.dumps({**spec, "embodiment": "panda-robosuite"}))

@@ -16,17 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from server_harness import (
-    REPO,
-    RouterProcess,
-    ServerProcess,
-    connected,
-    fleet_server,
-    free_port,
-    post,
-    repo_env,
-    wait_until,
-)
+from server_harness import ServerProcess, connected, fleet_server, post, repo_env, wait_until
 
 from dmil_deploy.algo.config import make_config
 from dmil_deploy.client import ActClient, ActResult, HTTPError, open_session
@@ -34,6 +24,7 @@ from dmil_deploy.deploy.bundle import initialised_bundle
 from dmil_deploy.embodiments import PANDA_ROBOSUITE
 from dmil_deploy.fleet import fleet, owners
 from dmil_deploy.protocol import owner_key, server_key
+from server.launch import REPO, RouterProcess, free_port
 
 pytestmark = pytest.mark.server
 

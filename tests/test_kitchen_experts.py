@@ -27,7 +27,8 @@ from dmil_deploy.envs.rollout import ExpertPolicy, run_episode
 
 pytestmark = pytest.mark.sim
 
-EXPERT_SEEDS = (0, 1)  # every sub-task alone solved seeds 0-9 clean when measured (scripts/kitchen_expert_check.py)
+# every sub-task alone solved seeds 0-9 clean when measured (experiments/kitchen-experts/check.py)
+EXPERT_SEEDS = (0, 1)
 SEQUENCE = "microwave,kettle,light-switch,slide-cabinet"  # D4RL's kitchen-complete order
 
 

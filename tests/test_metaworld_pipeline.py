@@ -161,7 +161,8 @@ def test_train_and_evaluate_commands(suite, tmp_path) -> None:
         assert all(SEED_BASE["eval"] <= e["seed"] < SEED_BASE["eval"] + SEED_RANGE for e in row["episodes"])
         assert len(row["demo_seeds"]) == row["k"] and row["adaptation"]["steps"] == 3
     assert "code_version" in result and result["train_seconds"] > 0
-    # The test-time schedule can be overridden per evaluation (the schedule study in docs/results.md) and is recorded.
+    # The test-time schedule can be overridden per evaluation (the schedule study in docs/results/metaworld.md)
+    # and is recorded.
     ev = subprocess.run(
         [*dmil, "evaluate", str(ckpt), "--data", str(root), "--out", str(tmp_path / "override.json"), "--episodes",
          "1", "--shots", "1", "--max-steps", "20", "--workers", "1", "--adapt-steps", "1", "--adapt-lr", "0.02"],

@@ -3,7 +3,7 @@
 expert demonstration of a held-out task that the old limits refused is admitted.
 
 The refusal rates of every shipped bundle over 30 expert demonstrations of each of its tasks are measured by
-experiments/obs-limits/refusals.py (docs/bundle.md); the poisonings stay refused (tests/test_safety.py)."""
+experiments/obs-limits/refusals.py (docs/bundle.md); the poisonings stay refused (tests/test_demo_poisoning.py)."""
 
 from __future__ import annotations
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from server_harness import ServerProcess, connected, free_port, raw_act, servers_seen, wait_until
+from server_harness import ServerProcess, connected, raw_act, servers_seen, wait_until
 
 from dmil_deploy.client import ActClient, NoServer, open_session
 from dmil_deploy.deploy.bundle import load_bundle
@@ -26,6 +26,7 @@ from dmil_deploy.protocol import (
     verify,
     zenoh_config,
 )
+from server.launch import free_port
 
 pytestmark = pytest.mark.server
 

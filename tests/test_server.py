@@ -16,7 +16,6 @@ from server_harness import (
     ServerProcess,
     act_err,
     act_ok,
-    free_port,
     multipart,
     npz_bytes,
     post,
@@ -31,6 +30,7 @@ from dmil_deploy.deploy.adaptation import adapt
 from dmil_deploy.deploy.bundle import load_bundle
 from dmil_deploy.envs import synthetic
 from dmil_deploy.settings import AdaptSettings
+from server.launch import free_port
 
 pytestmark = pytest.mark.server
 

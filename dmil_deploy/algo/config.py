@@ -183,7 +183,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # The paper's sizes (appendix hyper-parameter table): a GPU job.
     "paper": {"hidden": 512, "depth": 3, "trajs_per_batch": 16, "inner_steps": 3, "inner_lr": 5e-4, "outer_lr": 1e-4},
     # Sized for a 2-core CPU: ~0.38 s per meta-step with 2 threads (benchmarks/meta_step.py), so 3000 steps on
-    # ML10 are ~19 min. The inner/outer/adaptation learning rates are the ones docs/results.md reports.
+    # ML10 are ~19 min. The inner/outer/adaptation learning rates are the ones docs/results/metaworld.md reports.
     "cpu": {
         "hidden": 256,
         "depth": 3,

@@ -1,4 +1,5 @@
-"""Pictures for docs/results.md: training curves, and sub-skill probabilities along time before/after adaptation."""
+"""Pictures for the results pages (docs/results/): training curves, and sub-skill probabilities along time
+before/after adaptation."""
 
 from __future__ import annotations
 

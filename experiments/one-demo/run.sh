@@ -21,7 +21,7 @@ data() {
   $DMIL collect metaworld --suite ML10 --out data/ML10 --workers 1
   $DMIL collect metaworld --suite ML45 --out data/ML45 --workers 1
 }
-reference() {  # the shipped ML45 recipe (scripts/reproduce-metaworld.sh ml45), on the development tasks only
+reference() {  # the shipped ML45 recipe (experiments/metaworld/reproduce.sh ml45), on the development tasks only
   # shellcheck disable=SC2046
   $DMIL train --data data/ML45 --out runs/one-demo/ml45-dev-reference --tasks $(dev_tasks data/ML45 "$ML45_VAL") \
     --steps 5000 --inner-lr 0.05 --outer-lr 1e-3 --adapt-lr 0.05 --adapt-steps 50 --checkpoint-every 100 \

@@ -64,7 +64,7 @@ def parse_task(task: str) -> tuple[str, ...]:
 def expert_can_do(order: tuple[str, ...]) -> bool:
     """False for the orders our scripted experts cannot complete: the hinge cabinet before the top burner. The
     opened right door hangs over the top-burner knob's approach (its lower edge is 6 cm above the knob) and the
-    hand catches on it (measured: 0 of 4 seeds in each such order, scripts/kitchen_expert_check.py)."""
+    hand catches on it (measured: 0 of 4 seeds in each such order, experiments/kitchen-experts/check.py)."""
     return not (
         "hinge cabinet" in order and "top burner" in order and order.index("hinge cabinet") < order.index("top burner")
     )

@@ -63,7 +63,7 @@ HOLD = np.array(PANDA_ROBOSUITE.hold_action)
 # The Panda families for meta-training. Panda9 holds out two tasks made of the training tasks' sub-skills but not
 # among them: Lift (reach, top-down grasp, lift: the first half of every pick) and PickPlaceCereal (pick and place
 # into a bin quadrant, as three training objects do, with a new object shape and quadrant). The round nut trains:
-# the square nut is the family's weakest imitation (docs/results.md), so holding out its twin would measure that.
+# the square nut is the family's weakest imitation (docs/results/panda.md), so holding out its twin would measure that.
 SUITES = {
     "Panda5": {"train": ["Stack", "PickPlaceCan", "Door", "NutAssemblySquare"], "test": ["Lift"]},
     "Panda9": {
@@ -214,7 +214,7 @@ class RobosuiteAdapter:
         site_rot = values["robot0_eef_rot"].reshape(3, 3)
         pose_a = self.pose(self.a_id)
         # A task without an object B repeats object A there: zeros would put B's height far outside the range
-        # every training task with a B shows (a post-hoc probe on Lift: docs/results.md).
+        # every training task with a B shows (a post-hoc probe on Lift: docs/results/panda.md).
         for slot, (pos, quat) in (("a", pose_a), ("b", self._pose_b() or pose_a)):
             values[f"object_{slot}_pos"], values[f"object_{slot}_quat"] = pos, quat
             values[f"object_{slot}_to_eef_pos"] = eef - pos

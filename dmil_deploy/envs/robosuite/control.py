@@ -9,7 +9,7 @@ have stopped open. A step count remains only as a fallback bound on each phase. 
 position, `clip(10 * (target - eef))`, and its orientation by the axis-angle error `log(R_target R_site^T)`; the
 fingers close along the x-axis of the grip site (`robot0_eef_quat_site`) and its z-axis is the approach direction.
 There is no integral term: its accumulated error is a state the observation cannot show, and without it single-task
-BC imitated Stack better (0.65 against 0.40 of 20 episodes, docs/results.md) while every expert still solved seeds
+BC imitated Stack better (0.65 against 0.40 of 20 episodes, docs/results/panda.md) while every expert still solved seeds
 0-49.
 """
 

@@ -9,19 +9,16 @@ digest; per act reply the action's float32 bytes, the version and the skill) as 
 from __future__ import annotations
 
 import json
-import os
 import secrets
-import socket
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
-from dmil_deploy.client import ActClient, ServerClient, open_session
+from dmil_deploy.client import ActClient, open_session
 from dmil_deploy.data.format import load_split
+from server.launch import ServerProcess
 
 ROOT = Path(__file__).resolve().parents[3]
 TASK = "drawer-open-v3"
@@ -29,30 +26,14 @@ REPORT_KEYS = ("steps", "lr", "seed", "demos", "demo_steps", "high_loss_before",
                "low_loss_before", "low_loss_after", "skill_usage", "switch_rate", "demo_digest")  # fmt: skip
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def trace(data: str) -> dict:
     demo = load_split(data, "fewshot", [TASK])[TASK][0]
-    token, http_port, zenoh_port = secrets.token_hex(16), free_port(), free_port()
-    env = {**os.environ, "DMIL_TOKEN": token, "OMP_NUM_THREADS": "1"}
     with tempfile.TemporaryDirectory() as state:
-        cmd = [sys.executable, "-m", "server.cli", "--host", "127.0.0.1", "--port", str(http_port), "--state-dir",
-               state, "--bundle", str(ROOT / "bundles" / "metaworld-ml10"), "--zenoh-listen",
-               f"tcp/127.0.0.1:{zenoh_port}", "--log-level", "warning"]  # fmt: skip
-        server = subprocess.Popen(cmd, env=env, cwd=ROOT)
+        bundle = str(ROOT / "bundles" / "metaworld-ml10")
+        server = ServerProcess([bundle], Path(state) / "s", token=secrets.token_hex(16))
         try:
-            http = ServerClient(f"http://127.0.0.1:{http_port}", token)
-            deadline = time.monotonic() + 60
-            while not http.ready():
-                if server.poll() is not None or time.monotonic() > deadline:
-                    raise RuntimeError("dmil-server did not start")
-                time.sleep(0.2)
-            result = http.adapt("arm-trace", [demo])
-            session = open_session([f"tcp/127.0.0.1:{zenoh_port}"])
+            result = server.wait_ready().client.adapt("arm-trace", [demo])
+            session = open_session([server.zenoh_endpoint])
             client = ActClient(session, "arm-trace", timeout=2.0, reply_key=result["reply_key"])
             acts = []
             for obs in demo.observations[:60]:
@@ -63,8 +44,7 @@ def trace(data: str) -> dict:
             client.close()
             session.close()
         finally:
-            server.terminate()
-            server.wait(20)
+            server.stop()
     report = {k: result["report"][k] for k in REPORT_KEYS}
     return {"task": TASK, "version": result["version"], "report": report, "acts": acts}
 

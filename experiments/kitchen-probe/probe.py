@@ -2,7 +2,7 @@
 adaptation, the action error on another few-shot demonstration of the task, and a few closed-loop episodes with
 their sub-task counts, the sub-skills used and where the hand ends relative to the first sub-task's handle.
 
-    OMP_NUM_THREADS=1 .venv/bin/python scripts/kitchen_probe.py runs/kitchen/Kitchen-Microwave-dmil \
+    OMP_NUM_THREADS=1 .venv/bin/python experiments/kitchen-probe/probe.py runs/kitchen/Kitchen-Microwave-dmil \
         microwave,bottom-burner,light-switch,slide-cabinet --episodes 2
 """
 

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Every robosuite Panda number in docs/results.md, in the order it was produced (2 cores: each step fills both).
-# Usage: scripts/reproduce-panda.sh [section...]
+# Every robosuite Panda number in docs/results/panda.md, in the order it was produced (2 cores: each step fills both).
+# Usage: experiments/panda/reproduce.sh [section...]
 #   sections: diagnosis data bc dmil ceiling probes (earlier layouts, at the commits named) family methods bundle
 #             budget budget_methods
 #
@@ -34,25 +34,25 @@
 #   budget_methods  the four methods at the 9000 steps chosen by the probes (not yet run to the end; about 2.5
 #              hours on 2 cores), into docs/results/panda9-steps9000/panda9-<method>.json
 set -euo pipefail
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1
 DMIL=.venv/bin/dmil
 PY=.venv/bin/python
 
 diagnosis() {
-  $PY scripts/panda_diagnosis.py --data data/Panda5 --runs runs/panda-v1-bc \
+  $PY experiments/panda-diagnosis/diagnosis.py --data data/Panda5 --runs runs/panda-v1-bc \
     --out docs/results/panda-diagnosis/v1-observation.json
-  $PY scripts/panda_diagnosis.py --data data/Panda5 --runs runs/panda-v1-bc \
+  $PY experiments/panda-diagnosis/diagnosis.py --data data/Panda5 --runs runs/panda-v1-bc \
     --out docs/results/panda-diagnosis/v1-budget.json --tasks Stack,NutAssemblySquare --choices prev-action --steps 15000
 }
 data() {
   $DMIL collect robosuite --suite Panda5 --out data/Panda5-v2 --demos-per-task 200 --workers 2
 }
 bc() {
-  $PY scripts/panda_diagnosis.py --data data/Panda5-v2 --runs runs/panda-v2-bc \
+  $PY experiments/panda-diagnosis/diagnosis.py --data data/Panda5-v2 --runs runs/panda-v2-bc \
     --out docs/results/panda-diagnosis/v2-single-task-bc.json --choices as-collected
   # the held-out task, measured once after the observation and the experts were fixed
-  $PY scripts/panda_diagnosis.py --data data/Panda5-v2 --runs runs/panda-v2-bc \
+  $PY experiments/panda-diagnosis/diagnosis.py --data data/Panda5-v2 --runs runs/panda-v2-bc \
     --out docs/results/panda-diagnosis/v2-single-task-bc-lift.json --choices as-collected --tasks Lift \
     --measure-held-out --workers 1
 }
@@ -65,9 +65,9 @@ family() {
   $DMIL collect robosuite --suite Panda9 --out data/Panda9 --demos-per-task 200 --workers 2
 }
 ceiling() {
-  $PY scripts/panda_diagnosis.py --data data/Panda9 --runs runs/panda9-bc-single \
+  $PY experiments/panda-diagnosis/diagnosis.py --data data/Panda9 --runs runs/panda9-bc-single \
     --out docs/results/panda-diagnosis/v3-single-task-bc.json --choices as-collected
-  $PY scripts/panda_diagnosis.py --data data/Panda9 --runs runs/panda9-bc-single \
+  $PY experiments/panda-diagnosis/diagnosis.py --data data/Panda9 --runs runs/panda9-bc-single \
     --out docs/results/panda-diagnosis/v3-single-task-bc-held-out.json --choices as-collected \
     --tasks Lift,PickPlaceCereal --measure-held-out
 }
@@ -114,7 +114,7 @@ probes() {
   $DMIL evaluate runs/panda9-dmil --data data/Panda9 --out docs/results/panda-probes/panda9-dmil-test-li-only.json \
     --splits test --shots 1 --adapt-levels low --workers 2
   for m in dmil em; do  # the two methods with a high level
-    $PY scripts/panda_absent_slot_probe.py "runs/panda9-$m" --data data/Panda9 \
+    $PY experiments/panda-absent-slot/probe.py "runs/panda9-$m" --data data/Panda9 \
       --out "docs/results/panda-probes/lift-absent-slot-$m.json"
   done
 }

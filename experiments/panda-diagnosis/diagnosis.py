@@ -20,7 +20,8 @@ action in a rollout; the open-hand hold action at the first step):
     no-joints      prev-action without the joint positions and their cosines and sines (42-d: robomimic's choice
                    of end-effector pose, fingers and objects, plus the previous action)
 
-    python scripts/panda_diagnosis.py --data data/Panda5 --out docs/results/panda-diagnosis.json
+    .venv/bin/python experiments/panda-diagnosis/diagnosis.py --data data/Panda5 \
+        --out docs/results/panda-diagnosis/v1-observation.json
 
 Prints one row per task and choice as it finishes; the JSON holds every episode's outcome.
 """
@@ -37,8 +38,7 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
-
-from dmil_deploy.embodiments import PANDA_ROBOSUITE_V1 as V1
+from first_layout import PANDA_ROBOSUITE_V1 as V1  # this folder's module
 
 S = V1.slices  # the choices are made from the first layout, which data/Panda5 was collected with
 VEL_ACC = np.r_[S["robot0_joint_vel"], S["robot0_joint_acc"], S["robot0_gripper_qvel"]]

@@ -1,8 +1,8 @@
 """Measure the FrankaKitchen scripted experts: each sub-task alone, and 4-task sequences (the unseen tasks and the
 42 training orders), clean and with the collection's action noise. Prints one table per part.
 
-    OMP_NUM_THREADS=1 MUJOCO_GL=egl .venv/bin/python scripts/kitchen_expert_check.py            # everything
-    .venv/bin/python scripts/kitchen_expert_check.py --part sequences --orders named --seeds 3  # a quick look
+    OMP_NUM_THREADS=1 MUJOCO_GL=egl .venv/bin/python experiments/kitchen-experts/check.py            # everything
+    .venv/bin/python experiments/kitchen-experts/check.py --part sequences --orders named --seeds 3  # a quick look
 """
 
 from __future__ import annotations

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# Every Kitchen number in docs/results.md (FrankaKitchen-v1, scripted demonstrations), in the order it was produced.
-# Usage: scripts/reproduce-kitchen.sh [section...]   (default: data dmil baselines evaluate bundle)
+# Every Kitchen number in docs/results/kitchen.md (FrankaKitchen-v1, scripted demonstrations), in the order it
+# was produced.
+# Usage: experiments/kitchen/reproduce.sh [section...]   (default: data dmil baselines evaluate bundle)
 #   data       one collection for every split: the 36 training orders (25 demonstrations each) and the three
 #              distinct unseen orders (10 few-shot demonstrations each, as every order has), into data/Kitchen
 #   dmil       DMIL at K=4 (the paper's) on each of the four splits (--split-of: the split's training orders)
@@ -18,7 +19,7 @@
 # `evaluate` skips runs still training and results already written, so it can be run again as runs finish
 # (WORKERS=1 beside two trainings).
 set -euo pipefail
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1 MUJOCO_GL=egl
 DMIL=.venv/bin/dmil
 PY=.venv/bin/python

@@ -6,7 +6,7 @@ For a bundle and the collected suite it was trained on, by task role (the bundle
   norm of a test-time step and the largest after/before ratio of the sub-skills' loss;
 - demonstrations at the edge of the observation limits, adapted with and without the gradient bound.
 
-    .venv/bin/python scripts/adaptation_safety.py bundles/metaworld-ml10 data/ML10
+    .venv/bin/python experiments/adaptation-safety/measure.py bundles/metaworld-ml10 data/ML10
 """
 
 from __future__ import annotations

@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
-# Every Meta-world number in docs/results.md, in the order it was produced. Each run trains with one thread;
+# Every Meta-world number in docs/results/metaworld.md, in the order it was produced. Each run trains with one thread;
 # two runs at a time fill a 2-core machine (run two copies of this script on different sections, or edit).
-# Usage: scripts/reproduce-metaworld.sh [section...]   sections: data main ml45 ablations seeds schedule heldout draws
+# Usage: experiments/metaworld/reproduce.sh [section...]
+#   sections: data main ml45 ablations seeds schedule heldout draws
 set -euo pipefail
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1
 DMIL=.venv/bin/dmil
 

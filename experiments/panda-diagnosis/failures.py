@@ -1,6 +1,6 @@
 """Why a Panda policy fails on a nut task: each evaluation episode classified, with the turn the grasp missed.
 
-Rolls a checkpoint's policy out (no adaptation: a single-task BC run of scripts/panda_diagnosis.py) on the first N
+Rolls a checkpoint's policy out (no adaptation: a single-task BC run of diagnosis.py, beside it) on the first N
 evaluation episodes of NutAssemblySquare or NutAssemblyRound and records for each:
 
     kind               success; "no lift" (the nut never rose 10 cm); "lifted, not placed"
@@ -8,7 +8,8 @@ evaluation episodes of NutAssemblySquare or NutAssemblyRound and records for eac
                        commands the fingers closed: the turn the expert makes before every grasp
     min_xy_miss        the smallest horizontal distance of the nut's centre to its peg while lifted (m)
 
-    python scripts/panda_failures.py runs/panda9-bc-single/NutAssemblySquare-as-collected-3000 \
+    .venv/bin/python experiments/panda-diagnosis/failures.py \
+        runs/panda9-bc-single/NutAssemblySquare-as-collected-3000 \
         --task NutAssemblySquare --episodes 20 --out failures.json
 
 The checkpoint must be of the layout the adapter produces now (its embodiment version).

@@ -6,7 +6,7 @@ It fills Lift's B slot with object A's values (the same slot values an adapter w
 few-shot demonstrations and in the rollouts, adapts the checkpoint with the evaluation's own demo choice and
 schedule, and reports success over the first N evaluation episodes, beside the same without the change.
 
-    python scripts/panda_absent_slot_probe.py runs/panda9-dmil --data data/Panda9 --out probe.json
+    .venv/bin/python experiments/panda-absent-slot/probe.py runs/panda9-dmil --data data/Panda9 --out probe.json
 
 Its results (docs/results/panda-probes/lift-absent-slot-*.json) were measured on panda-robosuite/3, at commit
 7b734de. From panda-robosuite/4 the layout itself repeats object A in an absent B's slots, so on present data both

@@ -1,9 +1,9 @@
-"""Why the franka-kitchen embodiment floors the normaliser's std (docs/results.md, Kitchen): for each split, the
+"""Why the franka-kitchen embodiment floors the normaliser's std (docs/results/kitchen.md): for each split, the
 observation dimensions where its unseen task's few-shot demonstrations leave the observation limits (training
 range +- 10 stds) fitted on the split's training orders, with the default floor and with the embodiment's; and the
 stds of the object dimensions over all training orders.
 
-    .venv/bin/python scripts/kitchen_std_floor.py --data data/Kitchen
+    .venv/bin/python experiments/kitchen-std-floor/measure.py --data data/Kitchen
 """
 
 from __future__ import annotations
