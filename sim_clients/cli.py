@@ -30,6 +30,15 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def command(sim: str, server: str, zenoh: str, out: str | Path, **options: object) -> list[str]:
+    """The command line that runs `dmil-sim SIM` against a server in a child process, with this interpreter:
+    `options` are SimConfig fields (`task="Lift", robot_id="arm-1", episodes=2`)."""
+    argv = [sys.executable, "-m", "sim_clients.cli", sim, "--server", server, "--zenoh", zenoh, "--out", str(out)]
+    for name, value in options.items():
+        argv += [f"--{name.replace('_', '-')}", str(value)]
+    return argv
+
+
 def parse_config(argv: list[str] | None = None) -> SimConfig:
     args = build_parser().parse_args(argv)
     for name in ("task", "robot_id"):

@@ -13,6 +13,7 @@ import tempfile
 from pathlib import Path
 
 from server.launch import ServerProcess
+from sim_clients.cli import command
 
 ROOT = Path(__file__).resolve().parent.parent
 # One arm per simulator: the first shipped bundle of each, with a task it was not trained on.
@@ -49,34 +50,10 @@ def main() -> int:
             print(f"dmil-server is up on {url} (Zenoh {zenoh})")
             results = []
             for bundle, sim, task in arms:
-                spec_name = bundle.name
                 print(f"\n== {sim}: {task} (1 demonstration, {args.episodes} paced episodes) ==", flush=True)
-                out = ROOT / "demo-out"
-                rc = subprocess.run(
-                    [
-                        sys.executable,
-                        "-m",
-                        "sim_clients.cli",
-                        sim,
-                        "--task",
-                        task,
-                        "--robot-id",
-                        f"{sim}-arm",
-                        "--model",
-                        spec_name,
-                        "--episodes",
-                        str(args.episodes),
-                        "--seed",
-                        str(args.seed),
-                        "--server",
-                        url,
-                        "--zenoh",
-                        zenoh,
-                        "--out",
-                        str(out),
-                    ],
-                    env=env,
-                ).returncode
+                options = {"task": task, "robot_id": f"{sim}-arm", "model": bundle.name, "episodes": args.episodes,
+                           "seed": args.seed}  # fmt: skip
+                rc = subprocess.run(command(sim, url, zenoh, ROOT / "demo-out", **options), env=env).returncode
                 results.append((sim, task, rc))
             print("\nsummary (also in demo-out/*-report.json):")
             for sim, task, rc in results:

@@ -8,12 +8,8 @@ import warnings
 
 import numpy as np
 import pytest
-from server_harness import ServerProcess
 
-from dmil_deploy.algo.config import make_config
 from dmil_deploy.client import ActClient, UnsignedRepliesWarning, open_session
-from dmil_deploy.deploy.bundle import initialised_bundle
-from dmil_deploy.embodiments import generic
 
 pytestmark = pytest.mark.server
 
@@ -21,13 +17,8 @@ ROBOT = "arm-defaults"
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    root = tmp_path_factory.mktemp("client-defaults")
-    cfg = make_config("synthetic", hidden=16, depth=2, adapt={"steps": 5, "lr": 0.05})
-    bundle = initialised_bundle(root / "tiny", cfg, generic(3, 2), obs_bound=1.0)
-    srv = ServerProcess([str(bundle)], root / "s").wait_ready()
-    yield srv
-    srv.stop()
+def server(tiny_server):
+    return tiny_server  # conftest: a real dmil-server with a small bundle
 
 
 @pytest.fixture(scope="module")

@@ -10,12 +10,9 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from server_harness import ServerProcess, act_ok
+from server_harness import act_ok
 
-from dmil_deploy.algo.config import make_config
 from dmil_deploy.client import open_session
-from dmil_deploy.deploy.bundle import initialised_bundle
-from dmil_deploy.embodiments import generic
 from dmil_deploy.protocol import (
     MAX_ATTACHMENT_BYTES,
     MAX_ATTACHMENT_DEPTH,
@@ -96,14 +93,9 @@ def test_the_depth_scan_agrees_with_the_structure(value, limit: int) -> None:
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    root = tmp_path_factory.mktemp("protocol-bounds")
-    cfg = make_config("synthetic", hidden=16, depth=2, adapt={"steps": 5, "lr": 0.05})
-    bundle = initialised_bundle(root / "tiny", cfg, generic(3, 2), obs_bound=1.0)
-    srv = ServerProcess([str(bundle)], root / "s").wait_ready()
-    srv.client.register(ROBOT)
-    yield srv
-    srv.stop()
+def server(tiny_server):
+    tiny_server.client.register(ROBOT)  # conftest: a real dmil-server with a small bundle
+    return tiny_server
 
 
 def error_reply(session, key: str, payload: bytes | None, attachment: bytes) -> dict:

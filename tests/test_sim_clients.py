@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -16,6 +15,7 @@ from dmil_deploy.algo.config import make_config
 from dmil_deploy.client import ActClient, open_session
 from dmil_deploy.deploy.bundle import initialised_bundle
 from dmil_deploy.embodiments import FRANKA_KITCHEN, PANDA_ROBOSUITE, SAWYER_METAWORLD, EmbodimentMismatch
+from sim_clients.cli import command
 
 pytestmark = [pytest.mark.server, pytest.mark.sim]
 
@@ -64,29 +64,9 @@ def test_dmil_sim_end_to_end(sawyer_bundle, panda_bundle, kitchen_bundle, tmp_pa
     robot = f"{model}-1"
     try:
         out = tmp_path / "sim"
+        options = {"task": task, "model": model, "robot_id": robot, "episodes": 2, "max_steps": 40}
         res = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "sim_clients.cli",
-                sim,
-                "--task",
-                task,
-                "--model",
-                model,
-                "--robot-id",
-                robot,
-                "--episodes",
-                "2",
-                "--max-steps",
-                "40",
-                "--server",
-                srv.url,
-                "--zenoh",
-                srv.zenoh_endpoint,
-                "--out",
-                str(out),
-            ],
+            command(sim, srv.url, srv.zenoh_endpoint, out, **options),
             capture_output=True,
             text=True,
             timeout=300,
