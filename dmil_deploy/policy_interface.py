@@ -1,5 +1,5 @@
 """The one policy interface: whatever drives an arm, local or remote. The adapted hierarchy
-(`deploy.hierarchy_policy.AdaptedPolicy`), the robot's Zenoh client (`client.RemotePolicy`) and the scripted experts
+(`deploy.hierarchy_policy.HierarchyPolicy`), the robot's Zenoh client (`client.RemotePolicy`) and the scripted experts
 (`envs.rollout.ExpertPolicy`) all implement it, and the one episode loop (`envs.rollout.run_episode`) takes any of
 them. Needs only numpy: a robot computer imports it."""
 

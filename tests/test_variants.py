@@ -1,12 +1,13 @@
 """Every variant runs from the same code, and the level a variant does not meta-learn is never adapted."""
 
+import numpy as np
 import pytest
 import torch
 
 from dmil_deploy.algo.config import VARIANTS, TrainConfig
 from dmil_deploy.algo.dmil import LevelParams, adapt_params, inner_loop, meta_step
 from dmil_deploy.algo.networks import Hierarchy
-from dmil_deploy.data.demos import Normalizer, TaskSampler, demos_to_batch
+from dmil_deploy.data.demos import Demo, Normalizer, TaskSampler, demos_to_batch
 from dmil_deploy.envs import synthetic
 
 
@@ -75,3 +76,23 @@ def test_variant_levels() -> None:
 def test_unknown_variant_is_refused() -> None:
     with pytest.raises(ValueError, match="unknown variant 'dmill'"):
         TrainConfig(variant="dmill")
+
+
+def test_the_inner_loop_can_draw_from_k_demonstrations_and_the_outer_from_the_others() -> None:
+    """inner_demos=k: tau1 and tau2 come from the same k demonstrations of a task, tau3 and tau4 from its others
+    (each demonstration below is constant at its own index, so a window tells which one it came from); 0 keeps the
+    default draw, exactly."""
+    tasks = {f"t{t}": [Demo(np.full((12, 2), i, np.float32), np.zeros((12, 2), np.float32)) for i in range(5)]
+             for t in range(3)}  # fmt: skip
+    norm = Normalizer(np.zeros(2, np.float32), np.ones(2, np.float32), np.zeros(2, np.float32), np.ones(2, np.float32))
+    for k in (1, 3):
+        for batch in TaskSampler(tasks, norm, seed=4).meta_batch(6, 8, 5, inner_demos=k):
+            taus = (batch.tau1, batch.tau2, batch.tau3, batch.tau4)
+            source = [set(b.obs[b.mask.bool()][:, 0].round().int().tolist()) for b in taus]
+            inner, outer = source[0] | source[1], source[2] | source[3]
+            assert len(inner) <= k and not inner & outer, (k, source)
+    default, explicit = (TaskSampler(tasks, norm, seed=4).meta_batch(6, 8, 5, **kw) for kw in ({}, {"inner_demos": 0}))
+    for x, y in zip(default, explicit, strict=True):
+        assert all(torch.equal(getattr(x, t).obs, getattr(y, t).obs) for t in ("tau1", "tau2", "tau3", "tau4"))
+    with pytest.raises(ValueError, match="needs at least 6"):
+        TaskSampler(tasks, norm, seed=4).meta_batch(2, 8, 5, inner_demos=5)

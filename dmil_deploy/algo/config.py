@@ -86,6 +86,10 @@ class TrainConfig:
     tasks_per_step: int = _f(10, "tasks per meta-batch (m)")
     trajs_per_batch: int = _f(4, "trajectory segments in each of tau1..tau4")
     window: int = _f(100, "steps per trajectory segment")
+    inner_demos: int = _f(
+        0, "demonstrations of a task that tau1 and tau2 (the inner loop) draw from, as the test adapts on k; tau3 and "
+        "tau4 then draw from its other ones (0: every batch from any demonstration)",
+    )  # fmt: skip
     inner_steps: int | None = _f(
         None, "HI+LI repetitions in the inner loop (1; bc and em fix it at 0: no meta-learning)"
     )
@@ -123,6 +127,8 @@ class TrainConfig:
                 setattr(self, key, default if fixed is None else fixed)
         if self.num_skills < 1 or self.depth < 1 or self.hidden < 1:
             raise ValueError("num_skills, depth and hidden must be positive")
+        if self.inner_demos < 0:
+            raise ValueError(f"inner_demos must be 0 (any demonstration) or a number of them, not {self.inner_demos}")
 
     @property
     def losses(self) -> LossConfig:

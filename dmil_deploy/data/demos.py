@@ -121,19 +121,37 @@ class TaskSampler:
         self.obs_dim, self.act_dim = first[0].shape[1], first[1].shape[1]
         self.rng = np.random.default_rng(seed)
 
-    def segments(self, task: str, count: int, window: int) -> Batch:
+    def segments(self, task: str, count: int, window: int, among: np.ndarray | None = None) -> Batch:
+        """`count` windows, each from a random demonstration of the task (of those at indices `among`, if given)."""
         demos = self._data[task]
+        if among is None:
+            picks = self.rng.integers(len(demos), size=count)
+        else:
+            picks = among[self.rng.integers(len(among), size=count)]
         out = []
-        for j in self.rng.integers(len(demos), size=count):
+        for j in picks:
             obs, act = demos[j]
             start = int(self.rng.integers(max(1, len(obs) - window + 1)))
             out.append((obs[start : start + window], act[start : start + window]))
         return _pad(out, window, self.obs_dim, self.act_dim)
 
-    def meta_batch(self, num_tasks: int, trajs: int, window: int) -> list[TaskBatches]:
+    def meta_batch(self, num_tasks: int, trajs: int, window: int, inner_demos: int = 0) -> list[TaskBatches]:
+        """m tasks' tau1..tau4. inner_demos = 0: each batch from any of the task's demonstrations; k > 0: tau1 and
+        tau2 (the inner loop) from k of them, as the test adapts on k, and tau3 and tau4 from its other ones, so
+        the meta-learner is asked what the test asks: to generalise from k demonstrations to new ones."""
         replace = num_tasks > len(self.names)
         chosen = self.rng.choice(len(self.names), size=num_tasks, replace=replace)
-        return [TaskBatches(*(self.segments(self.names[i], trajs, window) for _ in range(4))) for i in chosen]
+        if not inner_demos:
+            return [TaskBatches(*(self.segments(self.names[i], trajs, window) for _ in range(4))) for i in chosen]
+        return [self._support_and_query(self.names[i], trajs, window, inner_demos) for i in chosen]
+
+    def _support_and_query(self, task: str, trajs: int, window: int, k: int) -> TaskBatches:
+        n = len(self._data[task])
+        if n <= k:
+            raise ValueError(f"task {task!r} has {n} demonstrations; inner_demos={k} needs at least {k + 1}")
+        order = self.rng.permutation(n)
+        inner, outer = order[:k], order[k:]
+        return TaskBatches(*(self.segments(task, trajs, window, part) for part in (inner, inner, outer, outer)))
 
     def get_state(self) -> dict:
         return self.rng.bit_generator.state

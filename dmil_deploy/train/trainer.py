@@ -124,7 +124,7 @@ class Trainer:
         start = time.perf_counter()
         while self.step < total:
             # every rank draws the whole meta-batch, so the sampler's RNG runs as in one process
-            tasks = self.sampler.meta_batch(cfg.tasks_per_step, cfg.trajs_per_batch, cfg.window)
+            tasks = self.sampler.meta_batch(cfg.tasks_per_step, cfg.trajs_per_batch, cfg.window, cfg.inner_demos)
             stats = self._meta_step(tasks)
             self.step += 1
             bar.update(1)
