@@ -138,7 +138,7 @@ def _add_field(group, f: dataclasses.Field, kind: Any, is_list: bool, prefix: st
     names = [f"--{prefix}{f.name}".replace("_", "-")]
     need = {"required": default is dataclasses.MISSING}
     if is_list:
-        list_argument(group, *names, kind=kind, help=text, dest=dest, **need)
+        list_argument(group, *names, kind=kind, help=text, dest=dest, commas=meta.get("commas", True), **need)
     elif kind is bool:
         group.add_argument(*names, dest=dest, action=argparse.BooleanOptionalAction, default=None, help=text)
     else:

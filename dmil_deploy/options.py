@@ -11,5 +11,6 @@ from typing import Any
 
 def option(default: Any = dataclasses.MISSING, help: str = "", *, factory: Any = dataclasses.MISSING, **meta: Any):
     """A dataclass field with its metadata: help, and optionally env (a variable read when the flag is not given),
-    choices and positional (an argument, not a --flag)."""
+    choices, positional (an argument, not a --flag) and, for a list, commas=False (values separated by spaces
+    only: task names may hold commas)."""
     return dataclasses.field(default=default, default_factory=factory, metadata={"help": help, **meta})

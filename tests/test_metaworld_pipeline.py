@@ -11,7 +11,7 @@ from dmil_deploy.data.demos import Demo
 from dmil_deploy.data.format import load_split, read_task_file, write_task_file
 from dmil_deploy.envs.collect import CollectConfig, collect
 from dmil_deploy.envs.metaworld.adapter import MetaworldAdapter, suite_tasks
-from dmil_deploy.envs.rollout import SEED_BASE, SEED_RANGE, expert_demos
+from dmil_deploy.envs.rollout import SEED_BASE, SEED_BLOCK, SEED_RANGE, expert_demos
 
 pytestmark = pytest.mark.sim
 
@@ -165,7 +165,8 @@ def test_train_and_evaluate_commands(suite, tmp_path) -> None:
     # and is recorded.
     ev = subprocess.run(
         [*dmil, "evaluate", str(ckpt), "--data", str(root), "--out", str(tmp_path / "override.json"), "--episodes",
-         "1", "--shots", "1", "--max-steps", "20", "--workers", "1", "--adapt-steps", "1", "--adapt-lr", "0.02"],
+         "1", "--shots", "1", "--max-steps", "20", "--workers", "1", "--adapt-steps", "1", "--adapt-lr", "0.02",
+         "--tasks", result["per_task"][0]["task"], "--eval-block", "2"],
         capture_output=True,
         text=True,
     )  # fmt: skip
@@ -173,6 +174,9 @@ def test_train_and_evaluate_commands(suite, tmp_path) -> None:
     override = json.loads((tmp_path / "override.json").read_text())
     assert override["eval_config"]["adapt"]["steps"] == 1 and override["eval_config"]["adapt"]["lr"] == 0.02
     assert {(r["adaptation"]["steps"], r["adaptation"]["lr"]) for r in override["per_task"]} == {(1, 0.02)}
+    # ... as can the tasks (a validation set) and the block of evaluation seeds
+    assert [r["task"] for r in override["per_task"]] == [result["per_task"][0]["task"]]
+    assert override["per_task"][0]["episodes"][0]["seed"] == SEED_BASE["eval"] + 2 * SEED_BLOCK
     held = subprocess.run(
         [*dmil, "heldout", str(ckpt), "--data", str(root), "--out", str(tmp_path / "heldout.json"), "--shots", "0,1",
          "--draws", "2"],
@@ -318,3 +322,13 @@ def test_report_keeps_two_runs_with_one_label_apart() -> None:
     assert "| DMIL [ml10-dmil.json] |" in out and "| DMIL [ml10-dmil-other.json] | 1.000" in out
     assert "DMIL [ml10-dmil.json] | DMIL [ml10-dmil-other.json]" in per_task_table([first, second], "ML10")
     assert "| DMIL |" in tables([first], with_paper=False)  # a label alone keeps its plain name
+
+
+def test_a_task_outside_the_chosen_splits_is_refused(suite) -> None:
+    from dmil_deploy.eval.fewshot import few_shot_plan
+
+    root, _ = suite
+    _, _, tasks, _ = few_shot_plan(root, ["train", "test"], [1])
+    with pytest.raises(ValueError, match=r"--tasks \['no-such-task-v3'\]: not in the splits"):
+        few_shot_plan(root, ["train", "test"], [1], only=["no-such-task-v3"])
+    assert few_shot_plan(root, ["train", "test"], [1], only=[tasks[-1][1]])[2] == [tasks[-1]]

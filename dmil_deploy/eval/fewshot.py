@@ -28,6 +28,7 @@ SPLIT_OF_HELP = (
     "take the train / test split of this suite of the data's simulator (its tasks must have been collected) "
     "instead of the collected one, e.g. Kitchen-TopBurner on data collected as Kitchen"
 )
+TASKS_HELP = "only these tasks of the chosen splits, separated by spaces (a validation set; default: every task)"
 
 
 @dataclass
@@ -45,10 +46,17 @@ class EvalConfig:
         default_factory=lambda: ["train", "test"], metadata={"help": "which of the suite's task splits to evaluate"}
     )
     split_of: str | None = field(default=None, metadata={"help": SPLIT_OF_HELP})
+    tasks: list[str] = field(default_factory=list, metadata={"help": TASKS_HELP, "commas": False})
+    eval_block: int = field(
+        default=0,
+        metadata={"help": "which block of evaluation seeds (0: the final tables'; a validation study takes another)"},
+    )
     adapt: AdaptSettings = adapt_option("test-time adaptation (left out: the run's own; the seed: the draw)")
 
     def __post_init__(self) -> None:
         self.adapt = AdaptSettings.of(self.adapt).check()
+        if self.eval_block < 0:
+            raise ValueError(f"eval_block must be 0 or more, not {self.eval_block}")
 
 
 def episode_row(episode: Episode) -> dict:
@@ -98,7 +106,10 @@ def eval_job(args: tuple) -> dict:
     policy = adapt(bundle, demos, settings, backend="numpy")
     adapter = simulator(env).make_adapter(task)
     start = time.perf_counter()
-    episodes = [episode_row(run_episode(adapter, policy, eval_seed(i), cfg.max_steps)) for i in range(cfg.episodes)]
+    episodes = [
+        episode_row(run_episode(adapter, policy, eval_seed(i, cfg.eval_block), cfg.max_steps))
+        for i in range(cfg.episodes)
+    ]
     adapter.close()
     return {
         "task": task,
@@ -114,10 +125,15 @@ def eval_job(args: tuple) -> dict:
 
 
 def few_shot_plan(
-    data: str | Path, splits: list[str] | str, shots: list[int] | str, split_of: str | None = None
+    data: str | Path,
+    splits: list[str] | str,
+    shots: list[int] | str,
+    split_of: str | None = None,
+    only: list[str] | None = None,
 ) -> tuple[dict, list[str], list[tuple[str, str]], list[int]]:
     """The collected suite's manifest, the chosen splits, their (split, task) pairs and the k values (lists, or the
-    comma-separated strings of configs recorded before). split_of: another suite's split of the same data."""
+    comma-separated strings of configs recorded before). split_of: another suite's split of the same data. only:
+    these tasks of the chosen splits (a validation set); a name that is in none of them is refused."""
     from dmil_deploy.data.format import read_manifest
     from dmil_deploy.envs.registry import task_split
 
@@ -127,13 +143,18 @@ def few_shot_plan(
     names = [s.strip() for s in (splits.split(",") if isinstance(splits, str) else splits) if s.strip()]
     split = task_split(manifest, split_of)
     tasks = [(name, t) for name in names for t in split.get(name, [])]
+    if only:
+        unknown = sorted(set(only) - {t for _, t in tasks})
+        if unknown:
+            raise ValueError(f"--tasks {unknown}: not in the splits {names} of {data}")
+        tasks = [(name, t) for name, t in tasks if t in set(only)]
     return manifest, names, tasks, [int(k) for k in (shots.split(",") if isinstance(shots, str) else shots)]
 
 
 def evaluate(checkpoint: str | Path, data: str | Path, cfg: EvalConfig, progress: bool = True) -> dict:
     from dmil_deploy.train.checkpoint import load_checkpoint
 
-    manifest, splits, tasks, shots = few_shot_plan(data, cfg.splits, cfg.shots, cfg.split_of)
+    manifest, splits, tasks, shots = few_shot_plan(data, cfg.splits, cfg.shots, cfg.split_of, cfg.tasks)
     ckpt = load_checkpoint(checkpoint)
     env = manifest["env"]
     jobs = [(str(checkpoint), str(data), env, t, k, cfg) for _, t in tasks for k in shots]

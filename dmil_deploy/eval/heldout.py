@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from dmil_deploy.eval.fewshot import SPLIT_OF_HELP
+from dmil_deploy.eval.fewshot import SPLIT_OF_HELP, TASKS_HELP
 from dmil_deploy.settings import AdaptSettings, adapt_option
 
 
@@ -30,6 +30,7 @@ class HeldoutConfig:
         default_factory=lambda: ["train", "test"], metadata={"help": "which of the suite's task splits to measure"}
     )
     split_of: str | None = field(default=None, metadata={"help": SPLIT_OF_HELP})
+    tasks: list[str] = field(default_factory=list, metadata={"help": TASKS_HELP, "commas": False})
     adapt: AdaptSettings = adapt_option("test-time adaptation (left out: the run's own; the seed: the draw)")
 
     def __post_init__(self) -> None:
@@ -51,7 +52,7 @@ def heldout(checkpoint: str | Path, data: str | Path, cfg: HeldoutConfig, progre
     from dmil_deploy.eval.fewshot import choose_demos, few_shot_plan
     from dmil_deploy.train.export import bundle_from_checkpoint
 
-    manifest, splits, tasks, shots = few_shot_plan(data, cfg.splits, cfg.shots, cfg.split_of)
+    manifest, splits, tasks, shots = few_shot_plan(data, cfg.splits, cfg.shots, cfg.split_of, cfg.tasks)
     bundle = bundle_from_checkpoint(checkpoint)
     rows = []
     for split, task in tqdm(tasks, desc=f"held-out error {Path(checkpoint).name}", unit="task", disable=not progress):

@@ -2,7 +2,7 @@
 # "One demonstration is enough": the data and the validation runs, by section. Every run trains with one thread;
 # at most two run at a time on a 2-core machine. Validation tasks are TRAINING tasks, fixed before the first run
 # (README.md here); no section evaluates a meta-test task.
-# Usage: experiments/one-demo/run.sh SECTION...   sections: data reference
+# Usage: experiments/one-demo/run.sh SECTION...   sections: data reference validate_reference
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1
@@ -27,5 +27,20 @@ reference() {  # the shipped ML45 recipe (experiments/metaworld/reproduce.sh ml4
     --steps 5000 --inner-lr 0.05 --outer-lr 1e-3 --adapt-lr 0.05 --adapt-steps 50 --checkpoint-every 100 \
     --log-every 25
 }
+
+# validate RUN NAME: closed-loop success on ML45's validation tasks (20 episodes per task and k, evaluation seed block
+# 1, which the final tables do not use; both demonstration draws) and the held-out imitation error beside it.
+validate() {
+  local run=$1 name=$2
+  mkdir -p "$OUT"
+  # shellcheck disable=SC2086
+  for draw in 0 1; do
+    $DMIL evaluate "$run" --data data/ML45 --out "$OUT/$name-draw$draw.json" --splits train --tasks $ML45_VAL \
+      --eval-block 1 --draw "$draw" --workers 1
+  done
+  # shellcheck disable=SC2086
+  $DMIL heldout "$run" --data data/ML45 --out "$OUT/$name-heldout.json" --splits train --tasks $ML45_VAL
+}
+validate_reference() { validate runs/one-demo/ml45-dev-reference ml45-dev-reference; }
 
 for section in "$@"; do "$section"; done
