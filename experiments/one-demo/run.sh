@@ -2,7 +2,7 @@
 # "One demonstration is enough": the data and the validation runs, by section. Every run trains with one thread;
 # at most two run at a time on a 2-core machine. Validation tasks are TRAINING tasks, fixed before the first run
 # (README.md here); no section evaluates a meta-test task.
-# Usage: experiments/one-demo/run.sh SECTION...   sections: data reference validate_reference
+# Usage: experiments/one-demo/run.sh SECTION...   sections: data reference inner1 validate_reference validate_inner1
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1
@@ -28,6 +28,13 @@ reference() {  # the shipped ML45 recipe (experiments/metaworld/reproduce.sh ml4
     --log-every 25
 }
 
+inner1() {  # the reference recipe, meta-trained the way a 1-shot test adapts (--inner-demos 1)
+  # shellcheck disable=SC2046
+  $DMIL train --data data/ML45 --out runs/one-demo/ml45-dev-inner1 --tasks $(dev_tasks data/ML45 "$ML45_VAL") \
+    --steps 5000 --inner-lr 0.05 --outer-lr 1e-3 --adapt-lr 0.05 --adapt-steps 50 --checkpoint-every 100 \
+    --log-every 25 --inner-demos 1
+}
+
 # validate RUN NAME: closed-loop success on ML45's validation tasks (20 episodes per task and k, evaluation seed block
 # 1, which the final tables do not use; both demonstration draws) and the held-out imitation error beside it.
 validate() {
@@ -42,5 +49,6 @@ validate() {
   $DMIL heldout "$run" --data data/ML45 --out "$OUT/$name-heldout.json" --splits train --tasks $ML45_VAL
 }
 validate_reference() { validate runs/one-demo/ml45-dev-reference ml45-dev-reference; }
+validate_inner1() { validate runs/one-demo/ml45-dev-inner1 ml45-dev-inner1; }
 
 for section in "$@"; do "$section"; done
