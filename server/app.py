@@ -1,10 +1,12 @@
-"""The policy server: FastAPI for registration and adaptation, Zenoh for actions (docs/protocol.md).
+"""The policy server's HTTP side: FastAPI routes that only translate HTTP to the use cases of server/service.py
+(register, adapt, rollback, stop, resume, delete), and the errors back to JSON {error, detail}; Zenoh serves the
+actions (server/zenoh_io.py, docs/protocol.md).
 
-One process. The Zenoh session is opened in the app's lifespan. Adaptation runs in a worker thread, never on
-the event loop and never on the act path; its result is checked (finite weights, losses and actions) and only
-then installed for the robot atomically with a new version number; a rejected, refused or failed adaptation
-leaves the previous policy serving. Every request body is read by one size- and time-limited reader, parsed
-with bounds and validated against the schema the OpenAPI document shows; every error is JSON {error, detail}.
+One process. The Zenoh session is opened in the app's lifespan. Adaptation runs in a worker process, never on the
+event loop and never on the act path; its result is checked (finite weights, losses and actions) and only then
+installed for the robot atomically with a new version number; a rejected, refused or failed adaptation leaves the
+previous policy serving. Every request body is read by one size- and time-limited reader, parsed with bounds and
+validated against the schema the OpenAPI document shows.
 """
 
 from __future__ import annotations
