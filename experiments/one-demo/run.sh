@@ -3,6 +3,7 @@
 # at most two run at a time on a 2-core machine. Validation tasks are TRAINING tasks, fixed before the first run
 # (README.md here); no section evaluates a meta-test task.
 # Usage: experiments/one-demo/run.sh SECTION...   sections: data reference inner1 validate_reference validate_inner1
+#   reference_seed1 inner1_seed1 validate_seed1
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1
@@ -21,19 +22,19 @@ data() {
   $DMIL collect metaworld --suite ML10 --out data/ML10 --workers 1
   $DMIL collect metaworld --suite ML45 --out data/ML45 --workers 1
 }
-reference() {  # the shipped ML45 recipe (experiments/metaworld/reproduce.sh ml45), on the development tasks only
+# dev_run NAME [flags...]: the shipped ML45 recipe (experiments/metaworld/reproduce.sh ml45) on the development tasks
+dev_run() {
+  local name=$1; shift
   # shellcheck disable=SC2046
-  $DMIL train --data data/ML45 --out runs/one-demo/ml45-dev-reference --tasks $(dev_tasks data/ML45 "$ML45_VAL") \
+  $DMIL train --data data/ML45 --out "runs/one-demo/$name" --tasks $(dev_tasks data/ML45 "$ML45_VAL") \
     --steps 5000 --inner-lr 0.05 --outer-lr 1e-3 --adapt-lr 0.05 --adapt-steps 50 --checkpoint-every 100 \
-    --log-every 25
+    --log-every 25 "$@"
 }
+reference() { dev_run ml45-dev-reference; }
+reference_seed1() { dev_run ml45-dev-reference-seed1 --seed 1; }
 
-inner1() {  # the reference recipe, meta-trained the way a 1-shot test adapts (--inner-demos 1)
-  # shellcheck disable=SC2046
-  $DMIL train --data data/ML45 --out runs/one-demo/ml45-dev-inner1 --tasks $(dev_tasks data/ML45 "$ML45_VAL") \
-    --steps 5000 --inner-lr 0.05 --outer-lr 1e-3 --adapt-lr 0.05 --adapt-steps 50 --checkpoint-every 100 \
-    --log-every 25 --inner-demos 1
-}
+inner1() { dev_run ml45-dev-inner1 --inner-demos 1; }  # meta-trained the way a 1-shot test adapts
+inner1_seed1() { dev_run ml45-dev-inner1-seed1 --inner-demos 1 --seed 1; }
 
 # validate RUN NAME: closed-loop success on ML45's validation tasks (20 episodes per task and k, evaluation seed block
 # 1, which the final tables do not use; both demonstration draws) and the held-out imitation error beside it.
@@ -50,5 +51,9 @@ validate() {
 }
 validate_reference() { validate runs/one-demo/ml45-dev-reference ml45-dev-reference; }
 validate_inner1() { validate runs/one-demo/ml45-dev-inner1 ml45-dev-inner1; }
+validate_seed1() {
+  validate runs/one-demo/ml45-dev-reference-seed1 ml45-dev-reference-seed1
+  validate runs/one-demo/ml45-dev-inner1-seed1 ml45-dev-inner1-seed1
+}
 
 for section in "$@"; do "$section"; done
