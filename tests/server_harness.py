@@ -72,10 +72,9 @@ class ServerProcess(launch.ServerProcess):
         super().__init__(bundles, state_dir, extra, token, zenoh_port, threads=SUITE_THREADS)
 
 
-def fleet_server(bundles: list[str], state_dir: Path, router: RouterProcess, server_id: str) -> ServerProcess:
-    """A dmil-server of a fleet (a Zenoh client of the router, named `server_id`) with the suite's defaults."""
-    extra = ["--server-id", server_id, "--zenoh-mode", "client", "--zenoh-connect", router.endpoint]
-    return ServerProcess(bundles, state_dir, extra=extra)
+def fleet_server(bundles: list[str], state_dir: Path, router: RouterProcess, server_id: str) -> launch.ServerProcess:
+    """The package's fleet server (a Zenoh client of the router, named `server_id`) with the suite's defaults."""
+    return launch.fleet_server(bundles, state_dir, router, server_id, token=TOKEN, threads=SUITE_THREADS)
 
 
 # ---------------------------------------------------------------------------------------------------- wire helpers

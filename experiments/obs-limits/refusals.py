@@ -31,7 +31,6 @@ from dmil_deploy.settings import InputError
 
 ROOT = Path(__file__).resolve().parents[2]
 BUNDLES = ["metaworld-ml45", "metaworld-ml10", "panda", "kitchen"]
-ENV_OF = {"sawyer-metaworld": "metaworld", "panda-robosuite": "robosuite", "franka-kitchen": "kitchen"}
 
 
 def collect(job: tuple[str, str, int, int, str]) -> str:
@@ -50,9 +49,10 @@ def collect(job: tuple[str, str, int, int, str]) -> str:
 
 
 def suite_of(bundle: Bundle) -> tuple[str, dict[str, list[str]]]:
-    from dmil_deploy.envs.registry import simulator
+    from dmil_deploy.envs.registry import SIMULATORS, simulator
 
-    env = ENV_OF[bundle.spec["embodiment"].partition("/")[0]]
+    embodiment = bundle.spec["embodiment"].partition("/")[0]
+    env = next(s.name for s in SIMULATORS.values() if s.embodiment == embodiment)
     return env, simulator(env).suite_tasks(bundle.spec["provenance"]["suite"])
 
 
