@@ -69,6 +69,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="--data: train on this suite's train split, a subset of the collected tasks (e.g. Kitchen-TopBurner "
         "on data collected as Kitchen)",
     )
+    train.add_argument(
+        "--embodiment",
+        default=None,
+        metavar="FILE_OR_KEY",
+        help="--data: the robot the data was recorded on: an embodiment file (docs/embodiments.md) or a built-in "
+        "embodiment's key (default: the manifest's 'embodiment', a key or a file path relative to the data)",
+    )
     train.add_argument("--demos-per-task", type=int, default=30, help="synthetic suite: demos per task (default: 30)")
     train.add_argument("--out", required=True, help="checkpoint directory (an existing checkpoint is resumed)")
     train.add_argument(
@@ -95,7 +102,14 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("checkpoint", help="checkpoint directory (or a bundle directory to re-export)")
     export.add_argument("--out", required=True, help="bundle directory to create (must not exist or be empty)")
     export.add_argument("--name", default=None, help="model name in the spec (default: the --out directory's name)")
-    export.add_argument("--embodiment", default=None, help="embodiment (default: from the training data's simulator)")
+    export.add_argument(
+        "--embodiment",
+        default=None,
+        metavar="FILE_OR_KEY",
+        help="an embodiment file (docs/embodiments.md) or a built-in key (default: the one the training data "
+        "recorded, else its simulator's). Re-exporting a bundle with a file of its embodiment recomputes the "
+        "observation limits with the file's least margins (how a slot's limits are widened)",
+    )
     list_argument(export, "--gripper-channels", kind=int, help="generic robots: the gripper action channels (e.g. 6)")
 
     evaluate = sub.add_parser(
@@ -165,6 +179,17 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def embodiment_record(ref: str | None, data: str) -> dict:
+    """What a checkpoint records of the robot its data was recorded on: the embodiment's key and its definition
+    (so that exporting needs no file); nothing when the data names none."""
+    if not ref:
+        return {"embodiment": None}
+    from dmil_deploy.embodiments import resolve_embodiment
+
+    emb = resolve_embodiment(ref, base=data)
+    return {"embodiment": emb.key, "embodiment_definition": emb.to_file_dict()}
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     """One process, or each rank of a torchrun launch (the trainer reads torchrun's environment)."""
     from dmil_deploy.train.distributed import leave
@@ -183,7 +208,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         act_bounds = (manifest["act_low"], manifest["act_high"]) if "act_low" in manifest else None
         suite = args.split_of or manifest.get("suite", "custom")
         extra = {"data": str(args.data), "suite": suite, "env": manifest.get("env")}
-        extra["embodiment"] = manifest.get("embodiment")  # the layout the data was collected in (None before versions)
+        extra |= embodiment_record(args.embodiment or manifest.get("embodiment"), args.data)
         trainer = Trainer(
             cfg,
             tasks,
@@ -223,7 +248,10 @@ def cmd_export(args: argparse.Namespace) -> int:
 
     grippers = tuple(args.gripper_channels or ())
     if (Path(args.checkpoint) / "spec.json").is_file():
-        out = reexport_bundle(args.checkpoint, args.out, args.name)
+        from dmil_deploy.embodiments import resolve_embodiment
+
+        emb = resolve_embodiment(args.embodiment) if args.embodiment else None
+        out = reexport_bundle(args.checkpoint, args.out, args.name, emb)
     else:
         out = export_checkpoint(args.checkpoint, args.out, args.name, args.embodiment, grippers)
     bundle = load_bundle(out)
@@ -275,7 +303,9 @@ def cmd_plot(args: argparse.Namespace) -> int:
     if args.skills:
         from dmil_deploy.data.format import read_manifest
 
-        tasks = args.tasks or read_manifest(args.data)["split"]["test"]
+        tasks = args.tasks or read_manifest(args.data).get("split", {}).get("test")
+        if not tasks:
+            raise ValueError(f"--skills: {args.data}'s manifest lists no test tasks; name the tasks with --tasks")
         path = plots.plot_skill_probabilities(args.skills, args.data, tasks, args.out)
     elif args.curves:
         path = plots.plot_training_curves(args.curves, args.out)

@@ -25,6 +25,11 @@ class ServerOptions:
         factory=list, help="bundles to load, PATH or NAME=PATH (space-separated, or the flag repeated)",
         env="DMIL_BUNDLES",
     )  # fmt: skip
+    embodiment: list[str] = option(
+        factory=list, help="embodiment files of your robots (docs/embodiments.md): a bundle naming one is checked "
+        "against its file's layout, as bundles of the built-in robots are (space-separated, or the flag repeated)",
+        env="DMIL_EMBODIMENTS",
+    )  # fmt: skip
     host: str = option("127.0.0.1", "HTTP host", env="DMIL_HOST")
     port: int = option(8000, "HTTP port", env="DMIL_PORT")
     state_dir: str = option("dmil-state", "where robots and their adapted versions persist", env="DMIL_STATE_DIR")
@@ -86,6 +91,16 @@ def parse_options(argv: list[str] | None = None) -> ServerOptions:
     return build(ServerOptions, build_parser().parse_args(argv))
 
 
+def register_embodiments(paths: list[str]) -> None:
+    from dmil_deploy.embodiments import EmbodimentFileError, load_embodiment, register
+
+    for path in paths:
+        try:
+            register(load_embodiment(path))
+        except EmbodimentFileError as err:
+            raise SystemExit(f"dmil-server: --embodiment: {err}") from err
+
+
 def parse_bundles(items: list[str]):
     from dmil_deploy.deploy.bundle import BundleError, load_bundle
 
@@ -137,6 +152,7 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"dmil-server: --adapt-threads must be at least 1 (got {args.adapt_threads})")
     if args.server_id is not None and not ROBOT_ID.fullmatch(args.server_id):
         raise SystemExit(f"dmil-server: --server-id {args.server_id!r} must match [A-Za-z0-9_-]{{1,64}}")
+    register_embodiments(args.embodiment)
     settings = ServerSettings(
         bundles=parse_bundles(args.bundle),
         state_dir=Path(args.state_dir),

@@ -74,6 +74,21 @@ def load_split(root: str | Path, split: str = "train", tasks: list[str] | None =
     return {p.stem: read_task_file(p) for p in files}
 
 
+def read_fewshot(root: str | Path, task: str, at_least: int = 1) -> list[Demo]:
+    """A task's few-shot demonstrations (what evaluation adapts on and measures with), at least `at_least` of them."""
+    path = Path(root) / "fewshot" / f"{task}.npz"
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"no few-shot demonstrations of {task!r} ({path}): evaluation adapts on demonstrations kept out of "
+            "training, in <data>/fewshot/<task>.npz (`dmil collect` writes them; `dmil import ... --fewshot-per-task "
+            "N` keeps N episodes of each task there)"
+        )
+    demos = read_task_file(path)
+    if len(demos) < at_least:
+        raise ValueError(f"{path} holds {len(demos)} demonstration(s); this needs at least {at_least}")
+    return demos
+
+
 def read_manifest(root: str | Path) -> dict:
     path = Path(root) / "manifest.json"
     return json.loads(path.read_text()) if path.is_file() else {}

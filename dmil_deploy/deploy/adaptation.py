@@ -140,12 +140,25 @@ def check_obs_range(bundle: Bundle, obs: np.ndarray, where: str) -> None:
     recorded = bundle.spec.get("obs_limits") or {}
     least = {k["kind"]: k["least_margin"] for k in (recorded.get("kinds") or {}).values()}
     kinds = "".join(f", {kind} slots by at least {value:g}" for kind, value in sorted(least.items()))
+    kinds += "".join(f", {slot} by at least {v:g}" for slot, v in sorted((recorded.get("least_margin") or {}).items()))
+    slots = sorted({slot_names(bundle.spec)[j] for j in dims})
     raise InputError(
         "out_of_range",
         f"{where}: observations outside the model's limits (its training range widened by "
         f"{recorded.get('margin_std', OBS_MARGIN_STD):g} training stds{kinds}) in {len(dims)} dimension(s): "
-        + "; ".join(parts) + more + "; to adapt on such states, train the model on demonstrations that reach them",
+        + "; ".join(parts)
+        + more
+        + f"; slot(s) {', '.join(slots)}. To adapt on such states, train the model on "
+        'demonstrations that reach them, or widen those slots\' limits: give each a "least_margin" (in its own '
+        "units) in the embodiment file and export the bundle again with it (dmil export BUNDLE --embodiment FILE "
+        "--out NEW; the weights stay as they are)",
     )
+
+
+def slot_names(spec: dict) -> list[str]:
+    """The observation slot of each dimension (the spec's obs_keys; one `state` slot if it has none)."""
+    keys = spec.get("obs_keys") or [{"key": "state", "dim": int(spec["obs_dim"])}]
+    return [k["key"] for k in keys for _ in range(int(k["dim"]))]
 
 
 def outside_training_range(bundle: Bundle, demos: list[Demo]) -> list[str]:

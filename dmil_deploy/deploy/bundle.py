@@ -92,11 +92,14 @@ def obs_limits_of(
     std = np.asarray(norm.obs_std, np.float64)
     low, high = bounds_low - margin * std, bounds_high + margin * std
     out: dict[str, Any] = {"margin_std": margin}
-    if emb is not None and emb.obs_dim == len(std) and emb.obs_kinds:
+    if emb is not None and emb.obs_dim == len(std) and emb.widens_limits:
         least, physical_low, physical_high = emb.slot_kinds()
         low = np.maximum(np.minimum(low, bounds_low - least), np.minimum(physical_low, bounds_low))
         high = np.minimum(np.maximum(high, bounds_high + least), np.maximum(physical_high, bounds_high))
-        out["kinds"] = {key: {"kind": kind, **vars(SLOT_KINDS[kind])} for key, kind in emb.obs_kinds}
+        if emb.obs_kinds:
+            out["kinds"] = {key: {"kind": kind, **vars(SLOT_KINDS[kind])} for key, kind in emb.obs_kinds}
+        if emb.obs_least_margin:
+            out["least_margin"] = dict(emb.obs_least_margin)  # the slots' own, from the embodiment file
     return {"low": low.astype(np.float32).tolist(), "high": high.astype(np.float32).tolist(), **out}
 
 
@@ -231,14 +234,23 @@ def initialised_bundle(
     return write_bundle(out, spec, model, LevelParams(*model.split_params()))
 
 
-def reexport_bundle(source: str | Path, out: str | Path, name: str | None = None) -> Path:
+def reexport_bundle(
+    source: str | Path, out: str | Path, name: str | None = None, emb: Embodiment | None = None
+) -> Path:
     """`dmil export BUNDLE`: a bundle written again by this version, weights and normaliser unchanged; its
     observation limits (and the ONNX graph's observation clamp) are computed again by this version's rule, with the
-    margin the bundle recorded and the slot kinds of its embodiment."""
+    margin the bundle recorded and the slot kinds and least margins of its embodiment: the registered one of its
+    name, or `emb` (a file of the same embodiment with other margins: how a slot's limits are widened)."""
     bundle = load_bundle(source)
     spec = json.loads(json.dumps(bundle.spec))
     margin = float((spec.get("obs_limits") or {}).get("margin_std", OBS_MARGIN_STD))
-    emb = EMBODIMENTS.get(parse_key(spec.get("embodiment", "generic"))[0])
+    if emb is None:
+        emb = EMBODIMENTS.get(parse_key(spec.get("embodiment", "generic"))[0])
+    else:
+        try:
+            check_spec(spec, emb)
+        except EmbodimentMismatch as err:
+            raise BundleError(f"{source}: {err}") from None
     spec["obs_limits"] = obs_limits_of(spec["obs_bounds"], bundle.normalizer, margin, emb)
     if emb is not None:
         spec["obs_kinds"] = dict(emb.obs_kinds)

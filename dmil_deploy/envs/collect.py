@@ -23,7 +23,7 @@ from pathlib import Path
 
 from dmil_deploy.data.demos import Demo, Normalizer
 from dmil_deploy.data.format import read_task_file, write_task_file
-from dmil_deploy.embodiments import EMBODIMENTS, min_obs_std_of
+from dmil_deploy.embodiments import EMBODIMENTS
 from dmil_deploy.envs.registry import simulator
 from dmil_deploy.envs.rollout import DEMO_NOISE, DEMO_TRIM, SEED_BASE, SEED_BLOCK, SEED_RANGE, expert_demos
 
@@ -150,7 +150,7 @@ def merge_chunks(cfg: CollectConfig, root: Path, chunks: list[Chunk], split: dic
     sample = read_task_file(root / "train" / f"{first}.npz")[0]
     adapter_info = _adapter_info(cfg.env, first)
     embodiment = EMBODIMENTS[simulator(cfg.env).embodiment]
-    floor = min_obs_std_of(embodiment.key, int(sample.observations.shape[1]))
+    floor = embodiment.min_obs_std()  # the adapter writes the embodiment's layout
     manifest = {
         "format": "dmil-demos/1",
         "env": cfg.env,

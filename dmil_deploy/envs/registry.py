@@ -14,7 +14,7 @@ class Simulator:
     description: str
     module: str  # holds `suite_tasks(suite)` and the adapter class
     adapter: str
-    embodiment: str  # the name of its robot's embodiment (embodiments.py), which bundles record
+    embodiment: str  # the name of its robot's embodiment (dmil_deploy/embodiments/builtin), which bundles record
 
     def _module(self):
         return importlib.import_module(self.module)

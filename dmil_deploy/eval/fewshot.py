@@ -96,12 +96,12 @@ def eval_job(args: tuple) -> dict:
     import torch
 
     torch.set_num_threads(1)
-    from dmil_deploy.data.format import read_task_file
+    from dmil_deploy.data.format import read_fewshot
     from dmil_deploy.deploy.adaptation import adapt
     from dmil_deploy.train.export import bundle_from_checkpoint
 
     bundle = bundle_from_checkpoint(checkpoint)
-    demos = choose_demos(read_task_file(Path(data) / "fewshot" / f"{task}.npz"), k, cfg.draw, task)
+    demos = choose_demos(read_fewshot(data, task, k), k, cfg.draw, task)
     settings = replace(cfg.adapt, seed=cfg.draw if cfg.adapt.seed is None else cfg.adapt.seed)
     policy = adapt(bundle, demos, settings, backend="numpy")
     adapter = simulator(env).make_adapter(task)
@@ -139,10 +139,18 @@ def few_shot_plan(
 
     manifest = read_manifest(data)
     if not manifest:
-        raise FileNotFoundError(f"{data}/manifest.json is missing (collect with `dmil collect`)")
+        raise FileNotFoundError(
+            f"{data}/manifest.json is missing: evaluation reads the task split from it (`dmil collect` and `dmil "
+            "import` write one; a minimal one by hand: docs/data-format.md)"
+        )
     names = [s.strip() for s in (splits.split(",") if isinstance(splits, str) else splits) if s.strip()]
     split = task_split(manifest, split_of)
     tasks = [(name, t) for name in names for t in split.get(name, [])]
+    if not tasks:
+        raise ValueError(
+            f"the splits {names} of {data} hold no tasks (its manifest's split: "
+            f"{ {k: len(v) for k, v in split.items()} }): choose others with --splits, or list tasks in the manifest"
+        )
     if only:
         unknown = sorted(set(only) - {t for _, t in tasks})
         if unknown:
@@ -155,8 +163,16 @@ def evaluate(checkpoint: str | Path, data: str | Path, cfg: EvalConfig, progress
     from dmil_deploy.train.checkpoint import load_checkpoint
 
     manifest, splits, tasks, shots = few_shot_plan(data, cfg.splits, cfg.shots, cfg.split_of, cfg.tasks)
+    from dmil_deploy.envs.registry import SIMULATORS
+
     ckpt = load_checkpoint(checkpoint)
-    env = manifest["env"]
+    env = manifest.get("env")
+    if env not in SIMULATORS:
+        raise ValueError(
+            f"dmil evaluate rolls adapted policies out in a simulator, and the data at {data} names none (env "
+            f"{env!r}; simulators: {', '.join(SIMULATORS)}): on a robot's own data, measure the held-out imitation "
+            "error with `dmil heldout`, and closed-loop success on the robot through dmil-server"
+        )
     jobs = [(str(checkpoint), str(data), env, t, k, cfg) for _, t in tasks for k in shots]
     start = time.perf_counter()
     results = []

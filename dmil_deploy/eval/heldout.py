@@ -46,7 +46,7 @@ def action_mse(policy, demos: list, normalizer) -> float:
 
 
 def heldout(checkpoint: str | Path, data: str | Path, cfg: HeldoutConfig, progress: bool = True) -> dict:
-    from dmil_deploy.data.format import read_task_file
+    from dmil_deploy.data.format import read_fewshot
     from dmil_deploy.deploy.adaptation import adapt
     from dmil_deploy.deploy.hierarchy_policy import meta_trained_policy
     from dmil_deploy.eval.fewshot import choose_demos, few_shot_plan
@@ -56,7 +56,7 @@ def heldout(checkpoint: str | Path, data: str | Path, cfg: HeldoutConfig, progre
     bundle = bundle_from_checkpoint(checkpoint)
     rows = []
     for split, task in tqdm(tasks, desc=f"held-out error {Path(checkpoint).name}", unit="task", disable=not progress):
-        demos = read_task_file(Path(data) / "fewshot" / f"{task}.npz")
+        demos = read_fewshot(data, task, max(shots) + 1)  # k to adapt on, one at least to measure
         for k in shots:
             errors = []
             for draw in range(cfg.draws if k else 1):

@@ -40,7 +40,7 @@ def plot_skill_probabilities(checkpoint: str | Path, data: str | Path, tasks: li
     """p(z | s_t) along a held-out few-shot demonstration of each task, before and after 1-shot adaptation."""
     import torch
 
-    from dmil_deploy.data.format import read_manifest, read_task_file
+    from dmil_deploy.data.format import read_fewshot, read_manifest
     from dmil_deploy.deploy.adaptation import adapt
     from dmil_deploy.envs.registry import SIMULATORS
     from dmil_deploy.train.export import bundle_from_checkpoint
@@ -50,7 +50,7 @@ def plot_skill_probabilities(checkpoint: str | Path, data: str | Path, tasks: li
     plt = _pyplot()
     fig, axes = plt.subplots(len(tasks), 2, figsize=(11, 2.1 * len(tasks)), squeeze=False)
     for row, task in enumerate(tasks):
-        demos = read_task_file(Path(data) / "fewshot" / f"{task}.npz")
+        demos = read_fewshot(data, task, 2)  # one to adapt on, one to draw
         support, query = demos[0], demos[1]
         policy = adapt(bundle, [support])
         obs = torch.from_numpy(bundle.normalizer.norm_obs(query.observations))

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import datetime as dt
+import warnings
 from pathlib import Path
 from typing import Any
 
 from dmil_deploy.algo.dmil import LevelParams
 from dmil_deploy.algo.networks import Hierarchy
 from dmil_deploy.deploy.bundle import Bundle, BundleError, build_spec, bundle_from_parts, code_version, write_bundle
-from dmil_deploy.embodiments import EMBODIMENTS, generic, parse_key
+from dmil_deploy.embodiments import EMBODIMENTS, Embodiment, generic, recorded_embodiment, resolve_embodiment
 from dmil_deploy.envs.registry import EMBODIMENT_OF
 from dmil_deploy.train.checkpoint import load_checkpoint
 
@@ -19,17 +20,9 @@ def spec_from_checkpoint(
 ) -> tuple[dict[str, Any], Hierarchy]:
     """The bundle spec for a checkpoint, and its hierarchy."""
     ckpt = load_checkpoint(checkpoint)
-    if embodiment:
-        name, version = parse_key(embodiment)
-        if name not in EMBODIMENTS or version != EMBODIMENTS[name].version:
-            known = sorted(e.key for e in EMBODIMENTS.values())
-            raise BundleError(f"unknown embodiment {embodiment!r}; known: {known} (or leave it out)")
-        emb = EMBODIMENTS[name]
-    else:
-        known = EMBODIMENT_OF.get(ckpt.extra.get("env") or ckpt.extra.get("suite", ""))
-        emb = EMBODIMENTS[known] if known else generic(ckpt.obs_dim, ckpt.act_dim, gripper_channels)
+    emb = embodiment_of_checkpoint(ckpt, embodiment, gripper_channels)
     collected_for = ckpt.extra.get("embodiment")
-    if collected_for and collected_for != emb.key and emb.name != "generic":
+    if collected_for and collected_for != emb.key:
         raise BundleError(f"{checkpoint} was trained on data collected for {collected_for}, not {emb.key}")
     if emb.obs_dim != ckpt.obs_dim or len(emb.act_names) != ckpt.act_dim:
         raise BundleError(
@@ -56,6 +49,26 @@ def spec_from_checkpoint(
         provenance,
     )
     return spec, ckpt.build_model()
+
+
+def embodiment_of_checkpoint(ckpt, ref: str | None, gripper_channels: tuple[int, ...] = ()) -> Embodiment:
+    """The embodiment a bundle is exported for: the one named (a file or a key), else the one the training data
+    recorded, else its simulator's, else `generic` (one flat `state` slot: a warning says to describe the robot)."""
+    if ref:
+        return resolve_embodiment(ref)
+    recorded = recorded_embodiment(ckpt.extra)
+    if recorded is not None:
+        return recorded
+    known = EMBODIMENT_OF.get(ckpt.extra.get("env") or ckpt.extra.get("suite", ""))
+    if known:
+        return EMBODIMENTS[known]
+    warnings.warn(
+        "the training data names no embodiment: exporting for 'generic' (one flat 'state' slot, a zero hold action, "
+        "the least std 1e-3 everywhere, so a channel that barely moved in training gets narrow observation limits). "
+        "Describe the robot in an embodiment file (docs/embodiments.md) and give it with --embodiment FILE",
+        stacklevel=2,
+    )
+    return generic(ckpt.obs_dim, ckpt.act_dim, gripper_channels)
 
 
 def bundle_from_checkpoint(checkpoint: str | Path, name: str | None = None) -> Bundle:

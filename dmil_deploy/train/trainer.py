@@ -17,7 +17,7 @@ from dmil_deploy.algo.config import TrainConfig
 from dmil_deploy.algo.dmil import meta_step, skill_assignment, switch_rate
 from dmil_deploy.algo.networks import Hierarchy
 from dmil_deploy.data.demos import Demo, Normalizer, TaskSampler
-from dmil_deploy.embodiments import min_obs_std_of
+from dmil_deploy.embodiments import recorded_embodiment
 from dmil_deploy.train.checkpoint import (
     Checkpoint,
     bounds_from_data,
@@ -76,10 +76,10 @@ class Trainer:
             self.act_bounds = (ckpt.act_low, ckpt.act_high)
             self.control_rate_hz, self.extra = ckpt.control_rate_hz, ckpt.extra
         else:
-            obs_dim = all_demos[0].observations.shape[1]
-            floor = min_obs_std_of((extra or {}).get("embodiment"), obs_dim)
+            obs_dim, act_dim = all_demos[0].observations.shape[1], all_demos[0].actions.shape[1]
+            floor = least_obs_std(extra or {}, obs_dim, act_dim)
             self.norm, self.step = Normalizer.fit(all_demos, min_obs_std=floor), 0
-            self.model = make_model(cfg, obs_dim, all_demos[0].actions.shape[1])
+            self.model = make_model(cfg, obs_dim, act_dim)
             self.obs_bounds = bounds_from_data([d.observations for d in all_demos])
             self.act_bounds = act_bounds or bounds_from_data([d.actions for d in all_demos])
             self.control_rate_hz, self.extra = control_rate_hz, dict(extra or {})
@@ -184,6 +184,21 @@ class Trainer:
 
 def _to_device(tb: TaskBatches, device: torch.device) -> TaskBatches:
     return TaskBatches(tb.tau1.to(device), tb.tau2.to(device), tb.tau3.to(device), tb.tau4.to(device))
+
+
+def least_obs_std(extra: dict, obs_dim: int, act_dim: int) -> np.ndarray | None:
+    """The normaliser's least std per observation dimension, from the embodiment the data was recorded for (None:
+    it records none). Data of other sizes than that embodiment's is refused here, before a step is taken."""
+    emb = recorded_embodiment(extra)
+    if emb is None:
+        return None
+    if (emb.obs_dim, len(emb.act_names)) != (obs_dim, act_dim):
+        raise ValueError(
+            f"the data has {obs_dim}-d observations and {act_dim}-d actions, but its embodiment {emb.key} "
+            f"describes {emb.obs_dim}-d ({', '.join(f'{k} {d}' for k, d in emb.obs_keys)}) and "
+            f"{len(emb.act_names)}-d: fix the embodiment file or the data"
+        )
+    return emb.min_obs_std()
 
 
 def check_resumable(out_dir: Path, ckpt: Checkpoint, demos: list[Demo], extra: dict) -> None:

@@ -9,7 +9,7 @@ Actions (7-d, in [-1, 1]): [dx dy dz drx dry drz grip]. Position deltas are scal
 rotation deltas (axis-angle, world/base frame) to 0.5 rad per unit; grip +1 closes the fingers, -1 opens them.
 
 Observation (float32, one layout for every task so one network serves the family): the embodiment's
-(`PANDA_ROBOSUITE` in embodiments.py, version 4), every slot computed here from the simulator:
+(`panda-robosuite.json` in dmil_deploy/embodiments/builtin, version 4), every slot computed here from the simulator:
 
     robot0_joint_pos        the arm's 7 joint angles (rad)
     robot0_eef_pos          the grip site's position (world frame, m)
