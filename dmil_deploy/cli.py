@@ -10,6 +10,7 @@ from pathlib import Path
 
 from dmil_deploy.algo.config import PRESETS, VARIANTS, TrainConfig, make_config
 from dmil_deploy.cli_args import add_options, build, given, list_argument
+from dmil_deploy.data import importers
 from dmil_deploy.envs.collect import CollectConfig
 from dmil_deploy.envs.registry import SIMULATORS
 from dmil_deploy.eval.fewshot import EvalConfig
@@ -91,6 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     collect.add_argument("env", choices=list(SIMULATORS), help="simulator")
     add_options(collect, CollectConfig, skip=("env",))
+    importers.add_parser(sub)  # dmil import {lerobot,robomimic}
 
     export = sub.add_parser(
         "export",
@@ -358,6 +360,7 @@ def main(argv: list[str] | None = None) -> int:
         return {
             "train": cmd_train,
             "collect": cmd_collect,
+            "import": importers.run,
             "export": cmd_export,
             "evaluate": cmd_evaluate,
             "heldout": cmd_heldout,

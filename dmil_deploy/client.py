@@ -294,11 +294,12 @@ class ServerClient:
     def _robot(robot_id: str) -> str:
         return "/robots/" + urllib.parse.quote(robot_id, safe="")
 
-    def _call(self, method: str, path: str, body: Any = None) -> Any:
-        data = None if body is None else json.dumps(body).encode()
+    def _call(self, method: str, path: str, body: Any = None, content_type: str = "application/json") -> Any:
+        """JSON `body` (or bytes already encoded as `content_type`) -> the decoded JSON answer; HTTPError else."""
+        data = body if isinstance(body, bytes) else None if body is None else json.dumps(body).encode()
         req = urllib.request.Request(self.url + path, data=data, method=method)
         if data is not None:
-            req.add_header("Content-Type", "application/json")
+            req.add_header("Content-Type", content_type)
         if self.token:
             req.add_header("Authorization", f"Bearer {self.token}")
         try:
@@ -330,6 +331,29 @@ class ServerClient:
         if settings:
             body["settings"] = settings
         return self._call("POST", "/adapt", body)
+
+    def adapt_file(self, robot_id: str, path: str, model: str | None = None, settings: dict | None = None) -> dict:
+        """POST /adapt as a multipart upload of a demonstration file (.npz, .hdf5 or a LeRobot episode's .parquet;
+        docs/protocol.md), as `curl -F file=@demo.npz` sends it."""
+        import uuid
+        from pathlib import Path
+
+        file = Path(path)
+        fields = {"robot_id": robot_id, **({"model": model} if model else {})}
+        if settings:
+            fields["settings"] = json.dumps(settings)
+        boundary = uuid.uuid4().hex
+        parts = [
+            f'--{boundary}\r\nContent-Disposition: form-data; name="{name}"\r\n\r\n{value}\r\n'.encode()
+            for name, value in fields.items()
+        ]
+        filename = file.name.replace('"', "_")
+        head = (
+            f'--{boundary}\r\nContent-Disposition: form-data; name="file"; filename="{filename}"\r\n'
+            "Content-Type: application/octet-stream\r\n\r\n"
+        )
+        body = b"".join(parts) + head.encode() + file.read_bytes() + f"\r\n--{boundary}--\r\n".encode()
+        return self._call("POST", "/adapt", body, f"multipart/form-data; boundary={boundary}")
 
     def robot(self, robot_id: str) -> dict:
         return self._call("GET", self._robot(robot_id))

@@ -1,8 +1,10 @@
-"""Demonstrations from a request: JSON, or an uploaded file (.npz read member by member without pickle,
-robomimic-style .hdf5); and POST /adapt's two body forms, parsed into (robot, model, demos, settings).
+"""Demonstrations from a request: JSON, or an uploaded file (.npz read member by member without pickle, a
+training-format .npz split at its `episode_ends`, robomimic-style .hdf5, a LeRobot episode .parquet); and POST
+/adapt's two body forms, parsed into (robot, model, demos, settings).
 
 Every failure is a ServerError with a 4xx status and a specific code; nothing here allocates more than the
-body limit allows (an .npz header or an HDF5 dataset shape that claims more is refused before it is read).
+body limit allows (an .npz header, an HDF5 dataset shape or a parquet file's metadata that claims more is refused
+before it is read).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import numpy as np
 from fastapi import Request
 
 from dmil_deploy.data.demos import Demo
+from dmil_deploy.data.importers.common import natural_key
 from dmil_deploy.deploy.adaptation import as_demo
 from dmil_deploy.settings import InputError
 from server.bodies import AdaptBody, DemoBody, adapt_settings, parse_multipart, parse_object, read_body, validated
@@ -24,6 +27,7 @@ from server.errors import ServerError, bad
 from server.registry import Registry
 
 NPZ_KEY = re.compile(r"(observations|actions)(?:_([0-9]{1,4}))?\.npy", re.ASCII)
+EPISODE_ENDS = "episode_ends.npy"  # the training format (dmil_deploy/data/format.py): several demos in one pair
 
 
 # ---------------------------------------------------------------------------------------------- demonstrations
@@ -45,7 +49,8 @@ def _demo(obs: Any, act: Any, where: str) -> Demo:
 
 
 def demos_from_npz(data: bytes, max_unpacked: int) -> list[Demo]:
-    """Demonstrations from an .npz: `observations`/`actions`, or `observations_<i>`/`actions_<i>` pairs."""
+    """Demonstrations from an .npz: `observations`/`actions` (split at `episode_ends` when the file has them, as a
+    training-format task file does), or `observations_<i>`/`actions_<i>` pairs."""
     try:
         archive = zipfile.ZipFile(io.BytesIO(data))
         members = archive.infolist()
@@ -72,6 +77,9 @@ def demos_from_npz(data: bytes, max_unpacked: int) -> list[Demo]:
             "malformed_npz",
             f"the .npz holds neither 'observations'/'actions' nor 'observations_0'/'actions_0', ...; it holds {names}",
         )
+    ends_member = next((m for m in members if m.filename == EPISODE_ENDS), None)
+    if ends_member is not None and pairs[0][0] is not None:
+        raise bad("malformed_npz", "'episode_ends' splits 'observations'/'actions'; this .npz holds observations_<i>")
     demos = []
     for i, obs_member, act_member in pairs:
         suffix = "" if i is None else f"_{i}"
@@ -79,8 +87,32 @@ def demos_from_npz(data: bytes, max_unpacked: int) -> list[Demo]:
             raise bad("malformed_npz", f"the .npz has 'observations{suffix}' but no 'actions{suffix}'")
         obs = _npy_member(archive, obs_member)
         act = _npy_member(archive, act_member)
-        demos.append(_demo(obs, act, f"observations{suffix}"))
+        if ends_member is None:
+            demos.append(_demo(obs, act, f"observations{suffix}"))
+            continue
+        if obs.ndim == 0 or act.ndim == 0 or len(obs) != len(act):
+            raise bad("bad_shape", f"observations {obs.shape} and actions {act.shape} must have as many rows")
+        bounds = _episode_bounds(_npy_member(archive, ends_member), len(obs))
+        demos += [_demo(obs[s:e], act[s:e], f"episode {j} (rows {s}:{e})") for j, (s, e) in enumerate(bounds)]
     return demos
+
+
+def _episode_bounds(ends: np.ndarray, rows: int) -> list[tuple[int, int]]:
+    """(start, end) of each episode: `episode_ends` must be integers, increasing, the last one the row count."""
+    if ends.dtype.kind not in "iu" or ends.ndim != 1 or not len(ends):
+        raise bad(
+            "malformed_npz",
+            f"episode_ends must be a non-empty 1-D integer array (the exclusive end of each episode); it has shape "
+            f"{ends.shape} of {ends.dtype}",
+        )
+    ends = ends.astype(np.int64)
+    if np.any(np.diff(ends, prepend=0) <= 0) or ends[-1] != rows:
+        raise bad(
+            "malformed_npz",
+            f"episode_ends {ends[:10].tolist()}{' ...' if len(ends) > 10 else ''} must increase and end at the "
+            f"{rows} rows of observations",
+        )
+    return list(zip([0, *ends[:-1].tolist()], ends.tolist(), strict=True))
 
 
 def _npy_member(archive: zipfile.ZipFile, member: zipfile.ZipInfo) -> np.ndarray:
@@ -122,14 +154,16 @@ def demos_from_hdf5(data: bytes, obs_keys: list[dict], max_unpacked: int) -> lis
     try:
         import h5py
     except ImportError as err:
-        raise ServerError(415, "unsupported", "this server has no h5py: upload .npz or JSON") from err
+        raise ServerError(
+            415, "unsupported_media_type", "this server has no h5py (pip install 'dmil-deploy[server]'): upload .npz"
+        ) from err
     try:
         f = h5py.File(io.BytesIO(data), "r")
     except (OSError, ValueError) as err:
         raise bad("malformed_hdf5", f"the file is not a readable HDF5 file ({err})") from err
     with f:
         root = _hdf5_member(f, "data", h5py.Group, h5py)
-        names = sorted(root.keys())
+        names = sorted(root.keys(), key=natural_key)  # demo_2 before demo_10, as robomimic numbers them
         if not names:
             raise bad("malformed_hdf5", "the HDF5 file has no data/<demo> groups (robomimic layout)")
         budget = [max_unpacked]
@@ -140,6 +174,14 @@ def demos_from_hdf5(data: bytes, obs_keys: list[dict], max_unpacked: int) -> lis
             if actions.ndim != 2:
                 raise bad("malformed_hdf5", f"data/{name}/actions must be 2-D (T, act_dim), not shape {actions.shape}")
             obs_group = _hdf5_member(g, "obs", h5py.Group, h5py, f"data/{name}/obs")
+            wanted = [k["key"] for k in obs_keys]
+            missing = [k for k in wanted if k not in obs_group]
+            if missing:
+                raise bad(
+                    "malformed_hdf5",
+                    f"data/{name}/obs has no {missing}: the model's obs_keys are {wanted}, the file's obs keys "
+                    f"{sorted(obs_group.keys())[:50]}",
+                )
             parts = []
             for k in obs_keys:
                 where = f"data/{name}/obs/{k['key']}"
@@ -151,6 +193,11 @@ def demos_from_hdf5(data: bytes, obs_keys: list[dict], max_unpacked: int) -> lis
                         "the actions",
                     )
                 parts.append(part.reshape(len(actions), -1))
+                if parts[-1].shape[1] != k["dim"]:
+                    raise bad(
+                        "bad_size",
+                        f"{where} holds {parts[-1].shape[1]} values per step; the model's obs_keys say {k['dim']}",
+                    )
             demos.append(_demo(np.concatenate(parts, axis=1), actions, f"data/{name}"))
     return demos
 
@@ -187,6 +234,60 @@ def _hdf5_array(group, key: str, where: str, h5py, budget: list[int]) -> np.ndar
         raise bad("malformed_hdf5", f"{where} cannot be read ({err})") from err
 
 
+def demos_from_parquet(data: bytes, obs_keys: list[dict], max_unpacked: int) -> list[Demo]:
+    """A LeRobot episode file: the model's obs_keys as columns, concatenated (else `observation.state`), and
+    `action`; one demonstration per `episode_index` value, ordered by `frame_index` (dmil_deploy.data.importers)."""
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        from dmil_deploy.data.importers import lerobot
+    except ImportError as err:
+        raise ServerError(
+            415,
+            "unsupported_media_type",
+            "this server has no pyarrow to read .parquet (pip install 'dmil-deploy[import]'): upload .npz or .hdf5",
+        ) from err
+    try:
+        pf = pq.ParquetFile(pa.BufferReader(data))
+        meta = pf.metadata
+        names = pf.schema_arrow.names
+    except (pa.ArrowException, ValueError, OSError) as err:
+        raise bad("malformed_parquet", f"the file is not a readable .parquet file ({err})") from err
+    # Every value a row group's column chunks claim, at 8 bytes each, before anything is decoded (a run-length
+    # encoded column can decode to far more than the file's size).
+    values = sum(
+        meta.row_group(r).column(c).num_values for r in range(meta.num_row_groups) for c in range(meta.num_columns)
+    )
+    if (values + meta.num_rows) * 8 > max_unpacked:
+        raise ServerError(
+            413,
+            "too_large",
+            f"the .parquet claims {meta.num_rows} rows of {values} values, over the limit of {max_unpacked} bytes "
+            "(--max-body-mb)",
+        )
+    wanted = [k["key"] for k in obs_keys]
+    keys = wanted if all(k in names for k in wanted) else [lerobot.STATE]
+    index = [c for c in lerobot.INDEX_COLUMNS if c in names]
+    try:
+        hint = f" (the model's obs_keys are {wanted}; a LeRobot episode has {lerobot.STATE!r} and {lerobot.ACTION!r})"
+        lerobot.check_columns(names, [*keys, lerobot.ACTION], "the .parquet", hint)
+        table = pf.read(columns=[*keys, lerobot.ACTION, *index])
+        if table.nbytes > max_unpacked:
+            raise ServerError(413, "too_large", f"the .parquet unpacks to {table.nbytes} bytes, over {max_unpacked}")
+        if not table.num_rows:
+            raise bad("empty", "the .parquet has no rows")
+        columns, rows = lerobot.table_frames(table, [*keys, lerobot.ACTION], "the .parquet")
+        grouped = lerobot.episodes(rows, table.num_rows, "the .parquet")
+    except (pa.ArrowException, ValueError, OSError) as err:
+        raise bad("malformed_parquet", str(err)) from err
+    demos = []
+    for episode, picked in grouped:
+        obs = np.concatenate([columns[k][picked] for k in keys], axis=1)
+        demos.append(_demo(obs, columns[lerobot.ACTION][picked], f"episode {episode}"))
+    return demos
+
+
 # ---------------------------------------------------------------------------------------------- POST /adapt
 
 
@@ -213,7 +314,7 @@ async def parse_adapt_request(request: Request, reg: Registry, limit: int, idle_
     if model is not None and not isinstance(model, str):
         raise ServerError(422, "bad_request", "form field 'model' must be text")
     if upload is None or isinstance(upload, str):
-        raise ServerError(422, "empty", "form field 'file' (an .npz or .hdf5 upload) is required")
+        raise ServerError(422, "empty", "form field 'file' (an .npz, .hdf5 or .parquet upload) is required")
     settings_field = form.get("settings")
     if settings_field is not None and not isinstance(settings_field, str):
         raise ServerError(422, "bad_settings", "form field 'settings' must be JSON text")
@@ -224,6 +325,10 @@ async def parse_adapt_request(request: Request, reg: Registry, limit: int, idle_
         demos = demos_from_hdf5(data, reg.models[reg.model_for(robot_id, model)].spec["obs_keys"], limit)
     elif filename.endswith(".npz"):
         demos = demos_from_npz(data, limit)
+    elif filename.endswith(".parquet"):
+        demos = demos_from_parquet(data, reg.models[reg.model_for(robot_id, model)].spec["obs_keys"], limit)
     else:
-        raise ServerError(415, "unsupported_media_type", f"upload an .npz or .hdf5 file, not {filename!r:.80}")
+        raise ServerError(
+            415, "unsupported_media_type", f"upload an .npz, .hdf5 or .parquet file, not {filename!r:.80}"
+        )
     return robot_id, model, demos, opts

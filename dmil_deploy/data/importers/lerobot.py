@@ -1,0 +1,244 @@
+"""A LeRobotDataset directory (codebase v2.0, v2.1 or v3.0), read from disk with pyarrow alone (no hub, no lerobot
+package, no video): every parquet file under data/, rows grouped by `episode_index` and ordered by `frame_index`.
+
+    meta/info.json            codebase_version, fps (-> control_rate_hz), robot_type
+    meta/tasks.jsonl          v2.x: one {"task_index", "task"} per line
+    meta/tasks.parquet        v3.0: a `task_index` column, the task string as the (pandas) index or a `task` column
+    data/chunk-XXX/*.parquet  v2.x: episode_XXXXXX.parquet, one episode each; v3.0: file-XXX.parquet, several
+
+The state of a frame is the `observation.state` column (or the named columns concatenated in order, each a
+fixed-length number vector per frame), its action the `action` column; an episode's task is its rows' `task_index`
+through the tasks table. The server's `.parquet` upload (server/uploads.py) reads with the same functions.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from dmil_deploy.data.demos import Demo
+from dmil_deploy.data.importers.common import ImportedTask, check_episode, check_out, write_dataset
+
+VERSIONS = ("v2.0", "v2.1", "v3.0")
+STATE, ACTION = "observation.state", "action"
+INDEX_COLUMNS = ("episode_index", "frame_index", "task_index")
+LAYOUT = "meta/info.json, meta/tasks.jsonl (v2.x) or meta/tasks.parquet (v3.0), data/chunk-XXX/*.parquet"
+
+
+# ---------------------------------------------------------------------------------------------- frames of a table
+
+
+def check_columns(present: list[str], wanted: list[str], where: str, hint: str = "") -> None:
+    missing = [c for c in wanted if c not in present]
+    if missing:
+        name = f"column {missing[0]!r}" if len(missing) == 1 else f"columns {missing}"
+        listed = f"{present[:50]}{' and more' if len(present) > 50 else ''}"
+        raise ValueError(f"{where} has no {name}; its columns are {listed}{hint}")
+
+
+def table_frames(table: pa.Table, keys: list[str], where: str) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """({key: float32 (rows, dim)} for each of `keys`, {name: int64 (rows,)} for each INDEX_COLUMNS the table has)."""
+    values = {key: column_matrix(table.column(key), key, where) for key in keys}
+    index = {}
+    for name in INDEX_COLUMNS:
+        if name in table.column_names:
+            column = table.column(name)
+            if column.null_count or not pa.types.is_integer(column.type):
+                raise ValueError(f"{where}: column {name!r} must hold integers without nulls (it is {column.type})")
+            index[name] = column.to_numpy().astype(np.int64)
+    return values, index
+
+
+def column_matrix(column: pa.ChunkedArray, name: str, where: str) -> np.ndarray:
+    """A column of fixed-length number vectors (or of numbers) as a float32 (rows, dim) matrix; nested vectors
+    (rows, a, b) are flattened to a * b values per row."""
+    array = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
+    rows, width = len(array), 1
+    while pa.types.is_list(array.type) or pa.types.is_large_list(array.type) or pa.types.is_fixed_size_list(array.type):
+        if array.null_count:
+            raise ValueError(f"{where}: column {name!r} has empty (null) rows")
+        lengths = pc.list_value_length(array).to_numpy(zero_copy_only=False)
+        if len(lengths) and lengths.min() != lengths.max():
+            odd = int(np.flatnonzero(lengths != lengths[0])[0])
+            raise ValueError(
+                f"{where}: column {name!r} is ragged: row 0 holds {lengths[0]} values, row {odd} holds {lengths[odd]}; "
+                "every frame's vector must have the same length"
+            )
+        width *= int(lengths[0]) if len(lengths) else 0
+        array = array.flatten()
+    if array.null_count:
+        raise ValueError(f"{where}: column {name!r} has null values")
+    if not (pa.types.is_floating(array.type) or pa.types.is_integer(array.type)):
+        raise ValueError(f"{where}: column {name!r} holds {column.type}, not numbers")
+    return array.to_numpy(zero_copy_only=False).astype(np.float32).reshape(rows, width)
+
+
+def episodes(index: dict[str, np.ndarray], rows: int, where: str) -> list[tuple[int, np.ndarray]]:
+    """[(episode_index, its rows ordered by frame_index)], by episode_index; one episode (-1) without the column."""
+    episode = index.get("episode_index", np.full(rows, -1, np.int64))
+    frame = index.get("frame_index", np.arange(rows, dtype=np.int64))
+    if not rows:
+        return []
+    order = np.lexsort((frame, episode))
+    starts = np.flatnonzero(np.diff(episode[order], prepend=episode[order][:1] - 1))
+    out = []
+    for begin, end in zip(starts, [*starts[1:], rows], strict=True):
+        picked = order[begin:end]
+        repeated = np.flatnonzero(np.diff(frame[picked]) == 0)
+        if len(repeated):
+            raise ValueError(
+                f"{where}: episode {episode[picked[0]]} has frame_index {frame[picked[repeated[0]]]} more than once"
+            )
+        out.append((int(episode[picked[0]]), picked))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- a dataset directory
+
+
+def read_info(root: Path) -> dict:
+    path = root / "meta" / "info.json"
+    if not path.is_file():
+        raise ValueError(
+            f"{root}: no meta/info.json, so not a LeRobotDataset directory (expected {LAYOUT}); give the dataset's "
+            "root, the directory that holds meta/ and data/"
+        )
+    try:
+        info = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path}: not JSON ({err})") from err
+    version = info.get("codebase_version") if isinstance(info, dict) else None
+    if version not in VERSIONS:
+        raise ValueError(
+            f"{path}: codebase_version {version!r}; this importer reads {', '.join(VERSIONS)} (convert an older "
+            "dataset with lerobot's conversion script first)"
+        )
+    return info
+
+
+def read_tasks(root: Path, version: str) -> tuple[dict[int, str], Path]:
+    """{task_index: task string} and the file it came from."""
+    if version.startswith("v2"):
+        path = root / "meta" / "tasks.jsonl"
+        if not path.is_file():
+            raise ValueError(f"{root}: no meta/tasks.jsonl (a {version} dataset lists its tasks there)")
+        tasks = {}
+        for n, line in enumerate(path.read_text().splitlines(), 1):
+            if not line.strip():
+                continue
+            try:
+                item = json.loads(line)
+                tasks[int(item["task_index"])] = str(item["task"])
+            except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
+                raise ValueError(f'{path}, line {n}: not a {{"task_index", "task"}} object ({err})') from err
+        return tasks, path
+    path = root / "meta" / "tasks.parquet"
+    if not path.is_file():
+        raise ValueError(f"{root}: no meta/tasks.parquet (a {version} dataset lists its tasks there)")
+    table = pq.read_table(path)
+    check_columns(table.column_names, ["task_index"], str(path))
+    pandas = json.loads((table.schema.metadata or {}).get(b"pandas", b"{}"))
+    candidates = ["task"] + [c for c in pandas.get("index_columns", []) if isinstance(c, str)]
+    candidates += [f.name for f in table.schema if pa.types.is_string(f.type) or pa.types.is_large_string(f.type)]
+    text = next((c for c in candidates if c in table.column_names and c != "task_index"), None)
+    if text is None:
+        raise ValueError(f"{path}: no column of task strings beside task_index; its columns are {table.column_names}")
+    return dict(zip(table.column("task_index").to_pylist(), table.column(text).to_pylist(), strict=True)), path
+
+
+def import_lerobot(
+    root: str | Path,
+    out: str | Path,
+    state_keys: list[str] | None = None,
+    action_key: str = ACTION,
+    fewshot_per_task: int = 0,
+    control_rate_hz: float | None = None,
+    embodiment: str | None = None,
+    force: bool = False,
+    progress: bool | None = None,
+) -> dict:
+    """Import a LeRobotDataset directory into `out` (the dmil-demos/1 layout); returns the manifest."""
+    from tqdm import tqdm
+
+    quiet = None if progress is None else not progress  # None: a bar only on a terminal
+    root = Path(root)
+    info = read_info(root)
+    version = info["codebase_version"]
+    out = check_out(out, force)
+    tasks, tasks_file = read_tasks(root, version)
+    files = sorted((root / "data").rglob("*.parquet"))
+    if not files:
+        raise ValueError(f"{root}/data: no .parquet files (expected data/chunk-XXX/*.parquet)")
+    keys = list(state_keys or [STATE])
+    hint = "; name the state columns with --state-keys and the action column with --action-key"
+    values: dict[str, list[np.ndarray]] = {k: [] for k in [*keys, action_key]}
+    index: dict[str, list[np.ndarray]] = {k: [] for k in INDEX_COLUMNS}
+    source: list[np.ndarray] = []
+    for n, path in enumerate(tqdm(files, desc="reading", unit="file", disable=quiet)):
+        present = pq.read_schema(path).names
+        check_columns(present, [*keys, action_key, *INDEX_COLUMNS], str(path), hint)
+        table = pq.read_table(path, columns=[*keys, action_key, *INDEX_COLUMNS])
+        if not table.num_rows:
+            continue
+        file_values, file_index = table_frames(table, [*keys, action_key], str(path))
+        for k, v in file_values.items():
+            if values[k] and values[k][0].shape[1] != v.shape[1]:
+                raise ValueError(
+                    f"{path}: column {k!r} holds {v.shape[1]} values per frame where {files[source[0][0]]} holds "
+                    f"{values[k][0].shape[1]}; every frame's vector must have the same length"
+                )
+            values[k].append(v)
+        for k, v in file_index.items():
+            index[k].append(v)
+        source.append(np.full(table.num_rows, n, np.int32))
+    if not source:
+        raise ValueError(f"{root}/data: its {len(files)} .parquet files hold no rows")
+    columns = {k: np.concatenate(v) for k, v in values.items()}
+    indices = {k: np.concatenate(v) for k, v in index.items()}
+    rows = np.concatenate(source)
+    by_task: dict[int, ImportedTask] = {}
+    grouped = episodes(indices, len(rows), str(root / "data"))
+    for episode, picked in tqdm(grouped, desc="episodes", unit="episode", disable=quiet):
+        where = f"{files[rows[picked[0]]]}: episode {episode}"
+        task_ids = np.unique(indices["task_index"][picked])
+        if len(task_ids) > 1:
+            raise ValueError(
+                f"{where} has rows of several tasks (task_index {task_ids.tolist()}); one task per episode"
+            )
+        task_id = int(task_ids[0])
+        if task_id not in tasks:
+            raise ValueError(
+                f"{where} has task_index {task_id}, which {tasks_file} does not list (it lists {sorted(tasks)}): add "
+                "the task there or correct the episode's task_index"
+            )
+        episode_columns = {k: v[picked] for k, v in columns.items()}
+        check_episode(episode_columns, where)
+        obs = np.concatenate([episode_columns[k] for k in keys], axis=1)
+        task = by_task.setdefault(task_id, ImportedTask(tasks[task_id], [], {"task_index": task_id}))
+        task.demos.append(Demo(obs, episode_columns[action_key], {"episode_index": episode}, where=where))
+        task.info.setdefault("source_episodes", []).append(episode)
+    rate = control_rate_hz if control_rate_hz is not None else info.get("fps")
+    if not isinstance(rate, int | float) or rate <= 0:
+        raise ValueError(f"{root}/meta/info.json has no positive fps: give the control rate with --control-rate-hz")
+    manifest = {
+        "source": {
+            "kind": "lerobot",
+            "path": str(root.resolve()),
+            "codebase_version": version,
+            "robot_type": info.get("robot_type"),
+            "state_keys": keys,
+            "action_key": action_key,
+            "tasks_file": str(tasks_file.relative_to(root)),
+            "data_files": len(files),
+        },
+        "suite": root.resolve().name,
+        "control_rate_hz": float(rate),
+    }
+    obs_keys = [(k, columns[k].shape[1]) for k in keys]
+    imported = [by_task[i] for i in sorted(by_task)]
+    return write_dataset(out, imported, fewshot_per_task, manifest, obs_keys, embodiment)

@@ -1,0 +1,198 @@
+"""Bring your own robot, end to end: a made-up robot defined only by its embodiment file (the synthetic point-mass
+family, under a name of its own), its demonstrations written as a LeRobot dataset and as a robomimic file by those
+formats' own libraries, imported with `dmil import`, meta-trained, exported, served by a real dmil-server given the
+file, adapted from one imported episode, and driven through the loop of docs/robot-integration.md, executed as it is
+written, with a simulated arm standing in for the hardware."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from server_harness import TOKEN, ServerProcess, repo_env
+
+from dmil_deploy.data.format import read_manifest, read_task_file
+from dmil_deploy.deploy.bundle import load_bundle
+from dmil_deploy.envs import synthetic
+
+pytestmark = [pytest.mark.server]
+pa = pytest.importorskip("pyarrow")
+pq = pytest.importorskip("pyarrow.parquet")
+h5py = pytest.importorskip("h5py")
+
+ROOT = Path(__file__).resolve().parents[1]
+RATE_HZ = 50
+EMBODIMENT = {
+    "format": "dmil-embodiment/1",
+    "name": "test-point-arm",
+    "version": 1,
+    "about": "the synthetic point mass as a user's robot: a 2-d position, a 2-d displacement command",
+    "observation": [{"key": "pos", "dim": 2, "least_std": 0.01}],
+    "actions": ["dx", "dy"],
+    "gripper_channels": [],
+    "hold_action": [0.0, 0.0],
+}
+
+
+def dmil(*args: str) -> subprocess.CompletedProcess:
+    out = subprocess.run([sys.executable, "-m", "dmil_deploy.cli", *args], capture_output=True, text=True,
+                         env=repo_env(), timeout=300)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    return out
+
+
+def write_lerobot(root: Path, tasks: dict[str, list]) -> list[Path]:
+    """A LeRobotDataset v2.1 on disk: meta/info.json, meta/tasks.jsonl, one parquet file per episode."""
+    (root / "meta").mkdir(parents=True)
+    (root / "data" / "chunk-000").mkdir(parents=True)
+    names = sorted(tasks)
+    info = {"codebase_version": "v2.1", "fps": RATE_HZ, "robot_type": "test-point-arm", "total_tasks": len(names),
+            "features": {"observation.state": {"dtype": "float32", "shape": [2]},
+                         "action": {"dtype": "float32", "shape": [2]}}}  # fmt: skip
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+    (root / "meta" / "tasks.jsonl").write_text("".join(json.dumps({"task_index": i, "task": t}) + "\n"
+                                                       for i, t in enumerate(names)))  # fmt: skip
+    files, episode, index = [], 0, 0
+    for task_index, name in enumerate(names):
+        for demo in tasks[name]:
+            n = len(demo)
+            table = pa.table({
+                "observation.state": pa.array(demo.observations.tolist(), pa.list_(pa.float32(), 2)),
+                "action": pa.array(demo.actions.tolist(), pa.list_(pa.float32(), 2)),
+                "timestamp": pa.array(np.arange(n) / RATE_HZ, pa.float32()),
+                "frame_index": pa.array(np.arange(n), pa.int64()),
+                "episode_index": pa.array(np.full(n, episode), pa.int64()),
+                "index": pa.array(np.arange(index, index + n), pa.int64()),
+                "task_index": pa.array(np.full(n, task_index), pa.int64()),
+            })  # fmt: skip
+            files.append(root / "data" / "chunk-000" / f"episode_{episode:06d}.parquet")
+            pq.write_table(table, files[-1])
+            episode, index = episode + 1, index + n
+    return files
+
+
+def write_robomimic(path: Path, demos: list) -> None:
+    """robomimic's layout, with the members a real file has beside the ones read."""
+    with h5py.File(path, "w") as f:
+        data = f.create_group("data")
+        data.attrs["env_args"] = json.dumps({"env_name": "PointArm", "env_kwargs": {"control_freq": RATE_HZ}})
+        for i, demo in enumerate(demos):
+            g = data.create_group(f"demo_{i}")
+            g.attrs["num_samples"] = len(demo)
+            g.create_dataset("obs/pos", data=demo.observations)
+            g.create_dataset("actions", data=demo.actions)
+            g.create_dataset("states", data=np.zeros((len(demo), 5)))
+            g.create_dataset("rewards", data=np.zeros(len(demo)))
+            g.create_dataset("dones", data=np.zeros(len(demo)))
+        f.create_dataset("mask/train", data=np.array([f"demo_{i}".encode() for i in range(len(demos))]))
+
+
+class PointArm:
+    """The stand-in for the hardware: a point mass the loop reads and commands, teleoperated by the family's
+    scripted expert for the demonstration."""
+
+    def __init__(self, task: synthetic.PointTask) -> None:
+        self.task, self.pos, self.sent = task, np.zeros(2), []
+
+    def read_sensors(self) -> dict[str, np.ndarray]:
+        return {"pos": self.pos.copy()}
+
+    def teleop_command(self) -> np.ndarray:
+        return synthetic.skill_action(synthetic.expert_skill(self.task, self.pos), self.pos)
+
+    def send(self, action: np.ndarray) -> None:
+        action = np.asarray(action, np.float64)
+        assert action.shape == (2,) and np.isfinite(action).all()
+        self.sent.append(action)
+        self.pos = self.pos + action
+
+
+def documented_loop() -> dict:
+    """The robot_loop.py block of docs/robot-integration.md, executed as written."""
+    text = (ROOT / "docs" / "robot-integration.md").read_text()
+    blocks = re.findall(r"```python\n(# robot_loop\.py.*?)```", text, re.S)
+    assert len(blocks) == 1, "docs/robot-integration.md must hold one robot_loop.py block"
+    namespace: dict = {"__name__": "robot_loop"}
+    exec(compile(blocks[0], "docs/robot-integration.md:robot_loop.py", "exec"), namespace)
+    return namespace
+
+
+@pytest.fixture(scope="module")
+def imported(tmp_path_factory) -> dict:
+    root = tmp_path_factory.mktemp("own-robot")
+    (root / "point-arm.json").write_text(json.dumps(EMBODIMENT))
+    tasks = synthetic.make_dataset(synthetic.train_tasks()[:4], 6, seed=0)
+    episodes = write_lerobot(root / "lerobot", tasks)
+    first = sorted(tasks)[0]
+    write_robomimic(root / "demos.hdf5", tasks[first])
+    dmil("import", "lerobot", str(root / "lerobot"), "--out", str(root / "data"), "--fewshot-per-task", "1",
+         "--embodiment", str(root / "point-arm.json"))  # fmt: skip
+    dmil("import", "robomimic", str(root / "demos.hdf5"), "--out", str(root / "data-rm"), "--obs-keys", "pos",
+         "--task", first)  # fmt: skip
+    return {"root": root, "tasks": tasks, "episodes": episodes, "first": first}
+
+
+def test_both_formats_import_what_was_written(imported) -> None:
+    root, tasks, first = imported["root"], imported["tasks"], imported["first"]
+    manifest = read_manifest(root / "data")
+    assert manifest["obs_dim"] == 2 and manifest["act_dim"] == 2 and manifest["control_rate_hz"] == RATE_HZ
+    assert len(manifest["split"]["train"]) == len(tasks)
+    file_of = {entry["task"]: name for name, entry in manifest["tasks"].items()}  # task string -> file name
+    assert sorted(file_of) == sorted(tasks) and sorted(file_of.values()) == manifest["split"]["train"]
+    lerobot_first = read_task_file(root / "data" / "train" / f"{file_of[first]}.npz")
+    robomimic_first = read_task_file(root / "data-rm" / "train" / f"{file_of[first]}.npz")
+    assert len(lerobot_first) == 5 and len(robomimic_first) == 6  # one of LeRobot's six kept for few-shot
+    for a, b, source in zip(lerobot_first, robomimic_first, tasks[first], strict=False):
+        assert np.array_equal(a.observations, source.observations) and np.array_equal(a.actions, source.actions)
+        assert np.array_equal(b.observations, source.observations) and np.array_equal(b.actions, source.actions)
+
+
+def test_own_robot_trains_exports_serves_adapts_and_drives(imported, tmp_path) -> None:
+    root = imported["root"]
+    embodiment_file = root / "point-arm.json"
+    dmil("train", "--data", str(root / "data"), "--out", str(tmp_path / "run"), "--preset", "synthetic",
+         "--steps", "30", "--hidden", "16", "--depth", "1", "--tasks-per-step", "2")  # fmt: skip
+    dmil("export", str(tmp_path / "run"), "--out", str(tmp_path / "bundle"))  # the embodiment the data recorded
+    bundle = load_bundle(tmp_path / "bundle")
+    assert bundle.spec["embodiment"] == "test-point-arm/1" and bundle.spec["obs_keys"] == [{"key": "pos", "dim": 2}]
+    assert (bundle.normalizer.obs_std >= 0.01 - 1e-7).all() and bundle.spec["control_rate_hz"] == RATE_HZ
+
+    srv = ServerProcess([str(tmp_path / "bundle")], tmp_path / "state",
+                        extra=["--embodiment", str(embodiment_file)]).wait_ready()  # fmt: skip
+    try:
+        episode = imported["episodes"][5]  # the first task's last episode: kept out of training (few-shot)
+        first = srv.client.adapt_file("arm-1", str(episode))
+        assert first["version"] == 1 and first["report"]["demos"] == 1
+        if shutil.which("curl"):  # the doc's curl line, against this server
+            curl = re.search(r"(curl -sS .*?/adapt)\n", (ROOT / "docs" / "robot-integration.md").read_text(), re.S)[1]
+            curl = (curl.replace("$(cat /etc/dmil/token)", TOKEN).replace("http://policy-pc:8000", srv.url)
+                    .replace("robot_id=ur5e-1", "robot_id=arm-2").replace("@demo.npz", f"@{tmp_path / 'curl.npz'}")
+                    .replace("\\\n", " "))  # fmt: skip
+            demo = imported["tasks"][imported["first"]][0]
+            np.savez(tmp_path / "curl.npz", observations=demo.observations, actions=demo.actions)
+            answer = json.loads(subprocess.run(["bash", "-c", curl], capture_output=True, text=True, check=True).stdout)
+            assert answer["version"] == 1 and answer["robot_id"] == "arm-2"
+
+        loop = documented_loop()
+        arm = PointArm(synthetic.test_tasks()[0])
+        steps = 60
+        report = loop["run"](arm, srv.url, srv.zenoh_endpoint, TOKEN, "arm-1", embodiment_file,
+                             demo_steps=synthetic.LENGTH, steps=steps, workdir=tmp_path)  # fmt: skip
+        assert report["version"] == 2  # the recorded demonstration, on top of the imported one
+        driven = report["driven"]
+        assert driven["fresh"] + driven["held"] == steps and driven["fresh"] >= steps - max(2, steps // 20)
+        assert driven["stopped"] == 0 and set(driven["skills"]) <= set(range(bundle.spec["num_skills"]))
+        assert report["while_stopped"]["stopped"] + report["while_stopped"]["held"] == 5
+        assert report["while_stopped"]["stopped"] >= 3 and report["after_rollback"] == 0
+        motion = np.array(arm.sent[synthetic.LENGTH : synthetic.LENGTH + steps])
+        assert np.abs(motion).max() > 0 and (np.abs(motion) <= np.abs(bundle.act_high).max() + 1e-6).all()
+        held = np.array(arm.sent[synthetic.LENGTH + steps :])
+        assert len(held) == 5 and (held[np.abs(held).sum(1) > 0].size == 0)  # stopped: the hold action, zero motion
+    finally:
+        srv.stop()
