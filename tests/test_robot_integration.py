@@ -40,10 +40,10 @@ EMBODIMENT = {
 }
 
 
-def dmil(*args: str) -> subprocess.CompletedProcess:
+def dmil(*args: str, returncode: int = 0) -> subprocess.CompletedProcess:
     out = subprocess.run([sys.executable, "-m", "dmil_deploy.cli", *args], capture_output=True, text=True,
                          env=repo_env(), timeout=300)  # fmt: skip
-    assert out.returncode == 0, out.stderr
+    assert out.returncode == returncode, out.stderr
     return out
 
 
@@ -131,7 +131,7 @@ def imported(tmp_path_factory) -> dict:
     episodes = write_lerobot(root / "lerobot", tasks)
     first = sorted(tasks)[0]
     write_robomimic(root / "demos.hdf5", tasks[first])
-    dmil("import", "lerobot", str(root / "lerobot"), "--out", str(root / "data"), "--fewshot-per-task", "1",
+    dmil("import", "lerobot", str(root / "lerobot"), "--out", str(root / "data"), "--fewshot-per-task", "2",
          "--embodiment", str(root / "point-arm.json"))  # fmt: skip
     dmil("import", "robomimic", str(root / "demos.hdf5"), "--out", str(root / "data-rm"), "--obs-keys", "pos",
          "--task", first)  # fmt: skip
@@ -147,7 +147,7 @@ def test_both_formats_import_what_was_written(imported) -> None:
     assert sorted(file_of) == sorted(tasks) and sorted(file_of.values()) == manifest["split"]["train"]
     lerobot_first = read_task_file(root / "data" / "train" / f"{file_of[first]}.npz")
     robomimic_first = read_task_file(root / "data-rm" / "train" / f"{file_of[first]}.npz")
-    assert len(lerobot_first) == 5 and len(robomimic_first) == 6  # one of LeRobot's six kept for few-shot
+    assert len(lerobot_first) == 4 and len(robomimic_first) == 6  # two of LeRobot's six kept for few-shot
     for a, b, source in zip(lerobot_first, robomimic_first, tasks[first], strict=False):
         assert np.array_equal(a.observations, source.observations) and np.array_equal(a.actions, source.actions)
         assert np.array_equal(b.observations, source.observations) and np.array_equal(b.actions, source.actions)
@@ -162,6 +162,17 @@ def test_own_robot_trains_exports_serves_adapts_and_drives(imported, tmp_path) -
     bundle = load_bundle(tmp_path / "bundle")
     assert bundle.spec["embodiment"] == "test-point-arm/1" and bundle.spec["obs_keys"] == [{"key": "pos", "dim": 2}]
     assert (bundle.normalizer.obs_std >= 0.01 - 1e-7).all() and bundle.spec["control_rate_hz"] == RATE_HZ
+    run, data = str(tmp_path / "run"), str(root / "data")
+    held = dmil("heldout", run, "--data", data, "--splits", "train", "--shots", "0", "1", "--draws", "1",
+                "--out", str(tmp_path / "heldout.json"))  # fmt: skip
+    assert "train/1-shot" in held.stdout and json.loads((tmp_path / "heldout.json").read_text())["summary"]
+    no_sim = dmil("evaluate", run, "--data", data, "--splits", "train", "--out", str(tmp_path / "e.json"), returncode=2)
+    assert "names none" in no_sim.stderr and "dmil heldout" in no_sim.stderr
+    no_tasks = dmil("plot", "--skills", run, "--data", data, "--out", str(tmp_path / "s.png"), returncode=2)
+    assert "name the tasks with --tasks" in no_tasks.stderr
+    task = read_manifest(root / "data")["split"]["train"][0]
+    dmil("plot", "--skills", run, "--data", data, "--tasks", task, "--out", str(tmp_path / "skills.png"))
+    assert (tmp_path / "skills.png").stat().st_size > 1000
 
     srv = ServerProcess([str(tmp_path / "bundle")], tmp_path / "state",
                         extra=["--embodiment", str(embodiment_file)]).wait_ready()  # fmt: skip
