@@ -19,7 +19,9 @@ from dmil_deploy.eval.heldout import HeldoutConfig
 
 def add_few_shot_args(parser: argparse.ArgumentParser, cls: type, out_example: str) -> None:
     """A checkpoint, the collected suite whose few-shot demos it adapts on, the result file, then `cls`'s flags."""
-    parser.add_argument("checkpoint", help="checkpoint directory")
+    parser.add_argument(
+        "checkpoint", help="checkpoint directory, or a bundle directory (its spec's adaptation defaults apply)"
+    )
     parser.add_argument("--data", required=True, help="the collected suite (its fewshot/ split and manifest)")
     parser.add_argument("--out", required=True, help=f"result JSON to write (e.g. {out_example})")
     add_options(parser, cls)
@@ -111,6 +113,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="an embodiment file (docs/embodiments.md) or a built-in key (default: the one the training data "
         "recorded, else its simulator's). Re-exporting a bundle with a file of its embodiment recomputes the "
         "observation limits with the file's least margins (how a slot's limits are widened)",
+    )
+    export.add_argument(
+        "--adapt-steps", type=int, default=None, help="re-exporting a bundle: its new default test-time steps"
+    )
+    export.add_argument("--adapt-lr", type=float, default=None, help="re-exporting a bundle: its new default lr")
+    export.add_argument(
+        "--schedule-chosen-on",
+        default=None,
+        metavar="TEXT",
+        help="with --adapt-steps/--adapt-lr: how they were chosen (recorded in the spec's provenance)",
     )
     list_argument(export, "--gripper-channels", kind=int, help="generic robots: the gripper action channels (e.g. 6)")
 
@@ -253,7 +265,11 @@ def cmd_export(args: argparse.Namespace) -> int:
         from dmil_deploy.embodiments import resolve_embodiment
 
         emb = resolve_embodiment(args.embodiment) if args.embodiment else None
-        out = reexport_bundle(args.checkpoint, args.out, args.name, emb)
+        schedule = {"steps": args.adapt_steps, "lr": args.adapt_lr, "chosen_on": args.schedule_chosen_on}
+        given_schedule = args.adapt_steps is not None or args.adapt_lr is not None
+        out = reexport_bundle(args.checkpoint, args.out, args.name, emb, schedule if given_schedule else None)
+    elif args.adapt_steps is not None or args.adapt_lr is not None:
+        raise ValueError("--adapt-steps/--adapt-lr re-export a bundle; a checkpoint exports its training config's")
     else:
         out = export_checkpoint(args.checkpoint, args.out, args.name, args.embodiment, grippers)
     bundle = load_bundle(out)

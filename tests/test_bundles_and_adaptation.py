@@ -384,3 +384,23 @@ def test_a_spec_with_keys_this_version_does_not_know_still_loads(bundle_dir, tmp
         shipped = load_bundle(Path(__file__).resolve().parents[1] / "bundles" / name)
         assert shipped.obs_dim in (39, PANDA_ROBOSUITE.obs_dim, FRANKA_KITCHEN.obs_dim)
         assert shipped.limits.obs_low.shape == (shipped.obs_dim,)
+
+
+def test_reexport_records_a_chosen_test_time_schedule_and_evaluation_reads_bundles(tmp_path) -> None:
+    from dmil_deploy.deploy.bundle import reexport_bundle
+    from dmil_deploy.embodiments import generic
+    from dmil_deploy.eval.fewshot import training_record
+    from dmil_deploy.train.export import load_policy_source
+
+    source = initialised_bundle(tmp_path / "base", make_config("cpu", hidden=8, depth=1), generic(3, 2))
+    chosen = {"steps": 20, "lr": None, "chosen_on": "validation tasks"}
+    out = load_bundle(reexport_bundle(source, tmp_path / "scheduled", schedule=chosen))
+    assert (out.spec["adaptation"]["steps"], out.spec["adaptation"]["lr"]) == (
+        20,
+        load_bundle(source).spec["adaptation"]["lr"],
+    )
+    assert out.spec["provenance"]["schedule"] == {"before": {"steps": 50, "lr": 0.05}, "chosen_on": "validation tasks"}
+    with pytest.raises(BundleError, match=r"not \['steps_per_demo'\]"):
+        reexport_bundle(source, tmp_path / "bad", schedule={"steps_per_demo": 3})
+    assert load_policy_source(tmp_path / "scheduled").spec["adaptation"]["steps"] == 20
+    assert training_record(tmp_path / "scheduled")["bundle_adaptation"]["steps"] == 20

@@ -235,12 +235,18 @@ def initialised_bundle(
 
 
 def reexport_bundle(
-    source: str | Path, out: str | Path, name: str | None = None, emb: Embodiment | None = None
+    source: str | Path,
+    out: str | Path,
+    name: str | None = None,
+    emb: Embodiment | None = None,
+    schedule: dict[str, Any] | None = None,
 ) -> Path:
     """`dmil export BUNDLE`: a bundle written again by this version, weights and normaliser unchanged; its
     observation limits (and the ONNX graph's observation clamp) are computed again by this version's rule, with the
     margin the bundle recorded and the slot kinds and least margins of its embodiment: the registered one of its
-    name, or `emb` (a file of the same embodiment with other margins: how a slot's limits are widened)."""
+    name, or `emb` (a file of the same embodiment with other margins: how a slot's limits are widened). `schedule`
+    ({"steps", "lr"}, either): new defaults of test-time adaptation, with `schedule["chosen_on"]` saying how they
+    were chosen (recorded in the spec's provenance)."""
     bundle = load_bundle(source)
     spec = json.loads(json.dumps(bundle.spec))
     margin = float((spec.get("obs_limits") or {}).get("margin_std", OBS_MARGIN_STD))
@@ -255,6 +261,13 @@ def reexport_bundle(
     if emb is not None:
         spec["obs_kinds"] = dict(emb.obs_kinds)
     spec["name"] = name or spec["name"]
+    if schedule:
+        unknown = sorted(set(schedule) - {"steps", "lr", "chosen_on"})
+        if unknown:
+            raise BundleError(f"a test-time schedule has steps, lr and chosen_on, not {unknown}")
+        before = {k: spec["adaptation"][k] for k in ("steps", "lr")}
+        spec["adaptation"] |= {k: v for k, v in schedule.items() if k in ("steps", "lr") and v is not None}
+        spec["provenance"]["schedule"] = {"before": before, "chosen_on": schedule.get("chosen_on")}
     return write_bundle(out, spec, bundle.model, bundle.params)
 
 

@@ -98,9 +98,9 @@ def eval_job(args: tuple) -> dict:
     torch.set_num_threads(1)
     from dmil_deploy.data.format import read_fewshot
     from dmil_deploy.deploy.adaptation import adapt
-    from dmil_deploy.train.export import bundle_from_checkpoint
+    from dmil_deploy.train.export import load_policy_source
 
-    bundle = bundle_from_checkpoint(checkpoint)
+    bundle = load_policy_source(checkpoint)
     demos = choose_demos(read_fewshot(data, task, k), k, cfg.draw, task)
     settings = replace(cfg.adapt, seed=cfg.draw if cfg.adapt.seed is None else cfg.adapt.seed)
     policy = adapt(bundle, demos, settings, backend="numpy")
@@ -160,12 +160,10 @@ def few_shot_plan(
 
 
 def evaluate(checkpoint: str | Path, data: str | Path, cfg: EvalConfig, progress: bool = True) -> dict:
-    from dmil_deploy.train.checkpoint import load_checkpoint
-
     manifest, splits, tasks, shots = few_shot_plan(data, cfg.splits, cfg.shots, cfg.split_of, cfg.tasks)
     from dmil_deploy.envs.registry import SIMULATORS
 
-    ckpt = load_checkpoint(checkpoint)
+    trained = training_record(checkpoint)
     env = manifest.get("env")
     if env not in SIMULATORS:
         raise ValueError(
@@ -200,10 +198,7 @@ def evaluate(checkpoint: str | Path, data: str | Path, cfg: EvalConfig, progress
                 }
     return {
         "checkpoint": str(checkpoint),
-        "variant": ckpt.config.variant,
-        "train_config": ckpt.config.to_dict(),
-        "train_step": ckpt.step,
-        "train_seconds": ckpt.extra.get("train_seconds") or _logged_seconds(checkpoint),
+        **trained,
         "data": str(data),
         "suite": cfg.split_of or manifest.get("suite"),
         "eval_config": asdict(cfg),
@@ -211,6 +206,29 @@ def evaluate(checkpoint: str | Path, data: str | Path, cfg: EvalConfig, progress
         "splits": {split: [t for s, t in tasks if s == split] for split in splits},
         "per_task": sorted(results, key=lambda r: (r["task"], r["k"])),
         "eval_seconds": time.perf_counter() - start,
+    }
+
+
+def training_record(path: str | Path) -> dict:
+    """What a result records of the training behind what it evaluated: a checkpoint's config, step and wall time, or
+    a bundle's (its spec's training config and provenance; a bundle has no wall time) with its adaptation defaults."""
+    if (Path(path) / "spec.json").is_file():
+        spec = json.loads((Path(path) / "spec.json").read_text())
+        return {
+            "variant": spec["training_config"].get("variant", "dmil"),
+            "train_config": spec["training_config"],
+            "train_step": spec.get("provenance", {}).get("checkpoint_step"),
+            "train_seconds": None,
+            "bundle_adaptation": spec.get("adaptation"),
+        }
+    from dmil_deploy.train.checkpoint import load_checkpoint
+
+    ckpt = load_checkpoint(path)
+    return {
+        "variant": ckpt.config.variant,
+        "train_config": ckpt.config.to_dict(),
+        "train_step": ckpt.step,
+        "train_seconds": ckpt.extra.get("train_seconds") or _logged_seconds(path),
     }
 
 

@@ -50,10 +50,10 @@ def heldout(checkpoint: str | Path, data: str | Path, cfg: HeldoutConfig, progre
     from dmil_deploy.deploy.adaptation import adapt
     from dmil_deploy.deploy.hierarchy_policy import meta_trained_policy
     from dmil_deploy.eval.fewshot import choose_demos, few_shot_plan
-    from dmil_deploy.train.export import bundle_from_checkpoint
+    from dmil_deploy.train.export import load_policy_source
 
     manifest, splits, tasks, shots = few_shot_plan(data, cfg.splits, cfg.shots, cfg.split_of, cfg.tasks)
-    bundle = bundle_from_checkpoint(checkpoint)
+    bundle = load_policy_source(checkpoint)
     rows = []
     for split, task in tqdm(tasks, desc=f"held-out error {Path(checkpoint).name}", unit="task", disable=not progress):
         demos = read_fewshot(data, task, max(shots) + 1)  # k to adapt on, one at least to measure

@@ -77,6 +77,14 @@ def bundle_from_checkpoint(checkpoint: str | Path, name: str | None = None) -> B
     return bundle_from_parts(spec, LevelParams(*model.split_params()).flat())
 
 
+def load_policy_source(path: str | Path) -> Bundle:
+    """What `dmil evaluate` and `dmil heldout` adapt: a bundle directory (its spec's adaptation defaults apply), or a
+    checkpoint's meta-trained hierarchy as an in-memory bundle."""
+    from dmil_deploy.deploy.bundle import load_bundle
+
+    return load_bundle(path) if (Path(path) / "spec.json").is_file() else bundle_from_checkpoint(path)
+
+
 def export_checkpoint(
     checkpoint: str | Path,
     out: str | Path,
