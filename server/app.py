@@ -45,6 +45,7 @@ from server.bodies import (
 )
 from server.errors import ServerError
 from server.metrics import Metrics
+from server.rate_limit import RateLimit
 from server.registry import Registry
 from server.service import RobotService, serve_restored
 from server.spec import model_metadata, robot_spec
@@ -76,6 +77,7 @@ class ServerSettings:
     adapt_threads: int = 1  # torch threads of each adaptation worker
     backend: str = "numpy"  # how policies compute actions: one of BACKENDS (the same after a restart), or auto
     reads: str = "open"  # who may query act / spec: anyone ("open") or only clients holding the reply key ("robots")
+    rate_limit: RateLimit | None = None  # --max-action-delta: None serves the actions as the policies compute them
 
 
 HTTP_CODES = {404: "not_found", 405: "method_not_allowed"}
@@ -102,7 +104,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
         )
         routed = json.loads(cfg.get_json("mode")) == "client"  # read before open, which takes the config
         session = zenoh.open(cfg)
-        zs = ZenohServer(session, registry, metrics, settings.server_id, settings.reads, routed)
+        zs = ZenohServer(session, registry, metrics, settings.server_id, settings.reads, routed, settings.rate_limit)
         serve_restored(registry, zs)
         pool = AdaptationPool(settings.adapt_workers, settings.adapt_threads)
         app.state.registry, app.state.zenoh, app.state.adaptations = registry, zs, pool

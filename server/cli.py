@@ -74,6 +74,11 @@ class ServerOptions:
         False, "run WITHOUT a token: anyone who reaches the port can adapt, stop or delete robots",
         env="DMIL_INSECURE",
     )  # fmt: skip
+    max_action_delta: str | None = option(
+        None, "limit each served action's change from the robot's last one: X on every motion channel (grippers not "
+        "limited), or X1,X2,... one per action channel (inf: not limited); none given: no limit (docs/deployment.md, "
+        "Safety)", env="DMIL_MAX_ACTION_DELTA",
+    )  # fmt: skip
     log_level: str = option("info", "log level", env="DMIL_LOG_LEVEL", choices=["debug", "info", "warning", "error"])
 
 
@@ -146,6 +151,7 @@ def main(argv: list[str] | None = None) -> int:
     import uvicorn
 
     from server.app import ServerSettings, create_app, random_server_id
+    from server.rate_limit import RateLimit, parse_max_action_delta
     from server.registry import ROBOT_ID  # a server id is a key chunk like a robot id
 
     if args.adapt_threads < 1:
@@ -153,8 +159,17 @@ def main(argv: list[str] | None = None) -> int:
     if args.server_id is not None and not ROBOT_ID.fullmatch(args.server_id):
         raise SystemExit(f"dmil-server: --server-id {args.server_id!r} must match [A-Za-z0-9_-]{{1,64}}")
     register_embodiments(args.embodiment)
+    bundles = parse_bundles(args.bundle)
+    try:
+        deltas = parse_max_action_delta(args.max_action_delta)
+        rate_limit = RateLimit(deltas) if deltas else None
+        if rate_limit is not None:
+            rate_limit.check({name: b.spec for name, b in bundles.items()})
+            log.info("served actions are rate-limited: --max-action-delta %s", args.max_action_delta)
+    except ValueError as err:
+        raise SystemExit(f"dmil-server: --max-action-delta: {err}") from err
     settings = ServerSettings(
-        bundles=parse_bundles(args.bundle),
+        bundles=bundles,
         state_dir=Path(args.state_dir),
         token=token,
         zenoh_mode=args.zenoh_mode,
@@ -168,6 +183,7 @@ def main(argv: list[str] | None = None) -> int:
         adapt_threads=args.adapt_threads,
         reads=args.reads,
         server_id=args.server_id or random_server_id(),
+        rate_limit=rate_limit,
     )
     uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level.lower())
     return 0

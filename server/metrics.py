@@ -38,6 +38,7 @@ class Metrics:
         self.adaptations: dict[str, int] = defaultdict(int)  # by outcome
         self.adapt_seconds = Histogram(ADAPT_BUCKETS_S)
         self.dropped: dict[str, int] = defaultdict(int)  # stale act queries not computed, by robot
+        self.limited: dict[str, int] = defaultdict(int)  # actions changed by --max-action-delta, by robot
 
     def act(self, robot_id: str, compute_us: float) -> None:
         with self.lock:
@@ -47,6 +48,10 @@ class Metrics:
     def drop(self, robot_id: str) -> None:
         with self.lock:
             self.dropped[robot_id] += 1
+
+    def rate_limited(self, robot_id: str) -> None:
+        with self.lock:
+            self.limited[robot_id] += 1
 
     def error(self, code: str) -> None:
         with self.lock:
@@ -72,6 +77,11 @@ class Metrics:
                 "# TYPE dmil_act_dropped_total counter",
             ]
             lines += [f'dmil_act_dropped_total{{robot="{r}"}} {n}' for r, n in sorted(self.dropped.items())]
+            lines += [
+                "# HELP dmil_actions_rate_limited_total act replies whose action --max-action-delta changed",
+                "# TYPE dmil_actions_rate_limited_total counter",
+            ]
+            lines += [f'dmil_actions_rate_limited_total{{robot="{r}"}} {n}' for r, n in sorted(self.limited.items())]
             lines += [
                 "# HELP dmil_errors_total rejected requests and queries by error code",
                 "# TYPE dmil_errors_total counter",

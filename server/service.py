@@ -15,6 +15,7 @@ from typing import Any
 
 from dmil_deploy.data.demos import Demo
 from dmil_deploy.deploy.adaptation import clips_actions, validate_demos
+from dmil_deploy.protocol import hold_action
 from dmil_deploy.settings import AdaptSettings, InputError
 from server.adaptation import AdaptationPool
 from server.errors import ServerError, refused
@@ -101,6 +102,8 @@ class RobotService:
         """Stopped: the robot gets its hold action (with "stopped": true) until resumed."""
         robot = self.registry.serving(robot_id)
         await in_thread(self.registry.set_stopped, robot, stopped)
+        if stopped:  # what it is sent from now on; resumed, --max-action-delta ramps its motion up from rest
+            robot.last_action = hold_action(self.registry.models[robot.model].spec, robot.last_action)
         return robot
 
     async def delete(self, robot_id: str) -> None:

@@ -39,6 +39,7 @@ from server.spec import robot_spec
 
 if TYPE_CHECKING:
     from server.metrics import Metrics
+    from server.rate_limit import RateLimit
     from server.registry import Registry, Robot
 
 
@@ -72,12 +73,13 @@ READS = ("open", "robots")  # who may query act / spec: anyone, or only a client
 class ZenohServer:
     def __init__(
         self, session: zenoh.Session, registry: Registry, metrics: Metrics, server_id: str, reads: str = "open",
-        routed: bool = False,
+        routed: bool = False, rate_limit: RateLimit | None = None,
     ) -> None:  # fmt: skip
         if reads not in READS:
             raise ValueError(f"reads must be one of {READS}, not {reads!r}")
         self.session, self.registry, self.metrics, self.server_id = session, registry, metrics, server_id
         self.reads, self.routed = reads, routed  # routed: a Zenoh client, which reaches the others through a router
+        self.rate_limit = rate_limit  # --max-action-delta (server/rate_limit.py); None: actions served as computed
         self.staleness = Staleness()
         self.queryables: dict[str, tuple[Robot, list]] = {}
         self.owned: dict[str, zenoh.LivelinessToken] = {}  # robot id -> this server's owner token
@@ -206,9 +208,10 @@ class ZenohServer:
             stopped = robot.stopped
             if stopped:
                 action, skill = hold_action(spec, robot.last_action), -1
+                robot.last_action = action
             else:
                 action, skill = active.policy.act(obs)
-            robot.last_action = action
+                action = self._served(robot, spec, action)
             payload, skill = encode_floats(action), int(skill)
             mac = act_reply_mac(robot.reply_key, robot.robot_id, meta.get("nonce"), seq, active.version, skill,
                                 stopped, payload)  # fmt: skip
@@ -222,6 +225,20 @@ class ZenohServer:
             self._error(query, "bad_request", str(err))
         except Exception as err:
             self._error(query, "internal", f"{type(err).__name__}: {err}")
+
+    def _served(self, robot: Robot, spec: dict, action) -> Any:
+        """The policy's action as it is sent, and from now on the robot's last action: with --max-action-delta, each
+        limited channel's change from the last action sent (none yet: the hold action) is clipped to its delta."""
+        if self.rate_limit is None:
+            robot.last_action = action
+            return action
+        with self.rate_limit.lock:  # the reference is read and replaced as one step
+            reference = robot.last_action if robot.last_action is not None else hold_action(spec, None)
+            action, limited = self.rate_limit.limit(robot.model, spec, action, reference)
+            robot.last_action = action
+        if limited:
+            self.metrics.rate_limited(robot.robot_id)
+        return action
 
     def _error(self, query: zenoh.Query, code: str, detail: str) -> None:
         self.metrics.error(code)

@@ -90,6 +90,12 @@ class TrainConfig:
         0, "demonstrations of a task that tau1 and tau2 (the inner loop) draw from, as the test adapts on k; tau3 and "
         "tau4 then draw from its other ones (0: every batch from any demonstration)",
     )  # fmt: skip
+    obs_differences: list[str] = option(
+        factory=list, help="differences of observation slots the networks also see, PLUS-MINUS by slot name (e.g. "
+        "obj1_pos-hand_pos goal_pos-hand_pos obj1_pos-goal_pos: the object and goal relative to the hand), computed "
+        "inside the model from the observation as the robot sends it; needs data that names its embodiment",
+        commas=False,
+    )  # fmt: skip
     inner_steps: int | None = _f(
         None, "HI+LI repetitions in the inner loop (1; bc and em fix it at 0: no meta-learning)"
     )

@@ -43,28 +43,71 @@ class Demo:
 
 @dataclass
 class Normalizer:
-    """Per-dimension mean/std of observations and actions; the networks see normalised values."""
+    """Per-dimension mean/std of observations and actions; the networks see normalised values.
+
+    `features` (optional, [F, obs_dim] of 0 and +-1): differences of observation slots the networks also see, e.g.
+    object - hand, computed from the raw observation and normalised by their own mean/std (`feat_mean`, `feat_std`)
+    and appended after the normalised observation. They are linear in the observation, so the serving graph folds
+    them into its first layer as it folds the normalisation (deploy/graph.py); the robot sends the observation as
+    it is."""
 
     obs_mean: np.ndarray
     obs_std: np.ndarray
     act_mean: np.ndarray
     act_std: np.ndarray
+    features: np.ndarray | None = None
+    feat_mean: np.ndarray | None = None
+    feat_std: np.ndarray | None = None
 
     @classmethod
-    def fit(cls, demos: list[Demo], min_std: float = 1e-3, min_obs_std: np.ndarray | None = None) -> Normalizer:
-        """min_obs_std: the observations' least std per dimension (an embodiment's floor), else `min_std`."""
+    def fit(
+        cls,
+        demos: list[Demo],
+        min_std: float = 1e-3,
+        min_obs_std: np.ndarray | None = None,
+        features: np.ndarray | None = None,
+    ) -> Normalizer:
+        """min_obs_std: the observations' least std per dimension (an embodiment's floor), else `min_std`; a
+        feature's least std is the sum of its terms' (a difference of two floored slots moves at least as much)."""
         obs = np.concatenate([d.observations for d in demos]).astype(np.float64)
         act = np.concatenate([d.actions for d in demos]).astype(np.float64)
         as32 = lambda a: np.asarray(a, dtype=np.float32)  # noqa: E731
-        return cls(
+        least = np.full(obs.shape[1], min_std) if min_obs_std is None else np.asarray(min_obs_std, np.float64)
+        out = cls(
             as32(obs.mean(0)),
             as32(np.maximum(obs.std(0), min_std if min_obs_std is None else min_obs_std)),
             as32(act.mean(0)),
             as32(np.maximum(act.std(0), min_std)),
         )
+        if features is not None and len(features):
+            a = np.asarray(features, np.float64)
+            f = obs @ a.T
+            out.features, out.feat_mean = as32(a), as32(f.mean(0))
+            out.feat_std = as32(np.maximum(f.std(0), np.abs(a) @ least))
+        return out
+
+    @property
+    def in_dim(self) -> int:
+        """What the networks' first layers take: the observation, and the features after it."""
+        return len(self.obs_mean) + (0 if self.features is None else len(self.features))
 
     def norm_obs(self, obs: np.ndarray) -> np.ndarray:
-        return ((obs - self.obs_mean) / self.obs_std).astype(np.float32)
+        z = ((obs - self.obs_mean) / self.obs_std).astype(np.float32)
+        if self.features is None:
+            return z
+        f = (np.asarray(obs, np.float32) @ self.features.T - self.feat_mean) / self.feat_std
+        return np.concatenate([z, f.astype(np.float32)], axis=-1)
+
+    def obs_affine(self) -> tuple[np.ndarray, np.ndarray]:
+        """norm_obs as an affine map, float64: norm_obs(x) = P @ x + q, P [in_dim, obs_dim] (what the serving graph
+        folds into its first layers)."""
+        inv_std = 1.0 / self.obs_std.astype(np.float64)
+        p, q = np.diag(inv_std), -self.obs_mean.astype(np.float64) * inv_std
+        if self.features is None:
+            return p, q
+        inv_feat = 1.0 / self.feat_std.astype(np.float64)
+        p = np.vstack([p, self.features.astype(np.float64) * inv_feat[:, None]])
+        return p, np.concatenate([q, -self.feat_mean.astype(np.float64) * inv_feat])
 
     def norm_act(self, act: np.ndarray) -> np.ndarray:
         return ((act - self.act_mean) / self.act_std).astype(np.float32)
@@ -72,19 +115,23 @@ class Normalizer:
     def denorm_act(self, act: np.ndarray) -> np.ndarray:
         return (act * self.act_std + self.act_mean).astype(np.float32)
 
-    def to_dict(self) -> dict[str, list[float]]:
-        return {k: getattr(self, k).tolist() for k in ("obs_mean", "obs_std", "act_mean", "act_std")}
+    def to_dict(self) -> dict[str, list]:
+        keys = ("obs_mean", "obs_std", "act_mean", "act_std")
+        keys += () if self.features is None else ("features", "feat_mean", "feat_std")
+        return {k: getattr(self, k).tolist() for k in keys}
 
     @classmethod
-    def from_dict(cls, data: dict[str, list[float]]) -> Normalizer:
-        return cls(*(np.asarray(data[k], dtype=np.float32) for k in ("obs_mean", "obs_std", "act_mean", "act_std")))
+    def from_dict(cls, data: dict[str, list]) -> Normalizer:
+        keys = ("obs_mean", "obs_std", "act_mean", "act_std")
+        keys += ("features", "feat_mean", "feat_std") if data.get("features") else ()
+        return cls(*(np.asarray(data[k], dtype=np.float32) for k in keys))
 
 
 def demos_to_batch(demos: list[Demo], norm: Normalizer, window: int | None = None) -> Batch:
     """Whole demonstrations as one padded batch (used for adaptation and evaluation)."""
     length = window or max(len(d) for d in demos)
     segments = [(norm.norm_obs(d.observations[:length]), norm.norm_act(d.actions[:length])) for d in demos]
-    return _pad(segments, length, demos[0].observations.shape[1], demos[0].actions.shape[1])
+    return _pad(segments, length, segments[0][0].shape[1], demos[0].actions.shape[1])
 
 
 def _pad(segments: list[tuple[np.ndarray, np.ndarray]], length: int, obs_dim: int, act_dim: int) -> Batch:

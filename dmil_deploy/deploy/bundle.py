@@ -169,7 +169,8 @@ def build_spec(
             "skill_hidden": list(cfg.hidden_sizes),
             "activation": "relu",
         },
-        "normalization": norm.to_dict(),
+        "normalization": norm.to_dict(),  # with `features` (the obs_features' rows over the observation), if any
+        **({"obs_features": list(cfg.obs_differences)} if cfg.obs_differences else {}),
         "control_rate_hz": control_rate_hz,
         "adaptation": adaptation_defaults(cfg),
         "training_config": cfg.to_dict(),
@@ -320,7 +321,7 @@ def bundle_from_parts(spec: dict[str, Any], tensors: dict[str, torch.Tensor], pa
     if len(spec.get("hold_action", [])) != act_dim:
         raise BundleError(f"spec.json: hold_action must have act_dim={act_dim} values")
     model = Hierarchy(
-        obs_dim, act_dim, k, tuple(spec["architecture"]["high_hidden"]), tuple(spec["architecture"]["skill_hidden"])
+        norm.in_dim, act_dim, k, tuple(spec["architecture"]["high_hidden"]), tuple(spec["architecture"]["skill_hidden"])
     )
     expected = {f"high.{n}": p.shape for n, p in model.high.named_parameters()}
     expected |= {f"skills.{n}": p.shape for n, p in model.skills.named_parameters()}

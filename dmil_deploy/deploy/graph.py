@@ -42,8 +42,8 @@ def folded_layers(params: LevelParams, norm: Normalizer) -> tuple[list[tuple[np.
     high: [(W [in, out], b [out]), ...]; skills: [(W [K, in, out], b [K, out]), ...]. The raw observation enters the
     first layers directly; the skills' last layer outputs raw (de-normalised) actions.
     """
-    inv_std = 1.0 / norm.obs_std.astype(np.float64)
-    shift = -norm.obs_mean.astype(np.float64) * inv_std
+    affine, shift = norm.obs_affine()  # norm_obs(x) = affine @ x + shift
+    inv_std = None if norm.features is not None else np.diag(affine)  # the observation alone: a diagonal
 
     def np64(t: torch.Tensor) -> np.ndarray:
         return t.detach().cpu().double().numpy()
@@ -53,14 +53,15 @@ def folded_layers(params: LevelParams, norm: Normalizer) -> tuple[list[tuple[np.
     for i in range(n_high):
         w, b = np64(params.high[f"net.{2 * i}.weight"]).T, np64(params.high[f"net.{2 * i}.bias"])
         if i == 0:
-            w, b = w * inv_std[:, None], b + shift @ w
+            w, b = (w * inv_std[:, None] if inv_std is not None else affine.T @ w), b + shift @ w
         high.append((w, b))
     n_skill = len(params.skills) // 2
     skills = []
     for i in range(n_skill):
         w, b = np64(params.skills[f"weights.{i}"]), np64(params.skills[f"biases.{i}"])[:, 0]
         if i == 0:
-            w, b = w * inv_std[None, :, None], b + np.einsum("i,kio->ko", shift, w)
+            folded = w * inv_std[None, :, None] if inv_std is not None else np.einsum("ij,kio->kjo", affine, w)
+            w, b = folded, b + np.einsum("i,kio->ko", shift, w)
         if i == n_skill - 1:
             std, mean = norm.act_std.astype(np.float64), norm.act_mean.astype(np.float64)
             w, b = w * std, b * std + mean

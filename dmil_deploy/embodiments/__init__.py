@@ -123,6 +123,26 @@ class Embodiment:
         least = np.array([max(kind.least_margin, margin) for kind, margin in rows], np.float64)
         return least, np.array([k.low for k, _ in rows], np.float64), np.array([k.high for k, _ in rows], np.float64)
 
+    def difference_matrix(self, pairs: list[str]) -> np.ndarray:
+        """[F, obs_dim] of 0 and +-1: for each "PLUS-MINUS" pair of equally sized slots, the rows that give
+        observation[PLUS] - observation[MINUS] (an object's position relative to the hand, say)."""
+        slices, rows = self.slices, []
+        for pair in pairs:
+            plus, sep, minus = pair.partition("-")
+            if not sep or "-" in minus or plus not in slices or minus not in slices:
+                raise ValueError(
+                    f"observation difference {pair!r}: give PLUS-MINUS, two slots of {self.key} ({', '.join(slices)})"
+                )
+            a, b = slices[plus], slices[minus]
+            if a.stop - a.start != b.stop - b.start:
+                raise ValueError(f"observation difference {pair!r}: the slots have {a.stop - a.start} and "
+                                 f"{b.stop - b.start} values")  # fmt: skip
+            for i in range(a.stop - a.start):
+                row = np.zeros(self.obs_dim, np.float32)
+                row[a.start + i], row[b.start + i] = 1.0, -1.0
+                rows.append(row)
+        return np.stack(rows) if rows else np.zeros((0, self.obs_dim), np.float32)
+
     def slot_of(self) -> list[str]:
         """The slot of each observation dimension."""
         return [key for key, dim in self.obs_keys for _ in range(dim)]

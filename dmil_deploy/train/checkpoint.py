@@ -43,13 +43,14 @@ class Checkpoint:
     extra: dict[str, Any] = field(default_factory=dict)  # provenance, sampler state, ...
 
     def build_model(self) -> Hierarchy:
-        model = make_model(self.config, self.obs_dim, self.act_dim)
+        model = make_model(self.config, self.normalizer.in_dim, self.act_dim)
         model.load_state_dict(self.state_dict)
         return model
 
 
-def make_model(cfg: TrainConfig, obs_dim: int, act_dim: int) -> Hierarchy:
-    return Hierarchy(obs_dim, act_dim, cfg.num_skills, cfg.hidden_sizes, cfg.hidden_sizes)
+def make_model(cfg: TrainConfig, in_dim: int, act_dim: int) -> Hierarchy:
+    """in_dim: the normalised observation and its features (Normalizer.in_dim)."""
+    return Hierarchy(in_dim, act_dim, cfg.num_skills, cfg.hidden_sizes, cfg.hidden_sizes)
 
 
 def save_checkpoint(ckpt: Checkpoint, directory: str | Path, optimizer: torch.optim.Optimizer | None = None) -> Path:
@@ -105,7 +106,7 @@ def load_checkpoint(directory: str | Path) -> Checkpoint:
         tasks=list(meta.get("tasks", [])),
         extra=dict(meta.get("extra", {})),
     )
-    expected = make_model(cfg, ckpt.obs_dim, ckpt.act_dim).state_dict()
+    expected = make_model(cfg, ckpt.normalizer.in_dim, ckpt.act_dim).state_dict()
     if set(expected) != set(state) or any(expected[k].shape != state[k].shape for k in expected):
         raise ValueError(f"{weights_path}: tensors do not match the architecture in {meta_path}")
     if not all(bool(torch.isfinite(t).all()) for t in state.values()):

@@ -78,8 +78,9 @@ class Trainer:
         else:
             obs_dim, act_dim = all_demos[0].observations.shape[1], all_demos[0].actions.shape[1]
             floor = least_obs_std(extra or {}, obs_dim, act_dim)
-            self.norm, self.step = Normalizer.fit(all_demos, min_obs_std=floor), 0
-            self.model = make_model(cfg, obs_dim, act_dim)
+            features = obs_features(cfg, extra or {})
+            self.norm, self.step = Normalizer.fit(all_demos, min_obs_std=floor, features=features), 0
+            self.model = make_model(cfg, self.norm.in_dim, act_dim)
             self.obs_bounds = bounds_from_data([d.observations for d in all_demos])
             self.act_bounds = act_bounds or bounds_from_data([d.actions for d in all_demos])
             self.control_rate_hz, self.extra = control_rate_hz, dict(extra or {})
@@ -97,7 +98,7 @@ class Trainer:
         self.extra["sampler_state"] = self.sampler.get_state()
         return Checkpoint(
             config=self.cfg,
-            obs_dim=self.model.obs_dim,
+            obs_dim=len(self.norm.obs_mean),
             act_dim=self.model.act_dim,
             normalizer=self.norm,
             obs_low=self.obs_bounds[0],
@@ -199,6 +200,16 @@ def least_obs_std(extra: dict, obs_dim: int, act_dim: int) -> np.ndarray | None:
             f"{len(emb.act_names)}-d: fix the embodiment file or the data"
         )
     return emb.min_obs_std()
+
+
+def obs_features(cfg: TrainConfig, extra: dict) -> np.ndarray | None:
+    """The slot differences `cfg.obs_differences` names, as rows over the observation (None: none asked for)."""
+    if not cfg.obs_differences:
+        return None
+    emb = recorded_embodiment(extra)
+    if emb is None:
+        raise ValueError("--obs-differences names observation slots, but the data names no embodiment (--embodiment)")
+    return emb.difference_matrix(cfg.obs_differences)
 
 
 def check_resumable(out_dir: Path, ckpt: Checkpoint, demos: list[Demo], extra: dict) -> None:
