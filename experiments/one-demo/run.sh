@@ -3,7 +3,8 @@
 # at most two run at a time on a 2-core machine. Validation tasks are TRAINING tasks, fixed before the first run
 # (README.md here); no section evaluates a meta-test task.
 # Usage: experiments/one-demo/run.sh SECTION...   sections: data reference inner1 validate_reference validate_inner1
-#   reference_seed1 inner1_seed1 validate_seed1
+#   reference_seed1 inner1_seed1 validate_seed1 ml10_reference ml10_inner1 ml10_reference_seed1 ml10_inner1_seed1
+#   ml10_differences ml10_differences_seed1 validate_ml10 differences differences_seed1
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1
@@ -54,6 +55,44 @@ validate_inner1() { validate runs/one-demo/ml45-dev-inner1 ml45-dev-inner1; }
 validate_seed1() {
   validate runs/one-demo/ml45-dev-reference-seed1 ml45-dev-reference-seed1
   validate runs/one-demo/ml45-dev-inner1-seed1 ml45-dev-inner1-seed1
+}
+
+# ML10: the shipped ML10 recipe (experiments/metaworld/reproduce.sh main: 3000 steps) on its 7 development tasks
+ml10_run() {
+  local name=$1; shift
+  # shellcheck disable=SC2046
+  $DMIL train --data data/ML10 --out "runs/one-demo/$name" --tasks $(dev_tasks data/ML10 "$ML10_VAL") \
+    --steps 3000 --inner-lr 0.05 --outer-lr 1e-3 --adapt-lr 0.05 --adapt-steps 50 --checkpoint-every 100 \
+    --log-every 25 "$@"
+}
+ml10_reference() { ml10_run ml10-dev-reference; }
+ml10_reference_seed1() { ml10_run ml10-dev-reference-seed1 --seed 1; }
+ml10_inner1() { ml10_run ml10-dev-inner1 --inner-demos 1; }
+ml10_inner1_seed1() { ml10_run ml10-dev-inner1-seed1 --inner-demos 1 --seed 1; }
+# The object and the goal relative to the hand, and the object relative to the goal, computed inside the model
+# (dmil train --obs-differences): the Sawyer's observation and embodiment stay as they are.
+DIFFERENCES="obj1_pos-hand_pos goal_pos-hand_pos obj1_pos-goal_pos"
+# shellcheck disable=SC2086
+ml10_differences() { ml10_run ml10-dev-differences --obs-differences $DIFFERENCES; }
+# shellcheck disable=SC2086
+ml10_differences_seed1() { ml10_run ml10-dev-differences-seed1 --obs-differences $DIFFERENCES --seed 1; }
+# shellcheck disable=SC2086
+differences() { dev_run ml45-dev-differences --obs-differences $DIFFERENCES; }
+# shellcheck disable=SC2086
+differences_seed1() { dev_run ml45-dev-differences-seed1 --obs-differences $DIFFERENCES --seed 1; }
+validate_ml10() {  # every ML10 development run that has finished, on ML10's three validation tasks
+  mkdir -p "$OUT"
+  for run in runs/one-demo/ml10-dev-*; do
+    local name; name=$(basename "$run")
+    [ -f "$OUT/$name-heldout.json" ] && continue
+    for draw in 0 1; do
+      # shellcheck disable=SC2086
+      $DMIL evaluate "$run" --data data/ML10 --out "$OUT/$name-draw$draw.json" --splits train --tasks $ML10_VAL \
+        --eval-block 1 --draw "$draw" --workers 1
+    done
+    # shellcheck disable=SC2086
+    $DMIL heldout "$run" --data data/ML10 --out "$OUT/$name-heldout.json" --splits train --tasks $ML10_VAL
+  done
 }
 
 for section in "$@"; do "$section"; done

@@ -1,15 +1,20 @@
 #!/usr/bin/env bash
 # "One demonstration is enough": the test-time schedule swept on trained development runs, without retraining.
-# Closed-loop success on ML45's five validation tasks (training tasks; evaluation seed block 1, both demonstration
+# Closed-loop success on the suite's validation tasks (training tasks; evaluation seed block 1, both demonstration
 # draws, 20 episodes per task and k) and the held-out imitation error, for each (steps, lr) around the shipped
-# recipe's 50 steps at lr 0.05. Usage: experiments/one-demo/schedule.sh RUN_NAME [STEPS:LR ...]
+# recipes' 50 steps at lr 0.05. Usage: experiments/one-demo/schedule.sh SUITE RUN_NAME [STEPS:LR ...]
+#   SUITE: ML45 or ML10; RUN_NAME: a run under runs/one-demo/. Resumable: a finished cell is kept.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1
 DMIL=.venv/bin/dmil
 OUT=experiments/one-demo/results/schedule
-ML45_VAL="assembly-v3 dial-turn-v3 handle-press-side-v3 pick-place-wall-v3 reach-wall-v3"
-run=$1; shift
+declare -A VALIDATION=(
+  [ML45]="assembly-v3 dial-turn-v3 handle-press-side-v3 pick-place-wall-v3 reach-wall-v3"
+  [ML10]="basketball-v3 drawer-close-v3 push-v3"
+)
+suite=$1 run=$2; shift 2
+tasks=${VALIDATION[$suite]}
 schedules=("${@:-20:0.05 150:0.05 50:0.02 50:0.1}")
 mkdir -p "$OUT"
 # shellcheck disable=SC2068
@@ -17,11 +22,12 @@ for schedule in ${schedules[@]}; do
   steps=${schedule%%:*} lr=${schedule##*:}
   name="$run-steps$steps-lr$lr"
   for draw in 0 1; do
-    [ -f "$OUT/$name-draw$draw.json" ] && continue  # resumable: a finished cell is kept
+    [ -f "$OUT/$name-draw$draw.json" ] && continue
     # shellcheck disable=SC2086
-    $DMIL evaluate "runs/one-demo/$run" --data data/ML45 --out "$OUT/$name-draw$draw.json" --splits train \
-      --tasks $ML45_VAL --eval-block 1 --draw "$draw" --workers 1 --adapt-steps "$steps" --adapt-lr "$lr"
+    $DMIL evaluate "runs/one-demo/$run" --data "data/$suite" --out "$OUT/$name-draw$draw.json" --splits train \
+      --tasks $tasks --eval-block 1 --draw "$draw" --workers 1 --adapt-steps "$steps" --adapt-lr "$lr"
   done
-  [ -f "$OUT/$name-heldout.json" ] || $DMIL heldout "runs/one-demo/$run" --data data/ML45 --out "$OUT/$name-heldout.json" \
-    --splits train --tasks $ML45_VAL --adapt-steps "$steps" --adapt-lr "$lr"
+  # shellcheck disable=SC2086
+  [ -f "$OUT/$name-heldout.json" ] || $DMIL heldout "runs/one-demo/$run" --data "data/$suite" \
+    --out "$OUT/$name-heldout.json" --splits train --tasks $tasks --adapt-steps "$steps" --adapt-lr "$lr"
 done
