@@ -184,7 +184,7 @@ ERROR_STATUSES = {
     408: "body_timeout: the body stalled (no byte for --body-timeout-s)",
     409: "adapting, bound_to_other_model, robot_failed, version_unreadable, owned_elsewhere",
     413: "too_large: a body (declared or counted) or an upload's unpacked contents over --max-body-mb",
-    415: "unsupported_media_type: neither JSON nor multipart, or an upload neither .npz nor .hdf5",
+    415: "unsupported_media_type: neither JSON nor multipart, or an upload neither .npz, .hdf5 nor .parquet",
     422: "a body, field, robot id or demonstration that is not valid (the detail names it)",
     500: "adaptation_failed, internal: an unexpected failure (logged; the previous version keeps serving)",
     503: "no_router: a server in client mode has lost its Zenoh router, and the robot is new to it",
@@ -204,7 +204,12 @@ ADAPT_MULTIPART_SCHEMA = {
         "robot_id": {"type": "string"},
         "model": {"type": "string"},
         "settings": {"type": "string", "description": "JSON object: SettingsBody"},
-        "file": {"type": "string", "format": "binary", "description": ".npz or robomimic-style .hdf5/.h5"},
+        "file": {
+            "type": "string",
+            "format": "binary",
+            "description": ".npz (observations/actions, with episode_ends for several), robomimic .hdf5/.h5, "
+            "or a LeRobot episode .parquet",
+        },
     },
 }
 
