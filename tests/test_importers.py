@@ -293,6 +293,32 @@ def test_a_robomimic_file_comes_back_exactly_in_numeric_demo_order(tmp_path) -> 
     assert only["tasks"]["lift_ph"]["source_demos"] == ["demo_0"]  # mask/valid: the last demo written
 
 
+def test_several_robomimic_files_are_several_tasks(tmp_path) -> None:
+    lift = robomimic_file(tmp_path / "lift.hdf5", {"demo_0": 3, "demo_1": 4}, ENV_ARGS)
+    can = robomimic_file(tmp_path / "can.hdf5", {"demo_0": 5}, ENV_ARGS)
+    out = tmp_path / "out"
+    files = [str(tmp_path / "lift.hdf5"), str(tmp_path / "can.hdf5")]
+    assert main(["import", "robomimic", *files, "--out", str(out), "--obs-keys", *KEYS]) == 0
+    manifest = read_manifest(out)
+    assert manifest["split"]["train"] == ["can", "lift"] and manifest["source"]["path"] == [
+        str(Path(f).resolve()) for f in files
+    ]
+    np.testing.assert_array_equal(
+        read_task_file(out / "train" / "can.npz")[0].observations, expected_obs(can["demo_0"])
+    )
+    np.testing.assert_array_equal(
+        read_task_file(out / "train" / "lift.npz")[1].actions, lift["demo_1"]["actions"].astype(np.float32)
+    )
+    with pytest.raises(ValueError, match="--task names the task of one file"):
+        import_robomimic(files, tmp_path / "o", KEYS, task="pick", progress=False)
+    (tmp_path / "slow").mkdir()
+    robomimic_file(tmp_path / "slow" / "lift.hdf5", {"demo_0": 3}, {**ENV_ARGS, "env_kwargs": {"control_freq": 10}})
+    with pytest.raises(ValueError, match=r"different control rates \[10, 20\]"):
+        import_robomimic([files[1], tmp_path / "slow" / "lift.hdf5"], tmp_path / "o2", KEYS, progress=False)
+    with pytest.raises(ValueError, match="the same name"):
+        import_robomimic([files[0], tmp_path / "slow" / "lift.hdf5"], tmp_path / "o3", KEYS, progress=False)
+
+
 def test_a_malformed_robomimic_file_is_refused_with_what_to_do(tmp_path) -> None:
     path = tmp_path / "can.hdf5"
     robomimic_file(path, {"demo_0": 4, "demo_1": 4})

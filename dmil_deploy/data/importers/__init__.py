@@ -21,8 +21,9 @@ meta/tasks.jsonl (v2.x) or meta/tasks.parquet (v3.0); each task string becomes a
 characters than a-z 0-9 . _ - replaced by '-'; the manifest keeps the string). control_rate_hz = meta/info.json's
 fps. Needs pyarrow (pip install 'dmil-deploy[import]')."""
 
-ROBOMIMIC = """A robomimic HDF5 file as one task (named --task, else the file's stem). observation = the --obs-keys
-datasets data/<demo>/obs/<key>, each flattened per step, concatenated in the given order; action =
+ROBOMIMIC = """robomimic HDF5 files, one task each (named --task when there is one file, else each file's stem).
+observation = the --obs-keys datasets data/<demo>/obs/<key>, each flattened per step, concatenated in the given
+order; action =
 data/<demo>/actions; demos in numeric order (demo_2 before demo_10), or only those of mask/<--filter>.
 control_rate_hz = env_kwargs.control_freq of data.attrs['env_args'], else --control-rate-hz. states, rewards and
 dones are not read."""
@@ -52,8 +53,8 @@ def add_parser(sub) -> None:
         help="the columns that make the observation, in order (default: observation.state)",
     )
     lerobot.add_argument("--action-key", default="action", help="the action column (default: action)")
-    robomimic = kinds.add_parser("robomimic", help="a robomimic HDF5 file (one task)", description=ROBOMIMIC)
-    robomimic.add_argument("file", metavar="FILE", help="the .hdf5 file")
+    robomimic = kinds.add_parser("robomimic", help="robomimic HDF5 files (one task each)", description=ROBOMIMIC)
+    robomimic.add_argument("file", metavar="FILE", nargs="+", help="the .hdf5 file(s): one task each")
     list_argument(
         robomimic,
         "--obs-keys",
@@ -62,7 +63,7 @@ def add_parser(sub) -> None:
         metavar="KEY",
         help="the data/<demo>/obs/<key> datasets that make the observation, in order",
     )
-    robomimic.add_argument("--task", default=None, help="the task's name (default: the file's stem)")
+    robomimic.add_argument("--task", default=None, help="one file: the task's name (default: each file's stem)")
     robomimic.add_argument("--filter", default=None, metavar="NAME", help="only the demos listed in mask/NAME")
     for p, rate in ((lerobot, "default: meta/info.json's fps"), (robomimic, "needed when env_args has none")):
         p.add_argument("--out", required=True, help="the directory to write (must be missing or empty)")

@@ -44,7 +44,7 @@ def demo_names(f, path: Path, filter_key: str | None) -> list[str]:
 
 
 def import_robomimic(
-    file: str | Path,
+    files: str | Path | list[str | Path],
     out: str | Path,
     obs_keys: list[str],
     task: str | None = None,
@@ -55,15 +55,51 @@ def import_robomimic(
     force: bool = False,
     progress: bool | None = None,
 ) -> dict:
-    """Import one robomimic file as one task into `out` (the dmil-demos/1 layout); returns the manifest."""
+    """Import robomimic files, one task each (named `task` when there is one file, else each file's stem), into
+    `out` (the dmil-demos/1 layout); returns the manifest."""
+    paths = [Path(f) for f in ([files] if isinstance(files, str | Path) else files)]
+    if not obs_keys:
+        raise ValueError("give the observation keys with --obs-keys (e.g. robot0_eef_pos robot0_eef_quat object)")
+    if task and len(paths) > 1:
+        raise ValueError("--task names the task of one file; with several, each file's stem names its task")
+    stems = [p.stem for p in paths]
+    if len(set(stems)) != len(stems):
+        raise ValueError(f"two files have the same name {sorted(s for s in stems if stems.count(s) > 1)}: rename one")
+    for path in paths:
+        if not path.is_file():
+            raise ValueError(f"{path}: no such file")
+    out = check_out(out, force)
+    read = [read_file(p, obs_keys, filter_key, control_rate_hz, progress) for p in paths]
+    rates = {r["rate"] for r in read}
+    if len(rates) != 1:
+        raise ValueError(f"the files were recorded at different control rates {sorted(rates)}: import them apart")
+    layouts = {tuple(r["dims"].items()) for r in read}
+    if len(layouts) != 1:
+        raise ValueError(f"the files' observation keys have different sizes: {sorted(layouts)}")
+    tasks = [
+        ImportedTask(task or path.stem, r["demos"], {"source_file": str(path.resolve()), "source_demos": r["names"]})
+        for path, r in zip(paths, read, strict=True)
+    ]
+    manifest = {
+        "source": {
+            "kind": "robomimic",
+            "path": [str(p.resolve()) for p in paths] if len(paths) > 1 else str(paths[0].resolve()),
+            "env_name": read[0]["env_args"].get("env_name"),
+            "env_version": read[0]["env_args"].get("env_version"),
+            "filter": filter_key,
+        },
+        "suite": paths[0].stem if len(paths) == 1 else paths[0].parent.name or "robomimic",
+        "control_rate_hz": float(rates.pop()),
+    }
+    obs_slots = [(k, read[0]["dims"][k]) for k in obs_keys]
+    return write_dataset(out, tasks, fewshot_per_task, manifest, obs_slots, embodiment)
+
+
+def read_file(path: Path, obs_keys: list[str], filter_key: str | None, control_rate_hz: float | None, progress):
+    """One robomimic file's demos, their names, its env_args, its control rate and the obs keys' sizes."""
     import h5py
     from tqdm import tqdm
 
-    path = Path(file)
-    if not obs_keys:
-        raise ValueError("give the observation keys with --obs-keys (e.g. robot0_eef_pos robot0_eef_quat object)")
-    if not path.is_file():
-        raise ValueError(f"{path}: no such file")
     try:
         f = h5py.File(path, "r")
     except OSError as err:
@@ -81,55 +117,42 @@ def import_robomimic(
                 f"{path}: data.attrs['env_args'] gives no control rate (env_kwargs.control_freq): give the rate at "
                 "which the demonstrations were recorded with --control-rate-hz"
             )
-        out = check_out(out, force)
         dims: dict[str, int] = {}
         demos = []
         quiet = None if progress is None else not progress  # None: a bar only on a terminal
-        for name in tqdm(names, desc="demos", unit="demo", disable=quiet):
-            where = f"{path}: data/{name}"
-            g = f["data"][name]
-            if "actions" not in g:
-                raise ValueError(f"{where} has no actions; its members are {sorted(g)}")
-            actions = np.asarray(g["actions"][()], dtype=np.float32)
-            if actions.ndim != 2:
-                raise ValueError(f"{where}/actions has shape {actions.shape}; it must be (steps, act_dim)")
-            if not isinstance(g.get("obs"), h5py.Group):
-                raise ValueError(
-                    f"{where} has no obs group (its members are {sorted(g)}); a file of simulator states only needs "
-                    "robomimic's dataset_states_to_obs.py first"
-                )
-            missing = [k for k in obs_keys if k not in g["obs"]]
-            if missing:
-                raise ValueError(f"{where}/obs has no {missing}; its obs keys are {sorted(g['obs'])}")
-            parts = {}
-            for key in obs_keys:
-                part = np.asarray(g["obs"][key][()], dtype=np.float32)
-                if part.ndim == 0 or len(part) != len(actions):
-                    raise ValueError(
-                        f"{where}/obs/{key} has shape {part.shape}: its first dimension must be the {len(actions)} "
-                        "steps of the actions"
-                    )
-                parts[key] = part.reshape(len(actions), -1)
-                if dims.setdefault(key, parts[key].shape[1]) != parts[key].shape[1]:
-                    raise ValueError(
-                        f"{where}/obs/{key} holds {parts[key].shape[1]} values per step, the first demo's "
-                        f"{dims[key]}: every demo must have the same obs layout"
-                    )
-            check_episode({**{f"obs/{k}": v for k, v in parts.items()}, "actions": actions}, where)
-            demos.append(Demo(np.concatenate(list(parts.values()), axis=1), actions, where=where))
-    task = task or path.stem
-    manifest = {
-        "source": {
-            "kind": "robomimic",
-            "path": str(path.resolve()),
-            "env_name": env_args.get("env_name"),
-            "env_version": env_args.get("env_version"),
-            "filter": filter_key,
-        },
-        "suite": path.stem,
-        "control_rate_hz": float(rate),
-    }
-    obs_slots = [(k, dims[k]) for k in obs_keys]
-    return write_dataset(
-        out, [ImportedTask(task, demos, {"source_demos": names})], fewshot_per_task, manifest, obs_slots, embodiment
-    )
+        for name in tqdm(names, desc=f"{path.name} demos", unit="demo", disable=quiet):
+            demos.append(read_demo(f["data"][name], f"{path}: data/{name}", obs_keys, dims, h5py))
+    return {"demos": demos, "names": names, "env_args": env_args, "rate": rate, "dims": dims}
+
+
+def read_demo(g, where: str, obs_keys: list[str], dims: dict[str, int], h5py) -> Demo:
+    """One demo group: the obs keys concatenated in order, and its actions (`dims`: the sizes every demo shares)."""
+    if "actions" not in g:
+        raise ValueError(f"{where} has no actions; its members are {sorted(g)}")
+    actions = np.asarray(g["actions"][()], dtype=np.float32)
+    if actions.ndim != 2:
+        raise ValueError(f"{where}/actions has shape {actions.shape}; it must be (steps, act_dim)")
+    if not isinstance(g.get("obs"), h5py.Group):
+        raise ValueError(
+            f"{where} has no obs group (its members are {sorted(g)}); a file of simulator states only needs "
+            "robomimic's dataset_states_to_obs.py first"
+        )
+    missing = [k for k in obs_keys if k not in g["obs"]]
+    if missing:
+        raise ValueError(f"{where}/obs has no {missing}; its obs keys are {sorted(g['obs'])}")
+    parts = {}
+    for key in obs_keys:
+        part = np.asarray(g["obs"][key][()], dtype=np.float32)
+        if part.ndim == 0 or len(part) != len(actions):
+            raise ValueError(
+                f"{where}/obs/{key} has shape {part.shape}: its first dimension must be the {len(actions)} "
+                "steps of the actions"
+            )
+        parts[key] = part.reshape(len(actions), -1)
+        if dims.setdefault(key, parts[key].shape[1]) != parts[key].shape[1]:
+            raise ValueError(
+                f"{where}/obs/{key} holds {parts[key].shape[1]} values per step, the first demo's "
+                f"{dims[key]}: every demo must have the same obs layout"
+            )
+    check_episode({**{f"obs/{k}": v for k, v in parts.items()}, "actions": actions}, where)
+    return Demo(np.concatenate(list(parts.values()), axis=1), actions, where=where)
