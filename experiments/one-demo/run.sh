@@ -3,16 +3,15 @@
 # at most two run at a time on a 2-core machine. Validation tasks are TRAINING tasks, fixed before the first run
 # (README.md here); no section evaluates a meta-test task.
 # Usage: experiments/one-demo/run.sh SECTION...   sections: data reference inner1 validate_reference validate_inner1
-#   reference_seed1 inner1_seed1 validate_seed1 ml10_reference ml10_inner1 ml10_reference_seed1 ml10_inner1_seed1
+#   reference_seed1 inner1_seed1 validate_seed1 validate_reference_seed1 validate_inner1_seed1 ml10_reference ml10_inner1 ml10_reference_seed1 ml10_inner1_seed1
 #   ml10_differences ml10_differences_seed1 validate_ml10 differences differences_seed1
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1
 DMIL=.venv/bin/dmil
 OUT=experiments/one-demo/results
-# ML45's validation tasks: sorted training tasks 0, 9, 18, 27, 36 (none is an ML10 meta-test task)
-ML45_VAL="assembly-v3 dial-turn-v3 handle-press-side-v3 pick-place-wall-v3 reach-wall-v3"
-ML10_VAL="basketball-v3 drawer-close-v3 push-v3"
+# shellcheck source=experiments/one-demo/validation.sh
+source experiments/one-demo/validation.sh
 
 dev_tasks() {  # the suite's training tasks less its validation tasks
   .venv/bin/python -c "import json, sys; m = json.load(open('$1/manifest.json')); val = set(sys.argv[1:]); \
@@ -23,48 +22,48 @@ data() {
   $DMIL collect metaworld --suite ML10 --out data/ML10 --workers 1
   $DMIL collect metaworld --suite ML45 --out data/ML45 --workers 1
 }
-# dev_run NAME [flags...]: the shipped ML45 recipe (experiments/metaworld/reproduce.sh ml45) on the development tasks
-dev_run() {
-  local name=$1; shift
+# suite_run SUITE STEPS NAME [flags...]: the suite's shipped recipe (experiments/metaworld/reproduce.sh: ML10 3000
+# steps, ML45 5000) on its development tasks (its training tasks less its validation tasks); resumes a checkpoint
+suite_run() {
+  local suite=$1 steps=$2 name=$3; shift 3
   # shellcheck disable=SC2046
-  $DMIL train --data data/ML45 --out "runs/one-demo/$name" --tasks $(dev_tasks data/ML45 "$ML45_VAL") \
-    --steps 5000 --inner-lr 0.05 --outer-lr 1e-3 --adapt-lr 0.05 --adapt-steps 50 --checkpoint-every 100 \
+  $DMIL train --data "data/$suite" --out "runs/one-demo/$name" --tasks $(dev_tasks "data/$suite" "${VALIDATION[$suite]}") \
+    --steps "$steps" --inner-lr 0.05 --outer-lr 1e-3 --adapt-lr 0.05 --adapt-steps 50 --checkpoint-every 100 \
     --log-every 25 "$@"
 }
+dev_run() { suite_run ML45 5000 "$@"; }
 reference() { dev_run ml45-dev-reference; }
 reference_seed1() { dev_run ml45-dev-reference-seed1 --seed 1; }
 
 inner1() { dev_run ml45-dev-inner1 --inner-demos 1; }  # meta-trained the way a 1-shot test adapts
 inner1_seed1() { dev_run ml45-dev-inner1-seed1 --inner-demos 1 --seed 1; }
 
-# validate RUN NAME: closed-loop success on ML45's validation tasks (20 episodes per task and k, evaluation seed block
-# 1, which the final tables do not use; both demonstration draws) and the held-out imitation error beside it.
+# validate RUN NAME [SUITE]: closed-loop success on the suite's validation tasks (20 episodes per task and k,
+# evaluation seed block 1, which the final tables do not use; both demonstration draws) and the held-out imitation
+# error beside it (SUITE: ML45 unless given).
 validate() {
-  local run=$1 name=$2
+  local run=$1 name=$2 suite=${3:-ML45}
   mkdir -p "$OUT"
   # shellcheck disable=SC2086
   for draw in 0 1; do
-    $DMIL evaluate "$run" --data data/ML45 --out "$OUT/$name-draw$draw.json" --splits train --tasks $ML45_VAL \
-      --eval-block 1 --draw "$draw" --workers 1
+    $DMIL evaluate "$run" --data "data/$suite" --out "$OUT/$name-draw$draw.json" --splits train \
+      --tasks ${VALIDATION[$suite]} --eval-block 1 --draw "$draw" --workers 1
   done
   # shellcheck disable=SC2086
-  $DMIL heldout "$run" --data data/ML45 --out "$OUT/$name-heldout.json" --splits train --tasks $ML45_VAL
+  $DMIL heldout "$run" --data "data/$suite" --out "$OUT/$name-heldout.json" --splits train \
+    --tasks ${VALIDATION[$suite]}
 }
 validate_reference() { validate runs/one-demo/ml45-dev-reference ml45-dev-reference; }
 validate_inner1() { validate runs/one-demo/ml45-dev-inner1 ml45-dev-inner1; }
+validate_reference_seed1() { validate runs/one-demo/ml45-dev-reference-seed1 ml45-dev-reference-seed1; }
+validate_inner1_seed1() { validate runs/one-demo/ml45-dev-inner1-seed1 ml45-dev-inner1-seed1; }
 validate_seed1() {
   validate runs/one-demo/ml45-dev-reference-seed1 ml45-dev-reference-seed1
   validate runs/one-demo/ml45-dev-inner1-seed1 ml45-dev-inner1-seed1
 }
 
 # ML10: the shipped ML10 recipe (experiments/metaworld/reproduce.sh main: 3000 steps) on its 7 development tasks
-ml10_run() {
-  local name=$1; shift
-  # shellcheck disable=SC2046
-  $DMIL train --data data/ML10 --out "runs/one-demo/$name" --tasks $(dev_tasks data/ML10 "$ML10_VAL") \
-    --steps 3000 --inner-lr 0.05 --outer-lr 1e-3 --adapt-lr 0.05 --adapt-steps 50 --checkpoint-every 100 \
-    --log-every 25 "$@"
-}
+ml10_run() { suite_run ML10 3000 "$@"; }
 ml10_reference() { ml10_run ml10-dev-reference; }
 ml10_reference_seed1() { ml10_run ml10-dev-reference-seed1 --seed 1; }
 ml10_inner1() { ml10_run ml10-dev-inner1 --inner-demos 1; }
@@ -81,17 +80,8 @@ differences() { dev_run ml45-dev-differences --obs-differences $DIFFERENCES; }
 # shellcheck disable=SC2086
 differences_seed1() { dev_run ml45-dev-differences-seed1 --obs-differences $DIFFERENCES --seed 1; }
 validate_ml10() {  # every ML10 development run that has finished, on ML10's three validation tasks
-  mkdir -p "$OUT"
   for run in runs/one-demo/ml10-dev-*; do
-    local name; name=$(basename "$run")
-    [ -f "$OUT/$name-heldout.json" ] && continue
-    for draw in 0 1; do
-      # shellcheck disable=SC2086
-      $DMIL evaluate "$run" --data data/ML10 --out "$OUT/$name-draw$draw.json" --splits train --tasks $ML10_VAL \
-        --eval-block 1 --draw "$draw" --workers 1
-    done
-    # shellcheck disable=SC2086
-    $DMIL heldout "$run" --data data/ML10 --out "$OUT/$name-heldout.json" --splits train --tasks $ML10_VAL
+    [ -f "$OUT/$(basename "$run")-heldout.json" ] || validate "$run" "$(basename "$run")" ML10
   done
 }
 

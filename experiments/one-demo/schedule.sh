@@ -9,10 +9,8 @@ cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1
 DMIL=.venv/bin/dmil
 OUT=experiments/one-demo/results/schedule
-declare -A VALIDATION=(
-  [ML45]="assembly-v3 dial-turn-v3 handle-press-side-v3 pick-place-wall-v3 reach-wall-v3"
-  [ML10]="basketball-v3 drawer-close-v3 push-v3"
-)
+# shellcheck source=experiments/one-demo/validation.sh
+source experiments/one-demo/validation.sh
 suite=$1 run=$2; shift 2
 tasks=${VALIDATION[$suite]}
 schedules=("${@:-20:0.05 150:0.05 50:0.02 50:0.1}")
