@@ -14,7 +14,7 @@ import pytest
 import zenoh
 from server_harness import ServerProcess, connected, raw_act, servers_seen, wait_until
 
-from dmil_deploy.client import ActClient, NoServer, open_session
+from dmil_deploy.client import ActClient, HTTPError, NoServer, open_session
 from dmil_deploy.deploy.bundle import load_bundle
 from dmil_deploy.deploy.hierarchy_policy import meta_trained_policy
 from dmil_deploy.protocol import (
@@ -312,6 +312,17 @@ def test_a_query_that_waited_past_its_budget_is_dropped(server) -> None:
         session.close()
 
 
+def registered(srv: ServerProcess, robot_id: str) -> bool:
+    """Whether `srv` registers the robot now (False: another server still owns it, as far as `srv` can see)."""
+    try:
+        srv.client.register(robot_id)
+        return True
+    except HTTPError as err:
+        if err.code != "owned_elsewhere":
+            raise
+        return False
+
+
 def test_a_robot_moving_to_another_server_takes_that_servers_key(bundle_path, tmp_path) -> None:
     """Two servers on one Zenoh network: a robot registered on the first, deleted there and registered on the second,
     is served by the second under the key the second gave it; the first server's key no longer verifies."""
@@ -324,6 +335,9 @@ def test_a_robot_moving_to_another_server_takes_that_servers_key(bundle_path, tm
         assert client.act(OBS[0]).fresh
         client.close()
         first.client.delete("arm-move")
+        # the first server waits until it sees its claim gone; the second sees it a moment later (under load, after
+        # the DELETE has answered), and until then refuses with 409 owned_elsewhere
+        assert wait_until(lambda: registered(second, "arm-move"), timeout=10.0)
         new_key = second.client.register("arm-move")["reply_key"]
         assert new_key != old_key
         moved = ActClient(session, "arm-move", timeout=0.5, reply_key=new_key)
