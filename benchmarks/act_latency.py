@@ -11,13 +11,19 @@ signs its queries and checks the signature of every reply with the robot's reply
 the reply check), and 8 robots while another robot adapts (50 HI+LI steps on one 150-step demonstration) every
 10 s through `POST /adapt` (`cpu_8_adapting`).
 
-    python benchmarks/act_latency.py [--seconds 60]
+With `--poll-page HZ`, two more at the cpu size, each after the plain one it is compared with: 1 and 8
+robots while a thread of this process polls the operator page's live feed (`GET /ui/live`, every robot's figures
+and skill strip) at HZ, as an open page does (it polls at 2 Hz): `cpu_1_page`, `cpu_8_page`.
+
+    python benchmarks/act_latency.py [--seconds 60] [--poll-page 2]
 
 Last line: one JSON object with the figures; "ratio_p50" / "ratio_p99" are ours over the echo's (cpu size),
 "miss_rate_8" our deadline-miss rate with 8 robots, "miss_rate_8_adapting" the same while adapting,
 "ratio_p50_signed" the signed client's p50 over the echo's, "ratio_p50_over_forward" ours over the echo that also
 runs the model's forward pass (`echo_forward_1`, right after the plain echo: what is left once the model's own
-compute is paid, i.e. what serving adds: validation, signing, metrics).
+compute is paid, i.e. what serving adds: validation, signing, metrics). With `--poll-page`: "miss_rate_8_page" and
+"ratio_p50_page" (cpu_1_page's p50 over the echo's), "page_over_plain_p50" (cpu_1_page over cpu_1), and each page
+run's "page" figures (polls made, their mean and p99 in ms, failed polls).
 """
 
 from __future__ import annotations
@@ -134,6 +140,46 @@ def drive(session, keys: list[str], seconds: float, states: np.ndarray, reply_ke
     }
 
 
+class PagePoller:
+    """While inside: `GET /ui/live` every 1/hz seconds from a thread of this process, as an open operator page
+    does (docs/status-page.md); counts the polls, their durations and failures."""
+
+    def __init__(self, server: ServerProcess, hz: float) -> None:
+        self.url, self.period = server.url + "/ui/live", 1.0 / hz
+        self.durations_ms: list[float] = []
+        self.failures = 0
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run)
+
+    def _run(self) -> None:
+        import urllib.request
+
+        next_t = time.perf_counter()
+        while not self.stop.is_set():
+            t = time.perf_counter()
+            try:
+                with urllib.request.urlopen(self.url, timeout=5) as answer:
+                    answer.read()
+                self.durations_ms.append((time.perf_counter() - t) * 1e3)
+            except OSError:
+                self.failures += 1
+            next_t += self.period
+            self.stop.wait(max(0.0, next_t - time.perf_counter()))
+
+    def figures(self) -> dict:
+        d = np.array(self.durations_ms) if self.durations_ms else np.array([np.nan])
+        return {"polls": len(self.durations_ms), "mean_ms": float(np.mean(d)), "p99_ms": float(np.percentile(d, 99)),
+                "failures": self.failures}  # fmt: skip
+
+    def __enter__(self) -> PagePoller:
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop.set()
+        self.thread.join()
+
+
 class Adapting:
     """While inside: one `POST /adapt` of robot "cpu-adapting" every `period_s` (a 150-step demonstration within
     the bundle's limits, 50 steps), from a thread of this process, as a second computer would."""
@@ -174,6 +220,10 @@ def make_bundles(root: Path) -> list[str]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=float, default=60.0, help="per measurement (default: 60)")
+    parser.add_argument(
+        "--poll-page", type=float, default=None, metavar="HZ",
+        help="also measure 1 and 8 robots while the operator page's live feed is polled at HZ (an open page: 2)",
+    )  # fmt: skip
     parser.add_argument("--echo-server", nargs=2, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.echo_server:
@@ -182,6 +232,9 @@ def main() -> None:
     rng = np.random.default_rng(0)
     states = rng.standard_normal((1000, OBS_DIM)).astype(np.float32)
     out: dict = {"seconds": args.seconds, "period_ms": PERIOD * 1e3, "deadline_ms": DEADLINE * 1e3}
+    page = args.poll_page
+    if page is not None:
+        out["poll_page_hz"] = page
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         bundles = make_bundles(tmp)
@@ -212,6 +265,11 @@ def main() -> None:
                     out[f"{preset}_{n}"] = ours
                     if preset == "cpu" and n == 1:  # right after the unsigned run it is compared with
                         out["signed_1"] = drive(session, [act_key("cpu0")], args.seconds, states, [reply_keys["cpu0"]])
+                    if preset == "cpu" and page is not None:  # after the plain run it is compared with
+                        with PagePoller(server, page) as poller:
+                            out[f"cpu_{n}_page"] = drive(session, [act_key(f"cpu{i}") for i in range(n)], args.seconds,
+                                                         states)  # fmt: skip
+                        out[f"cpu_{n}_page"]["page"] = poller.figures()
                     if preset == "cpu" and n == 8:
                         with Adapting(server, states, period_s=10.0) as adapting:
                             robots = [act_key(f"cpu{i}") for i in range(8)]
@@ -222,11 +280,19 @@ def main() -> None:
                     if n == 1
                     else ("echo", "cpu", "cpu_8_adapting", "paper")
                 )
+                if page is not None:
+                    names = (*names, f"cpu_{n}_page")
                 for name in names:
-                    r = out[name if name.endswith("adapting") else f"{name}_{n}"]
+                    r = out[name if name.endswith(("adapting", "page")) else f"{name}_{n}"]
+                    polled = ""
+                    if "page" in r:
+                        p = r["page"]
+                        polled = f"  ({p['polls']} polls at {page:g} Hz, mean {p['mean_ms']:.1f} ms, "
+                        polled += f"{p['failures']} failed)"
                     print(
                         f"{n} robot(s) {name:<14} p50 {r['p50_us']:7.0f} us  p99 {r['p99_us']:7.0f} us  "
-                        f"max {r['max_us']:7.0f} us  misses {r['misses']}/{r['queries']} ({r['miss_rate']:.4%})",
+                        f"max {r['max_us']:7.0f} us  misses {r['misses']}/{r['queries']} ({r['miss_rate']:.4%})"
+                        f"{polled}",
                         flush=True,
                     )
             session.close()
@@ -243,6 +309,10 @@ def main() -> None:
     out["ratio_p50_signed"] = out["signed_1"]["p50_us"] / out["echo_1"]["p50_us"]
     out["signed_over_unsigned_p50"] = out["signed_1"]["p50_us"] / out["cpu_1"]["p50_us"]
     out["ratio_p50_over_forward"] = out["cpu_1"]["p50_us"] / out["echo_forward_1"]["p50_us"]
+    if page is not None:
+        out["miss_rate_8_page"] = out["cpu_8_page"]["miss_rate"]
+        out["ratio_p50_page"] = out["cpu_1_page"]["p50_us"] / out["echo_1"]["p50_us"]
+        out["page_over_plain_p50"] = out["cpu_1_page"]["p50_us"] / out["cpu_1"]["p50_us"]
     print(json.dumps(out))
 
 

@@ -24,7 +24,7 @@ import zenoh
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
-from fastapi.responses import JSONResponse, PlainTextResponse
+from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from dmil_deploy.deploy.bundle import Bundle
@@ -45,6 +45,7 @@ from server.bodies import (
 )
 from server.errors import ServerError
 from server.metrics import Metrics
+from server.page import add_operator_page
 from server.rate_limit import RateLimit
 from server.registry import Registry
 from server.service import RobotService, serve_restored
@@ -172,14 +173,19 @@ def create_app(settings: ServerSettings) -> FastAPI:
         log.exception("unexpected error in %s %s", request.method, request.url.path)
         return error_response(500, "internal", f"unexpected server error ({type(err).__name__}); it is logged")
 
-    def authorize(request: Request) -> None:
+    def authorize(request: Request, why: str = "this call changes state") -> None:
         if settings.token is None:
             return
         header = request.headers.get("authorization", "")
         if not header.startswith("Bearer "):
-            raise ServerError(401, "unauthorized", "this call changes state: send 'Authorization: Bearer <token>'")
+            raise ServerError(401, "unauthorized", f"{why}: send 'Authorization: Bearer <token>'")
         if not hmac.compare_digest(header[7:].encode(), settings.token.encode()):
             raise ServerError(401, "unauthorized", "wrong bearer token")
+
+    def authorize_read(request: Request) -> None:
+        """--reads robots protects what the robots do: the operator page's live feed needs the token too."""
+        if settings.reads == "robots":
+            authorize(request, "this server's reads are protected (--reads robots)")
 
     def registry(request: Request) -> Registry:
         return request.app.state.registry
@@ -215,8 +221,13 @@ def create_app(settings: ServerSettings) -> FastAPI:
         return model_metadata(registry(request).models[registry(request).model(name)])
 
     @app.get("/metrics", response_class=PlainTextResponse)
-    async def prometheus():
-        return PlainTextResponse(metrics.render(), media_type="text/plain; version=0.0.4")
+    async def prometheus(request: Request):
+        body, content_type = metrics.render(request.headers.get("accept"))
+        return Response(body, headers={"Content-Type": content_type})
+
+    # ------------------------------------------------------------------------------------------ operator page
+    shown = {"server_id": settings.server_id, "reads": settings.reads, "token_required": settings.token is not None}
+    add_operator_page(app, shown, authorize_read)  # GET /, /ui/app.js, /ui/style.css, GET /ui/live (server/page.py)
 
     # ------------------------------------------------------------------------------------------ robots
     @app.get("/robots")

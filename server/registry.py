@@ -36,6 +36,7 @@ from dmil_deploy.files import atomic_write
 from dmil_deploy.protocol import new_reply_key
 from dmil_deploy.settings import BACKENDS
 from server.errors import ServerError
+from server.live import RobotLive
 from server.robot_json import StateError, read_json_quietly, read_robot_json
 
 ROBOT_ID = re.compile(r"[A-Za-z0-9_-]{1,64}")  # matched with fullmatch (`$` would let a final newline through)
@@ -63,6 +64,7 @@ class Robot:
     deleted: bool = False
     lock: threading.Lock = field(default_factory=threading.Lock)  # the adapting claim
     ops: threading.Lock = field(default_factory=threading.Lock)  # one lifecycle operation at a time
+    live: RobotLive = field(default_factory=RobotLive, repr=False)  # what the operator page shows (server/live.py)
 
     @contextmanager
     def adapting_claim(self) -> Iterator[None]:

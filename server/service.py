@@ -54,7 +54,16 @@ class RobotService:
     async def adapt(self, robot_id: str, model: str | None, demos: list[Demo], settings: AdaptSettings) -> dict:
         """Validate the request and the demonstrations (before anything is registered), claim the robot, adapt
         in the worker, check the policy that will serve, install it. Anything refused or failed leaves the
-        previous policy serving."""
+        previous policy serving; for a registered robot it is also kept for the operator page (server/live.py)."""
+        try:
+            return await self._adapt(robot_id, model, demos, settings)
+        except ServerError as err:
+            robot = self.registry.robots.get(robot_id) if isinstance(robot_id, str) else None
+            if robot is not None:
+                robot.live.error(err.code, err.detail, "adapt")
+            raise
+
+    async def _adapt(self, robot_id: str, model: str | None, demos: list[Demo], settings: AdaptSettings) -> dict:
         check_robot_id(robot_id)
         if robot_id in self.registry.robots:
             self.registry.serving(robot_id)  # a robot set aside at start-up must be deleted first

@@ -194,6 +194,7 @@ class ZenohServer:
                 waited = self.staleness.waited_us((robot.robot_id, meta.get("nonce")), meta.get("sent_us"))
                 if waited > budget:  # the client has given up on it: computing it would only delay the next
                     self.metrics.drop(robot.robot_id)
+                    robot.live.drop()
                     return
             seq = meta.get("seq")
             spec = self.registry.models[robot.model].spec
@@ -219,12 +220,13 @@ class ZenohServer:
             attachment = reply_attachment(seq, active.version, skill, compute_us, stopped, mac)
             query.reply(query.key_expr, payload, attachment=attachment)
             self.metrics.act(robot.robot_id, compute_us)
+            robot.live.act(start, compute_us, skill, active.version)  # one deque append (server/live.py)
         except InputError as err:
-            self._error(query, err.code, err.detail)
+            self._error(query, err.code, err.detail, robot, "act")
         except (ValueError, AttributeError) as err:  # e.g. an attachment that is not JSON
-            self._error(query, "bad_request", str(err))
+            self._error(query, "bad_request", str(err), robot, "act")
         except Exception as err:
-            self._error(query, "internal", f"{type(err).__name__}: {err}")
+            self._error(query, "internal", f"{type(err).__name__}: {err}", robot, "act")
 
     def _served(self, robot: Robot, spec: dict, action) -> Any:
         """The policy's action as it is sent, and from now on the robot's last action: with --max-action-delta, each
@@ -240,8 +242,9 @@ class ZenohServer:
             self.metrics.rate_limited(robot.robot_id)
         return action
 
-    def _error(self, query: zenoh.Query, code: str, detail: str) -> None:
+    def _error(self, query: zenoh.Query, code: str, detail: str, robot: Robot, where: str) -> None:
         self.metrics.error(code)
+        robot.live.error(code, detail, where)
         with contextlib.suppress(Exception):  # the querier may be gone
             query.reply_err(error_payload(code, detail))
 
@@ -254,8 +257,8 @@ class ZenohServer:
             mac = spec_reply_mac(robot.reply_key, robot.robot_id, meta.get("nonce"), payload)
             query.reply(query.key_expr, payload, attachment=json.dumps({"mac": mac}).encode())
         except InputError as err:
-            self._error(query, err.code, err.detail)
+            self._error(query, err.code, err.detail, robot, "spec")
         except (ValueError, AttributeError) as err:
-            self._error(query, "bad_request", str(err))
+            self._error(query, "bad_request", str(err), robot, "spec")
         except Exception as err:
-            self._error(query, "internal", f"{type(err).__name__}: {err}")
+            self._error(query, "internal", f"{type(err).__name__}: {err}", robot, "spec")
