@@ -87,9 +87,12 @@ def test_dmil_sim_end_to_end(sawyer_bundle, panda_bundle, kitchen_bundle, tmp_pa
         misses, queries = report["hold_actions"], sum(report["steps"])
         assert set(misses) <= {"timeout"}, misses
         assert misses.get("timeout", 0) <= max(2, queries // 20), (misses, queries)
+        held = 0
         for png in report["skill_files"]:
             skills = json.loads(Path(png.replace(".png", ".json")).read_text())
-            assert len(skills) in report["steps"] and all(0 <= s < 3 for s in skills)
+            assert len(skills) in report["steps"] and all(-1 <= s < 3 for s in skills)
+            held += skills.count(-1)  # a step that held (skill -1) is one of the late replies counted above
+        assert held <= misses.get("timeout", 0), (held, misses)
         assert "successes" in res.stdout and "act latency p50" in res.stdout
         assert srv.client.robot(robot)["version"] == 1 and srv.client.robot(robot)["model"] == model
     finally:
