@@ -74,8 +74,9 @@ def load_split(root: str | Path, split: str = "train", tasks: list[str] | None =
     return {p.stem: read_task_file(p) for p in files}
 
 
-def read_fewshot(root: str | Path, task: str, at_least: int = 1) -> list[Demo]:
-    """A task's few-shot demonstrations (what evaluation adapts on and measures with), at least `at_least` of them."""
+def read_fewshot(root: str | Path, task: str, at_least: int = 1, why: str = "") -> list[Demo]:
+    """A task's few-shot demonstrations (what evaluation adapts on and measures with), at least `at_least` of them
+    (`why`: what needs them, for the message)."""
     path = Path(root) / "fewshot" / f"{task}.npz"
     if not path.is_file():
         raise FileNotFoundError(
@@ -85,7 +86,7 @@ def read_fewshot(root: str | Path, task: str, at_least: int = 1) -> list[Demo]:
         )
     demos = read_task_file(path)
     if len(demos) < at_least:
-        raise ValueError(f"{path} holds {len(demos)} demonstration(s); this needs at least {at_least}")
+        raise ValueError(f"{path} holds {len(demos)} demonstration(s); {why or 'this'} needs at least {at_least}")
     return demos
 
 

@@ -56,7 +56,8 @@ def heldout(checkpoint: str | Path, data: str | Path, cfg: HeldoutConfig, progre
     bundle = load_policy_source(checkpoint)
     rows = []
     for split, task in tqdm(tasks, desc=f"held-out error {Path(checkpoint).name}", unit="task", disable=not progress):
-        demos = read_fewshot(data, task, max(shots) + 1)  # k to adapt on, one at least to measure
+        need = max(shots) + 1  # k to adapt on, one at least to measure
+        demos = read_fewshot(data, task, need, f"--shots {max(shots)} (adapt on {max(shots)}, measure on the rest)")
         for k in shots:
             errors = []
             for draw in range(cfg.draws if k else 1):
