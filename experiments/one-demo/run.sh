@@ -4,7 +4,8 @@
 # (README.md here); no section evaluates a meta-test task.
 # Usage: experiments/one-demo/run.sh SECTION...   sections: data reference inner1 validate_reference validate_inner1
 #   reference_seed1 inner1_seed1 validate_seed1 validate_reference_seed1 validate_inner1_seed1 ml10_reference ml10_inner1 ml10_reference_seed1 ml10_inner1_seed1
-#   ml10_differences ml10_differences_seed1 validate_ml10 differences differences_seed1
+#   ml10_differences ml10_differences_seed1 validate_ml10 validate_ml10_reference validate_ml10_differences
+#   differences differences_seed1
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1
@@ -79,6 +80,14 @@ ml10_differences_seed1() { ml10_run ml10-dev-differences-seed1 --obs-differences
 differences() { dev_run ml45-dev-differences --obs-differences $DIFFERENCES; }
 # shellcheck disable=SC2086
 differences_seed1() { dev_run ml45-dev-differences-seed1 --obs-differences $DIFFERENCES --seed 1; }
+validate_ml10_reference() {
+  validate runs/one-demo/ml10-dev-reference ml10-dev-reference ML10
+  validate runs/one-demo/ml10-dev-reference-seed1 ml10-dev-reference-seed1 ML10
+}
+validate_ml10_differences() {
+  validate runs/one-demo/ml10-dev-differences ml10-dev-differences ML10
+  validate runs/one-demo/ml10-dev-differences-seed1 ml10-dev-differences-seed1 ML10
+}
 validate_ml10() {  # every ML10 development run that has finished, on ML10's three validation tasks
   for run in runs/one-demo/ml10-dev-*; do
     [ -f "$OUT/$(basename "$run")-heldout.json" ] || validate "$run" "$(basename "$run")" ML10
