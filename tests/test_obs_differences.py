@@ -14,7 +14,7 @@ from dmil_deploy.deploy.adaptation import adapt
 from dmil_deploy.deploy.bundle import load_bundle
 from dmil_deploy.deploy.hierarchy_policy import HierarchyPolicy
 from dmil_deploy.embodiments import Embodiment
-from dmil_deploy.train.export import embodiment_of_checkpoint, export_checkpoint
+from dmil_deploy.train.export import export_checkpoint
 from dmil_deploy.train.trainer import Trainer
 
 REACHER = Embodiment(
@@ -94,4 +94,3 @@ def test_a_model_with_features_trains_exports_and_every_backend_agrees(tmp_path)
     assert np.allclose(onnx_actions, expected, atol=1e-4)
     with pytest.raises(ValueError, match="names no embodiment"):
         Trainer(cfg, tasks, out_dir=tmp_path / "no-emb", extra={}, progress=False)
-    assert embodiment_of_checkpoint  # the export above read the embodiment the run recorded
