@@ -5,7 +5,7 @@
 # Usage: experiments/one-demo/run.sh SECTION...   sections: data reference inner1 validate_reference validate_inner1
 #   reference_seed1 inner1_seed1 validate_seed1 validate_reference_seed1 validate_inner1_seed1 ml10_reference ml10_inner1 ml10_reference_seed1 ml10_inner1_seed1
 #   ml10_differences ml10_differences_seed1 validate_ml10 validate_ml10_reference validate_ml10_differences
-#   differences differences_seed1
+#   differences differences_seed1 validate_differences validate_differences_seed1
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1
@@ -58,6 +58,8 @@ validate_reference() { validate runs/one-demo/ml45-dev-reference ml45-dev-refere
 validate_inner1() { validate runs/one-demo/ml45-dev-inner1 ml45-dev-inner1; }
 validate_reference_seed1() { validate runs/one-demo/ml45-dev-reference-seed1 ml45-dev-reference-seed1; }
 validate_inner1_seed1() { validate runs/one-demo/ml45-dev-inner1-seed1 ml45-dev-inner1-seed1; }
+validate_differences() { validate runs/one-demo/ml45-dev-differences ml45-dev-differences; }
+validate_differences_seed1() { validate runs/one-demo/ml45-dev-differences-seed1 ml45-dev-differences-seed1; }
 validate_seed1() {
   validate runs/one-demo/ml45-dev-reference-seed1 ml45-dev-reference-seed1
   validate runs/one-demo/ml45-dev-inner1-seed1 ml45-dev-inner1-seed1
