@@ -141,7 +141,8 @@ def check_obs_range(bundle: Bundle, obs: np.ndarray, where: str) -> None:
     least = {k["kind"]: k["least_margin"] for k in (recorded.get("kinds") or {}).values()}
     kinds = "".join(f", {kind} slots by at least {value:g}" for kind, value in sorted(least.items()))
     kinds += "".join(f", {slot} by at least {v:g}" for slot, v in sorted((recorded.get("least_margin") or {}).items()))
-    slots = sorted({slot_names(bundle.spec)[j] for j in dims})
+    slot_of = slot_names(bundle.spec)
+    slots = sorted({slot_of[j] for j in dims})
     raise InputError(
         "out_of_range",
         f"{where}: observations outside the model's limits (its training range widened by "
