@@ -271,7 +271,7 @@ def test_report_averages_training_seeds() -> None:
     import copy
     from pathlib import Path
 
-    from dmil_deploy.eval.report import load_results, tables
+    from dmil_deploy.eval.report import cell_stats, load_results, tables
 
     seed0 = load_results([str(Path(__file__).parent.parent / "docs" / "results" / "ml10-dmil.json")])[0]
     seed1 = copy.deepcopy(seed0)
@@ -282,7 +282,10 @@ def test_report_averages_training_seeds() -> None:
     mean_test_1 = (sum(r["success"] for r in seed0["per_task"] if r["k"] == 1 and r["task"] in
                        seed0["splits"]["test"]) / 5 + 1.0) / 2  # fmt: skip
     assert "| DMIL (training seed 1) | 1.000" in out
-    assert "| DMIL, mean over training seeds 0, 1 |" in out and f"{mean_test_1:.3f} [" in out
+    assert "| DMIL, mean over training seeds 0, 1 |" in out and f"{mean_test_1:.3f}±" in out
+    # the mean's standard error, from the two evaluations' own (independent episodes)
+    se0, se1 = (cell_stats(r, "test", 1, "success")[1] for r in (seed0, seed1))
+    assert f"{mean_test_1:.3f}±{(se0**2 + se1**2) ** 0.5 / 2:.3f} [" in out
     # each seed's value in the label's order (seed 0 first), whichever order the files come in
     assert f"[{2 * mean_test_1 - 1:.3f}, 1.000]" in tables([seed1, seed0])
     draw1 = copy.deepcopy(seed0)

@@ -210,7 +210,8 @@ def without_repeat(result: dict, what: str) -> dict:
 
 def repeat_rows(results: list[dict], key: str, schedule: bool, what: str) -> dict[str, dict[str, tuple]]:
     """For a method repeated over training seeds (what='seed') or few-shot demo draws (what='draw'): the mean of
-    each cell over the repeats, with each repeat's value (in the order of the repeats)."""
+    each cell over the repeats ± its standard error (the repeats' evaluations are independent, so the mean's is
+    sqrt(sum se_i^2) / n over their episodes), with each repeat's value (in the order of the repeats)."""
     groups: dict[str, list[dict]] = {}
     for r in results:
         groups.setdefault(method_name(without_repeat(r, what), schedule), []).append(r)
@@ -224,15 +225,21 @@ def repeat_rows(results: list[dict], key: str, schedule: bool, what: str) -> dic
             for suite in sorted({r["suite"] for r in runs}):
                 cells = []
                 for k in (1, 3):
-                    cut = [split_rows(r, split, k) for r in runs if r["suite"] == suite]
-                    means = [float(np.mean([x[key] for x in rows])) for rows in cut if rows]
-                    per_seed = ", ".join(f"{m:.3f}" for m in means)
-                    cells.append(f"{np.mean(means):.3f} [{per_seed}]" if len(means) > 1 else None)
+                    stats = [s for r in runs if r["suite"] == suite and (s := cell_stats(r, split, k, key))]
+                    cells.append(repeat_cell(stats) if len(stats) > 1 else None)
                 if any(cells):
                     label = "training seeds" if what == "seed" else "demo draws"
                     name = f"{base}, mean over {label} {', '.join(map(str, seeds))}"
                     out.setdefault(name, {})[f"{suite}/{split}"] = tuple(cells)
     return out
+
+
+def repeat_cell(stats: list[tuple[float, float]]) -> str:
+    """'mean±se [each repeat's mean]' of repeats given as (mean, se) pairs."""
+    means, ses = np.array([m for m, _ in stats]), np.array([se for _, se in stats])
+    se = np.sqrt(np.sum(ses**2)) / len(stats)
+    each = ", ".join(f"{m:.3f}" for m in means)
+    return f"{means.mean():.3f} [{each}]" if np.isnan(se) else f"{means.mean():.3f}±{se:.3f} [{each}]"
 
 
 def tables(

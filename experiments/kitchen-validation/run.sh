@@ -5,7 +5,10 @@
 # Usage: experiments/kitchen-validation/run.sh SECTION...   sections:
 #   data                       the one Kitchen collection (experiments/kitchen/reproduce.sh data, one worker)
 #   reference                  the shipped recipe (DMIL K=4, 4 tasks per meta-batch, 3000 steps) on each split
+#   reference_seed1            the reference at training seed 1 (a seed moves a cell by 0.2-0.3)
 #   inner1                     the same with --inner-demos 1 (tau1/tau2 from one demonstration, tau3/tau4 others)
+#   orders                     the reference on Kitchen-Val-Orders (3 of the 36 orders held out): the shipped
+#                              bundle's settings are chosen there, then it trains on all 36
 #   validate                   every finished run on its split's unseen order: 1 and 3 shots, 20 episodes, both
 #                              demonstration draws, evaluation seed block 1 (the final tables use block 0)
 #   schedule                   the test-time schedule on each split's reference run, without retraining (STEPS:LR in
@@ -35,6 +38,8 @@ train() {  # train <split> <name> [options...]: runs/kitchen-validation/<split>-
   $DMIL train "${RECIPE[@]}" --split-of "$split" --out "runs/kitchen-validation/$split-$name" "$@"
 }
 reference() { for split in "${SPLITS[@]}"; do train "$split" dmil; done; }
+reference_seed1() { for split in "${SPLITS[@]}"; do train "$split" dmil-seed1 --seed 1; done; }
+orders() { train Kitchen-Val-Orders dmil; }
 floor03() {  # the object joint positions' std floored at 0.3 (franka-kitchen-floor03.json), on the hinge-cabinet split
   train Kitchen-Val-HingeCabinet dmil-floor03 --embodiment "$PWD/experiments/kitchen-validation/franka-kitchen-floor03.json"
 }
@@ -65,7 +70,7 @@ validate() {
     [ -f "$run/checkpoint.json" ] || continue  # a wide-limits bundle, not a run
     local name split
     name=$(basename "$run")
-    split=$(echo "$name" | sed -E 's/^(Kitchen-Val-[A-Za-z]+)-.*/\1/')
+    split=$(echo "$name" | sed -E 's/^(Kitchen-Val-[A-Za-z]+)-.*/\1/')  # Kitchen-Val-Orders-dmil -> Kitchen-Val-Orders
     finished "$run" || { echo "skip $run: still training"; continue; }
     evaluate "$(policy_of "$run" "$split")" "$split" "$name"
   done

@@ -7,6 +7,7 @@
 #   ml10_differences ml10_differences_seed1 validate_ml10 validate_ml10_reference validate_ml10_differences
 #   differences differences_seed1 validate_differences validate_differences_seed1
 #   ml10_steps6000 ml10_steps6000_seed1 validate_ml10_steps6000 validate_ml10_steps6000_seed1
+#   baseline_schedules
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1
@@ -99,6 +100,14 @@ validate_ml10_steps6000_seed1() { validate runs/one-demo/ml10-dev-steps6000-seed
 validate_ml10() {  # every ML10 development run that has finished, on ML10's three validation tasks
   for run in runs/one-demo/ml10-dev-*; do
     [ -f "$OUT/$(basename "$run")-heldout.json" ] || validate "$run" "$(basename "$run")" ML10
+  done
+}
+# The baselines' own test-time schedule. They have no development runs (budget), so it is chosen on their final
+# runs (experiments/metaworld/reproduce.sh ml45: every training task), on the same validation tasks: training tasks
+# those runs saw, with DMIL's grid (the schedule sweep above) and nothing from the meta-test split.
+baseline_schedules() {
+  for schedule in 50:0.05 150:0.05 20:0.05 50:0.1 50:0.02; do  # the recipe's first: every method has it early
+    for method in bc em maml-bc; do experiments/one-demo/schedule.sh ML45 "runs/ml45-$method" "$schedule"; done
   done
 }
 

@@ -114,6 +114,7 @@ VALIDATION_SUITES = {
     ),
 }
 VALIDATION_ORDERS = [task_name(ORDERS[i]) for i in (0, 12, 24)]  # fixed before the first validation run
+ORDERS_VALIDATION_SUITE = "Kitchen-Val-Orders"  # trains on the other 33 orders, tests on VALIDATION_ORDERS
 
 
 UNSEEN_ORDERS = list(dict.fromkeys(task_name(u.order) for u in SUITES.values()))  # Kettle and SlideCabinet share one
@@ -123,7 +124,7 @@ def suite_tasks(suite: str) -> dict[str, list[str]]:
     """{"train": [...], "test": [...]} of a Kitchen suite, or of a ';'-separated list of orders (all training)."""
     if suite == "Kitchen":
         return {"train": [task_name(o) for o in ORDERS], "test": UNSEEN_ORDERS}
-    if suite == "Kitchen-Val-Orders":
+    if suite == ORDERS_VALIDATION_SUITE:
         return {"train": [task_name(o) for o in ORDERS if task_name(o) not in VALIDATION_ORDERS],
                 "test": VALIDATION_ORDERS}  # fmt: skip
     if suite in SUITES or suite in VALIDATION_SUITES:
@@ -133,6 +134,6 @@ def suite_tasks(suite: str) -> dict[str, list[str]]:
     if "," not in suite:
         raise ValueError(
             f"unknown kitchen suite {suite!r}; suites: Kitchen, "
-            f"{', '.join([*SUITES, *VALIDATION_SUITES, 'Kitchen-Val-Orders'])}, or orders"
+            f"{', '.join([*SUITES, *VALIDATION_SUITES, ORDERS_VALIDATION_SUITE])}, or orders"
         )
     return {"train": [task_name(parse_task(t)) for t in suite.split(";") if t.strip()], "test": []}
