@@ -292,6 +292,11 @@ def test_report_averages_training_seeds() -> None:
     draw1["eval_config"]["draw"] = 1
     out = tables([seed0, draw1])
     assert "| DMIL (demo draw 1) |" in out and "| DMIL, mean over demo draws 0, 1 |" in out
+    # a split evaluated at one draw only says so in the mean row, instead of "not run"
+    draw1["splits"] = {"test": seed0["splits"]["test"]}
+    draw1["per_task"] = [r for r in draw1["per_task"] if r["task"] in seed0["splits"]["test"]]
+    mean_row = next(line for line in tables([seed0, draw1]).splitlines() if "mean over demo draws" in line)
+    assert mean_row.startswith("| DMIL, mean over demo draws 0, 1 | draw 0 only / draw 0 only | 0.")
 
 
 def test_runs_table_of_the_committed_results() -> None:

@@ -225,9 +225,12 @@ def repeat_rows(results: list[dict], key: str, schedule: bool, what: str) -> dic
             for suite in sorted({r["suite"] for r in runs}):
                 cells = []
                 for k in (1, 3):
-                    stats = [s for r in runs if r["suite"] == suite and (s := cell_stats(r, split, k, key))]
-                    cells.append(repeat_cell(stats) if len(stats) > 1 else None)
-                if any(cells):
+                    measured = [(r, s) for r in runs if r["suite"] == suite and (s := cell_stats(r, split, k, key))]
+                    if len(measured) == 1:  # e.g. meta-train, evaluated at draw 0 only: the row above has it
+                        cells.append(f"{what} {repeat_of(measured[0][0], what)} only")
+                    else:
+                        cells.append(repeat_cell([s for _, s in measured]) if measured else None)
+                if any(c and not c.endswith(" only") for c in cells) or all(cells):
                     label = "training seeds" if what == "seed" else "demo draws"
                     name = f"{base}, mean over {label} {', '.join(map(str, seeds))}"
                     out.setdefault(name, {})[f"{suite}/{split}"] = tuple(cells)
