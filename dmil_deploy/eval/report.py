@@ -141,10 +141,12 @@ def unique_names(results: list[dict], schedule: bool = False) -> list[str]:
 
 
 def row_order(result: dict) -> tuple:
-    """DMIL, then the baselines, then the ablations; within a variant K=3 first, then by K, continuity, seed."""
+    """DMIL, then the baselines, then the ablations; within a variant K=3 first, then by K, continuity, seed and
+    demonstration draw."""
     cfg = result["train_config"]
     k = cfg["num_skills"]
-    return (ORDER.index(cfg["variant"]), k != 3, k, -cfg["continuity"], cfg.get("seed", 0))
+    draw = result.get("eval_config", {}).get("draw", 0)
+    return (ORDER.index(cfg["variant"]), k != 3, k, -cfg["continuity"], cfg.get("seed", 0), draw)
 
 
 def cell_stats(result: dict, split: str, k: int, key: str) -> tuple[float, float] | None:
@@ -343,7 +345,7 @@ def heldout_table(results: list[dict]) -> str:
 
 def per_task_table(results: list[dict], suite: str, key: str = "success") -> str:
     """One row per task of `suite` (its split beside it), one column per method: success 1-shot / 3-shot."""
-    results = [r for r in results if r["suite"] == suite]
+    results = sorted((r for r in results if r["suite"] == suite), key=row_order)
     if not results:
         raise ValueError(f"no results for suite {suite!r}")
     names = unique_names(results)
