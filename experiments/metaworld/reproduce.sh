@@ -2,7 +2,7 @@
 # Every Meta-world number in docs/results/metaworld.md, in the order it was produced. Each run trains with one thread;
 # two runs at a time fill a 2-core machine (run two copies of this script on different sections, or edit).
 # Usage: experiments/metaworld/reproduce.sh [section...]
-#   sections: data main ml45 ablations seeds schedule heldout draws
+#   sections: data main ml45 ablations seeds schedule heldout draws reruns
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1
@@ -67,12 +67,23 @@ heldout() {
   done; done
 }
 draws() {  # a second draw of few-shot demonstrations on the meta-test tasks
-  for run in ml10-dmil ml10-bc ml10-em ml10-maml-bc; do
-    $DMIL evaluate "runs/$run" --data data/ML10 --out "docs/results/draws/$run-draw1.json" --workers 1 \
+  for run in ml10-dmil ml10-bc ml10-em ml10-maml-bc ml45-bc ml45-em ml45-maml-bc; do
+    local suite=ML10
+    [[ $run == ml45-* ]] && suite=ML45
+    $DMIL evaluate "runs/$run" --data "data/$suite" --out "docs/results/draws/$run-draw1.json" --workers 1 \
       --splits test --draw 1
+  done
+  # DMIL's ML45 run is the shipped bundle
+  $DMIL evaluate bundles/metaworld-ml45 --data data/ML45 --out docs/results/draws/ml45-dmil-draw1.json --workers 1 \
+    --splits test --draw 1
+}
+reruns() {  # the ML45 baselines, retrained (ml45 section) before their draw 1: their draw 0 again, as a check
+  for run in ml45-bc ml45-em ml45-maml-bc; do
+    $DMIL evaluate "runs/$run" --data data/ML45 --out "docs/results/reruns/$run-draw0.json" --workers 1 \
+      --splits test --draw 0
   done
 }
 
-for section in "${@:-data main ml45 ablations seeds schedule heldout draws}"; do
+for section in "${@:-data main ml45 ablations seeds schedule heldout draws reruns}"; do
   for s in $section; do "$s"; done
 done
