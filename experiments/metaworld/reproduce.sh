@@ -2,18 +2,22 @@
 # Every Meta-world number in docs/results/metaworld.md, in the order it was produced. Each run trains with one thread;
 # two runs at a time fill a 2-core machine (run two copies of this script on different sections, or edit).
 # Usage: experiments/metaworld/reproduce.sh [section...]
-#   sections: data main ml45 ablations seeds schedule heldout draws reruns
+#   sections: data main ml45 ablations seeds schedule heldout draws reruns own_schedules
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1
 DMIL=.venv/bin/dmil
 
-# train NAME DATA STEPS [flags...], then evaluate it with the paper's protocol into docs/results/NAME.json
-run() {
+# train_run NAME DATA STEPS [flags...]: runs/NAME (resumes from its checkpoint; a finished run is left as it is)
+train_run() {
   local name=$1 data=$2 steps=$3; shift 3
   $DMIL train --data "$data" --out "runs/$name" --steps "$steps" --inner-lr 0.05 --outer-lr 1e-3 \
     --adapt-lr 0.05 --adapt-steps 50 --checkpoint-every 100 --log-every 25 "$@"
-  $DMIL evaluate "runs/$name" --data "$data" --out "docs/results/$name.json" --workers 1
+}
+# run NAME DATA STEPS [flags...]: train it, then evaluate it with the paper's protocol into docs/results/NAME.json
+run() {
+  train_run "$@"
+  $DMIL evaluate "runs/$1" --data "$2" --out "docs/results/$1.json" --workers 1
 }
 
 data() {
@@ -83,7 +87,26 @@ reruns() {  # the ML45 baselines, retrained (ml45 section) before their draw 1: 
       --splits test --draw 0
   done
 }
+# The baselines at their own test-time schedule, chosen on the validation tasks of "One demonstration is enough"
+# (experiments/one-demo/run.sh baseline_schedules, then choose_schedule.py's rule) and applied to both suites, as
+# DMIL's was; both demonstration draws of the meta-test.
+own_schedules() {
+  local method schedule suite steps
+  for method in bc em maml-bc; do
+    schedule=$(.venv/bin/python experiments/one-demo/choose_schedule.py "ml45-$method" | tail -1)
+    for suite in ML10 ML45; do
+      steps=3000
+      [ "$suite" = ML45 ] && steps=5000
+      local name=${suite,,}-$method
+      train_run "$name" "data/$suite" "$steps" --variant "$method"  # resumes; a finished run is kept
+      for draw in 0 1; do
+        $DMIL evaluate "runs/$name" --data "data/$suite" --out "docs/results/own-schedule/$name-draw$draw.json" \
+          --workers 1 --splits test --draw "$draw" --adapt-steps "${schedule%%:*}" --adapt-lr "${schedule##*:}"
+      done
+    done
+  done
+}
 
-for section in "${@:-data main ml45 ablations seeds schedule heldout draws reruns}"; do
+for section in "${@:-data main ml45 ablations seeds schedule heldout draws reruns own_schedules}"; do
   for s in $section; do "$s"; done
 done
