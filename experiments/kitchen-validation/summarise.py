@@ -36,6 +36,8 @@ def cells(setting: str, splits: list[str]) -> dict[tuple[str, int], list[float]]
             for row in json.loads(path.read_text())["per_task"]:
                 for measure in MEASURES:
                     out.setdefault((measure, row["k"]), []).append(float(row["score"][measure]))
+                done = [e["score"]["completed_in_order"] >= 4 for e in row["episodes"]]
+                out.setdefault(("all_four_in_order", row["k"]), []).extend(map(float, done))
     return out
 
 
@@ -46,17 +48,20 @@ def main() -> None:
                         choices=[*VALIDATION_SUITES, ORDERS_VALIDATION_SUITE],
                         help="only these validation splits (to compare settings on the same cells)")  # fmt: skip
     args = parser.parse_args()
-    print("| setting | any order 1-shot / 3-shot | in order 1-shot / 3-shot | cells | any order, 1- and 3-shot mean |")
-    print("|---|---|---|---|---|")
+    print("| setting | any order 1-shot / 3-shot | in order 1-shot / 3-shot | all four in order 1-shot / 3-shot "
+          "(episodes) | cells | any order, 1- and 3-shot mean |")  # fmt: skip
+    print("|---|---|---|---|---|---|")
     for setting in args.settings:
         found = cells(setting, args.splits)
         if not found:
-            print(f"| {setting} | no result files | | | |")
+            print(f"| {setting} | no result files | | | | |")
             continue
         mean = {key: float(np.mean(v)) for key, v in found.items()}
         parts = [f"{mean.get((m, 1), float('nan')):.3f} / {mean.get((m, 3), float('nan')):.3f}" for m in MEASURES]
         rule = (mean.get((MEASURES[0], 1), float("nan")) + mean.get((MEASURES[0], 3), float("nan"))) / 2
-        print(f"| {setting} | {parts[0]} | {parts[1]} | {len(found[(MEASURES[0], 1)])} | {rule:.4f} |")
+        four = " / ".join(f"{int(sum(found.get(('all_four_in_order', k), [])))} of "
+                          f"{len(found.get(('all_four_in_order', k), []))}" for k in (1, 3))  # fmt: skip
+        print(f"| {setting} | {parts[0]} | {parts[1]} | {four} | {len(found[(MEASURES[0], 1)])} | {rule:.4f} |")
 
 
 if __name__ == "__main__":
