@@ -15,6 +15,7 @@
 #              docs/results/kitchen/draws/
 #   figure     p(z|s) of the Kitchen-TopBurner DMIL run along its unseen task, docs/img/kitchen-topburner-dmil-skills.png
 #   bundle     the shipped bundles/kitchen: DMIL at K=4 on all 36 orders, and its run on the three unseen orders
+#   final      the four splits' DMIL runs at the test-time schedule chosen on the validation splits, both draws
 # Two sections run side by side fill the 2 cores (each training uses one thread): `dmil` beside `baselines`;
 # `evaluate` skips runs still training and results already written, so it can be run again as runs finish
 # (WORKERS=1 beside two trainings).
@@ -87,6 +88,22 @@ bundle() {
   $DMIL export runs/kitchen/all-dmil --out bundles/kitchen --name kitchen
   $DMIL evaluate runs/kitchen/all-dmil --data data/Kitchen --splits test --workers "${WORKERS:-2}" \
     --out docs/results/kitchen/bundle/Kitchen-all-dmil.json
+}
+# The test-time schedule chosen on the validation splits (experiments/kitchen-validation/README.md: 500 steps at lr
+# 0.05, over two training seeds), applied once to the four test splits' DMIL runs (the `dmil` section's; trained
+# here if they are missing), both demonstration draws, 1 and 3 shots, into docs/results/kitchen/final/.
+SCHEDULE=(--adapt-steps 500 --adapt-lr 0.05)
+final() {
+  mkdir -p docs/results/kitchen/final
+  for split in "${SPLITS[@]}"; do
+    train "$split" dmil --num-skills 4  # resumes; a finished run is kept
+    for draw in 0 1; do
+      local out=docs/results/kitchen/final/$split-dmil-draw$draw.json
+      [ -f "$out" ] && continue
+      $DMIL evaluate "runs/kitchen/$split-dmil" --data data/Kitchen --split-of "$split" --splits test --draw "$draw" \
+        --workers "${WORKERS:-1}" "${SCHEDULE[@]}" --out "$out"
+    done
+  done
 }
 
 for section in "${@:-data dmil baselines evaluate bundle}"; do
