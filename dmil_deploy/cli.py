@@ -157,6 +157,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--schedule", action="store_true", help="label every row with its test-time schedule (no paper rows)"
     )
     report.add_argument("--no-paper", action="store_true", help="leave out the paper's rows")
+    report.add_argument(
+        "--means-only",
+        action="store_true",
+        help="a method evaluated at several demonstration draws or training seeds: only its mean row",
+    )
     report.add_argument("--runs", action="store_true", help="list each result's training steps, wall times, code")
     report.add_argument("--per-task", default=None, metavar="SUITE", help="a per-task table of one suite instead")
     report.add_argument(
@@ -311,7 +316,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     elif args.versus:
         print(difference_table(results, args.versus, key))
     else:
-        print(tables(results, key, schedule=args.schedule, with_paper=not args.no_paper))
+        print(tables(results, key, schedule=args.schedule, with_paper=not args.no_paper, means_only=args.means_only))
     return 0
 
 

@@ -271,7 +271,7 @@ def test_report_averages_training_seeds() -> None:
     import copy
     from pathlib import Path
 
-    from dmil_deploy.eval.report import cell_stats, load_results, tables
+    from dmil_deploy.eval.report import cell, cell_stats, load_results, tables
 
     seed0 = load_results([str(Path(__file__).parent.parent / "docs" / "results" / "ml10-dmil.json")])[0]
     seed1 = copy.deepcopy(seed0)
@@ -292,11 +292,18 @@ def test_report_averages_training_seeds() -> None:
     draw1["eval_config"]["draw"] = 1
     out = tables([seed0, draw1])
     assert "| DMIL (demo draw 1) |" in out and "| DMIL, mean over demo draws 0, 1 |" in out
-    # a split evaluated at one draw only says so in the mean row, instead of "not run"
+    # a split evaluated at one draw only gives that draw's cell, and says so, in the mean row
     draw1["splits"] = {"test": seed0["splits"]["test"]}
     draw1["per_task"] = [r for r in draw1["per_task"] if r["task"] in seed0["splits"]["test"]]
     mean_row = next(line for line in tables([seed0, draw1]).splitlines() if "mean over demo draws" in line)
-    assert mean_row.startswith("| DMIL, mean over demo draws 0, 1 | draw 0 only / draw 0 only | 0.")
+    train_1, train_3 = (cell(seed0, "train", k, "success") for k in (1, 3))
+    assert mean_row.startswith(
+        f"| DMIL, mean over demo draws 0, 1 | {train_1} (draw 0 only) / {train_3} (draw 0 only) | 0."
+    )
+    # --means-only: the mean row stands for both draws' rows
+    full = tables([seed0, draw1], with_paper=False).splitlines()
+    assert len(full) == 5 and tables([seed0, draw1], means_only=True, with_paper=False).splitlines() == [
+        *full[:2], next(line for line in full if "mean over demo draws" in line)]  # fmt: skip
 
 
 def test_runs_table_of_the_committed_results() -> None:

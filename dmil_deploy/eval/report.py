@@ -228,14 +228,29 @@ def repeat_rows(results: list[dict], key: str, schedule: bool, what: str) -> dic
                 cells = []
                 for k in (1, 3):
                     measured = [(r, s) for r in runs if r["suite"] == suite and (s := cell_stats(r, split, k, key))]
-                    if len(measured) == 1:  # e.g. meta-train, evaluated at draw 0 only: the row above has it
-                        cells.append(f"{what} {repeat_of(measured[0][0], what)} only")
+                    if len(measured) == 1:  # e.g. meta-train, evaluated at draw 0 only
+                        only = measured[0][0]
+                        cells.append(f"{cell(only, split, k, key)} ({what} {repeat_of(only, what)} only)")
                     else:
                         cells.append(repeat_cell([s for _, s in measured]) if measured else None)
-                if any(c and not c.endswith(" only") for c in cells) or all(cells):
+                if any(c and not c.endswith(" only)") for c in cells) or all(cells):
                     label = "training seeds" if what == "seed" else "demo draws"
                     name = f"{base}, mean over {label} {', '.join(map(str, seeds))}"
                     out.setdefault(name, {})[f"{suite}/{split}"] = tuple(cells)
+    return out
+
+
+def repeated(results: list[dict], schedule: bool) -> set[int]:
+    """The indices of results that a mean-over-repeats row stands for (another result differs from each only in
+    its training seed or its demonstration draw)."""
+    out: set[int] = set()
+    for what in ("seed", "draw"):
+        groups: dict[str, list[int]] = {}
+        for i, r in enumerate(results):
+            groups.setdefault(method_name(without_repeat(r, what), schedule), []).append(i)
+        for members in groups.values():
+            if len({repeat_of(results[i], what) for i in members}) > 1:
+                out.update(members)
     return out
 
 
@@ -253,9 +268,10 @@ def tables(
     schedule: bool = False,
     episodes: int | None = None,
     with_paper: bool = True,
+    means_only: bool = False,
 ) -> str:
     """The Meta-world table (beside the paper's rows, unless rows are labelled by schedule), then one table for
-    each other suite (e.g. Panda5)."""
+    each other suite (e.g. Panda5). `means_only`: a method repeated over seeds or draws shows its mean row only."""
     heldout = [r for r in results if "heldout_config" in r]
     results = [first_episodes(r, episodes) for r in results if "heldout_config" not in r]
     if schedule:  # one method's rows together, in order of their schedule
@@ -263,7 +279,8 @@ def tables(
     metaworld = [r for r in results if r["suite"] in ("ML10", "ML45")]
     kitchen = [r for r in results if r["suite"] in KITCHEN_SPLITS]
     paper = PAPER if with_paper and not schedule else {}
-    out = [table(metaworld, key, paper=paper, schedule=schedule)] if metaworld or not (results or heldout) else []
+    out = [table(metaworld, key, paper=paper, schedule=schedule, means_only=means_only)] if metaworld or not (
+        results or heldout) else []  # fmt: skip
     if kitchen:
         out.append(kitchen_table(kitchen, key, with_paper and not schedule))
     for suite in sorted({r["suite"] for r in results} - {"ML10", "ML45", *KITCHEN_SPLITS}):
@@ -281,11 +298,15 @@ def table(
     columns: list[str] = COLUMNS,
     paper: dict = PAPER,
     schedule: bool = False,
+    means_only: bool = False,
 ) -> str:
     """Cells: mean success over the tasks ± its standard error over the evaluation episodes."""
     rows: dict[str, dict[str, tuple]] = {}
     ordered = sorted(results, key=row_order)
-    for r, name in zip(ordered, unique_names(ordered, schedule), strict=True):
+    hidden = repeated(ordered, schedule) if means_only else set()
+    for i, (r, name) in enumerate(zip(ordered, unique_names(ordered, schedule), strict=True)):
+        if i in hidden:
+            continue
         for split in ("train", "test"):
             one, three = cell(r, split, 1, key), cell(r, split, 3, key)
             if one or three:
