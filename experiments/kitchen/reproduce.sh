@@ -16,6 +16,8 @@
 #   figure     p(z|s) of the Kitchen-TopBurner DMIL run along its unseen task, docs/img/kitchen-topburner-dmil-skills.png
 #   bundle     the shipped bundles/kitchen: DMIL at K=4 on all 36 orders, and its run on the three unseen orders
 #   final      the four splits' DMIL runs at the test-time schedule chosen on the validation splits, both draws
+#   bundle_schedule  the shipped bundle at the schedule chosen on Kitchen-Val-Orders, on the three unseen orders
+#   sim        dmil-sim kitchen through the server with the shipped bundle on the three unseen orders
 # Two sections run side by side fill the 2 cores (each training uses one thread): `dmil` beside `baselines`;
 # `evaluate` skips runs still training and results already written, so it can be run again as runs finish
 # (WORKERS=1 beside two trainings).
@@ -104,6 +106,31 @@ final() {
         --workers "${WORKERS:-1}" "${SCHEDULE[@]}" --out "$out"
     done
   done
+}
+# The shipped bundle's test-time schedule, chosen on Kitchen-Val-Orders (experiments/kitchen-validation/README.md),
+# written into its spec (same weights), then the bundle on the three unseen orders, both draws.
+bundle_schedule() {
+  if [ "$($PY -c 'import json; print(json.load(open("bundles/kitchen/spec.json"))["adaptation"]["steps"])')" != 500 ]; then
+    $DMIL export bundles/kitchen --out runs/kitchen/bundle-500 --name kitchen "${SCHEDULE[@]}" \
+      --schedule-chosen-on "Kitchen-Val-Orders (3 of the 36 orders held out; experiments/kitchen-validation): the \
+highest mean of the 1- and 3-shot in-order sub-task counts over the held-out orders and both draws, 500 steps 1.35 \
+against 1.29 (150) and 1.23 (50)"
+    rm -rf bundles/kitchen && mv runs/kitchen/bundle-500 bundles/kitchen
+  fi
+  for draw in 0 1; do
+    local out=docs/results/kitchen/bundle/kitchen-bundle-steps500-draw$draw.json
+    [ -f "$out" ] || $DMIL evaluate bundles/kitchen --data data/Kitchen --splits test --draw "$draw" \
+      --workers "${WORKERS:-1}" --out "$out"
+  done
+}
+# dmil-sim kitchen through the server with the shipped bundle on the three unseen orders (5 episodes each, seed
+# block 3, not one the result files use); the logs' summary lines go to docs/results/kitchen/bundle/sim/
+sim() {
+  OUT=sim-out/kitchen experiments/sim_through_server.sh bundles/kitchen kitchen 3 5 \
+    $($PY -c 'from dmil_deploy.envs.kitchen.suites import UNSEEN_ORDERS; print(" ".join(UNSEEN_ORDERS))')
+  mkdir -p docs/results/kitchen/bundle/sim
+  for log in sim-out/kitchen/*,*.log; do sed "s/; skill sequences.*//" "$log" \
+    > "docs/results/kitchen/bundle/sim/$(basename "$log")"; done
 }
 
 for section in "${@:-data dmil baselines evaluate bundle}"; do
