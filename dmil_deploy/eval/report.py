@@ -214,11 +214,11 @@ def repeat_rows(results: list[dict], key: str, schedule: bool, what: str) -> dic
     """For a method repeated over training seeds (what='seed') or few-shot demo draws (what='draw'): the mean of
     each cell over the repeats ± its standard error (the repeats' evaluations are independent, so the mean's is
     sqrt(sum se_i^2) / n over their episodes), with each repeat's value (in the order of the repeats)."""
-    groups: dict[str, list[dict]] = {}
-    for r in results:
-        groups.setdefault(method_name(without_repeat(r, what), schedule), []).append(r)
+    groups: dict[tuple, list[dict]] = {}
+    for r in results:  # repeats share their test-time schedule too (a bundle's own need not be labelled)
+        groups.setdefault((method_name(without_repeat(r, what), schedule), schedule_of(r)), []).append(r)
     out: dict[str, dict[str, tuple]] = {}
-    for base, group in groups.items():
+    for (base, _), group in groups.items():
         runs = sorted(group, key=lambda r: repeat_of(r, what))  # each repeat's value in the order the label lists
         seeds = sorted({repeat_of(r, what) for r in runs})
         if len(seeds) < 2:
@@ -245,9 +245,9 @@ def repeated(results: list[dict], schedule: bool) -> set[int]:
     its training seed or its demonstration draw)."""
     out: set[int] = set()
     for what in ("seed", "draw"):
-        groups: dict[str, list[int]] = {}
+        groups: dict[tuple, list[int]] = {}
         for i, r in enumerate(results):
-            groups.setdefault(method_name(without_repeat(r, what), schedule), []).append(i)
+            groups.setdefault((method_name(without_repeat(r, what), schedule), schedule_of(r)), []).append(i)
         for members in groups.values():
             if len({repeat_of(results[i], what) for i in members}) > 1:
                 out.update(members)
