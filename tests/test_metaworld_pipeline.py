@@ -300,6 +300,11 @@ def test_report_averages_training_seeds() -> None:
     assert mean_row.startswith(
         f"| DMIL, mean over demo draws 0, 1 | {train_1} (draw 0 only) / {train_3} (draw 0 only) | 0."
     )
+    # draws adapted with different schedules are not averaged, even where no override labels them (a bundle's own)
+    other = copy.deepcopy(draw1)
+    for row in other["per_task"]:
+        row["adaptation"] = {**row["adaptation"], "steps": row["adaptation"]["steps"] * 10}
+    assert "mean over demo draws" not in tables([seed0, other])
     # --means-only: the mean row stands for both draws' rows
     full = tables([seed0, draw1], with_paper=False).splitlines()
     assert len(full) == 5 and tables([seed0, draw1], means_only=True, with_paper=False).splitlines() == [

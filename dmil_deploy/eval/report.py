@@ -214,18 +214,15 @@ def repeat_rows(results: list[dict], key: str, schedule: bool, what: str) -> dic
     """For a method repeated over training seeds (what='seed') or few-shot demo draws (what='draw'): the mean of
     each cell over the repeats ± its standard error (the repeats' evaluations are independent, so the mean's is
     sqrt(sum se_i^2) / n over their episodes), with each repeat's value (in the order of the repeats)."""
-    groups: dict[tuple, list[dict]] = {}
-    for r in results:  # repeats share their test-time schedule too (a bundle's own need not be labelled)
-        groups.setdefault((method_name(without_repeat(r, what), schedule), schedule_of(r)), []).append(r)
     out: dict[str, dict[str, tuple]] = {}
-    for (base, _), group in groups.items():
-        runs = sorted(group, key=lambda r: repeat_of(r, what))  # each repeat's value in the order the label lists
+    for (base, _), members in repeat_groups(results, what, schedule).items():
+        runs = sorted((results[i] for i in members), key=lambda r: repeat_of(r, what))  # in the label's order
         seeds = sorted({repeat_of(r, what) for r in runs})
         if len(seeds) < 2:
             continue
         for split in ("train", "test"):
             for suite in sorted({r["suite"] for r in runs}):
-                cells = []
+                cells, averaged = [], False
                 for k in (1, 3):
                     measured = [(r, s) for r in runs if r["suite"] == suite and (s := cell_stats(r, split, k, key))]
                     if len(measured) == 1:  # e.g. meta-train, evaluated at draw 0 only
@@ -233,25 +230,33 @@ def repeat_rows(results: list[dict], key: str, schedule: bool, what: str) -> dic
                         cells.append(f"{cell(only, split, k, key)} ({what} {repeat_of(only, what)} only)")
                     else:
                         cells.append(repeat_cell([s for _, s in measured]) if measured else None)
-                if any(c and not c.endswith(" only)") for c in cells) or all(cells):
+                        averaged |= bool(measured)
+                if averaged or all(cells):
                     label = "training seeds" if what == "seed" else "demo draws"
                     name = f"{base}, mean over {label} {', '.join(map(str, seeds))}"
                     out.setdefault(name, {})[f"{suite}/{split}"] = tuple(cells)
     return out
 
 
+def repeat_groups(results: list[dict], what: str, schedule: bool) -> dict[tuple[str, tuple], list[int]]:
+    """(the method's name without the repeat, its test-time schedule) -> the indices of its results. Repeats must
+    share the schedule too: a bundle's own schedule is not in its label, so the name alone could pool two."""
+    groups: dict[tuple[str, tuple], list[int]] = {}
+    for i, r in enumerate(results):
+        groups.setdefault((method_name(without_repeat(r, what), schedule), schedule_of(r)), []).append(i)
+    return groups
+
+
 def repeated(results: list[dict], schedule: bool) -> set[int]:
     """The indices of results that a mean-over-repeats row stands for (another result differs from each only in
     its training seed or its demonstration draw)."""
-    out: set[int] = set()
-    for what in ("seed", "draw"):
-        groups: dict[tuple, list[int]] = {}
-        for i, r in enumerate(results):
-            groups.setdefault((method_name(without_repeat(r, what), schedule), schedule_of(r)), []).append(i)
-        for members in groups.values():
-            if len({repeat_of(results[i], what) for i in members}) > 1:
-                out.update(members)
-    return out
+    return {
+        i
+        for what in ("seed", "draw")
+        for members in repeat_groups(results, what, schedule).values()
+        if len({repeat_of(results[i], what) for i in members}) > 1
+        for i in members
+    }
 
 
 def repeat_cell(stats: list[tuple[float, float]]) -> str:
