@@ -223,6 +223,23 @@ def test_report_puts_kitchen_validation_splits_in_the_kitchen_table() -> None:
     assert "| microwave, kettle, **top burner**, light switch | " in out and "FIST" in out
 
 
+def test_kitchen_table_averages_demo_draws_and_shows_fist_beside_the_paper() -> None:
+    """Two draws of one run at one schedule: one column of their mean (each draw's beside it), the draws' own
+    columns left out with --means-only; FIST's own numbers stand beside the paper's."""
+    from pathlib import Path
+
+    from dmil_deploy.eval.report import cell_stats, load_results, tables
+
+    final = Path(__file__).parent.parent / "docs" / "results" / "kitchen" / "final"
+    results = load_results([str(final / f"Kitchen-TopBurner-dmil-draw{d}.json") for d in (0, 1)])
+    out = tables(results, key="completed_any_order", means_only=True)
+    header, _, row = out.splitlines()
+    assert "mean over demo draws 0, 1 1-shot / 3-shot" in header and "FIST (its README)" in header
+    assert "demo draw 1)" not in header  # the draw's own column is hidden
+    ones = [cell_stats(r, "test", 1, "completed_any_order")[0] for r in results]
+    assert f"{sum(ones) / 2:.3f}±" in row and f"[{ones[0]:.3f}, {ones[1]:.3f}]" in row and row.endswith("| 3.6 |")
+
+
 def test_report_by_schedule_on_the_first_episodes() -> None:
     """`dmil report --schedule --episodes N`: rows labelled by test-time schedule, cells from the first N episodes."""
     from pathlib import Path

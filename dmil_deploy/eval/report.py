@@ -55,6 +55,16 @@ PAPER_KITCHEN = {  # Table 2 of the paper (K=4): sub-tasks completed per episode
     },
 }
 
+FIST_KITCHEN = {  # FIST with its future-state conditioning and fine-tuning, from its README (its own evaluator and
+    # demonstration count, so not the paper's protocol); the paper's FIST row is FIST-no-FT
+    "FIST (its README)": {
+        "Kitchen-TopBurner": "3.6",
+        "Kitchen-Microwave": "2.3",
+        "Kitchen-Kettle": "3.5",
+        "Kitchen-SlideCabinet": "4.0",
+    },
+}
+
 KITCHEN_SPLITS = {**KITCHEN_SUITES, **KITCHEN_VALIDATION}  # the paper's four, then the validation splits
 
 
@@ -287,7 +297,7 @@ def tables(
     out = [table(metaworld, key, paper=paper, schedule=schedule, means_only=means_only)] if metaworld or not (
         results or heldout) else []  # fmt: skip
     if kitchen:
-        out.append(kitchen_table(kitchen, key, with_paper and not schedule))
+        out.append(kitchen_table(kitchen, key, with_paper and not schedule, means_only))
     for suite in sorted({r["suite"] for r in results} - {"ML10", "ML45", *KITCHEN_SPLITS}):
         out.append(
             table([r for r in results if r["suite"] == suite], key, [f"{suite}/train", f"{suite}/test"], {}, schedule)
@@ -328,19 +338,26 @@ def table(
     return "\n".join(lines)
 
 
-def kitchen_table(results: list[dict], key: str, with_paper: bool = True) -> str:
+def kitchen_table(results: list[dict], key: str, with_paper: bool = True, means_only: bool = False) -> str:
     """The paper's Table 2 layout: one row per unseen task (its suite), one column per method, 1-shot / 3-shot,
-    then the paper's columns (its Table 2, one shot; mean ± std over its rollouts, where ours give the standard
-    error)."""
+    then a column per method repeated over draws or seeds (their mean), then the paper's columns (its Table 2, one
+    shot; mean ± std over its rollouts, where ours give the standard error) and FIST's own."""
     ordered = sorted(results, key=row_order)
-    labels = unique_names(ordered)
-    names = list(dict.fromkeys(labels))
+    hidden = repeated(ordered, False) if means_only else set()
     by_name: dict[str, dict[str, str]] = {}
-    for r, name in zip(ordered, labels, strict=True):
+    for i, (r, name) in enumerate(zip(ordered, unique_names(ordered), strict=True)):
         cells = [cell(r, "test", k, key) for k in (1, 3)]
-        if any(cells):
+        if any(cells) and i not in hidden:
             by_name.setdefault(name, {})[r["suite"]] = " / ".join(c or "—" for c in cells)
-    paper = PAPER_KITCHEN if with_paper and any(r["suite"] in KITCHEN_SUITES for r in results) else {}
+    for what in ("seed", "draw"):
+        for name, cells in repeat_rows(ordered, key, False, what).items():
+            for column, pair in cells.items():
+                suite, split = column.rsplit("/", 1)
+                if split == "test":
+                    by_name.setdefault(name, {})[suite] = " / ".join(c or "—" for c in pair)
+    names = list(by_name)
+    published = any(r["suite"] in KITCHEN_SUITES for r in results)
+    paper = PAPER_KITCHEN | FIST_KITCHEN if with_paper and published else {}
     header = "| unseen task | " + " | ".join([*(f"{n} 1-shot / 3-shot" for n in names), *paper]) + " |"
     lines = [header, "|---" * (len(names) + len(paper) + 1) + "|"]
     for suite, unseen in KITCHEN_SPLITS.items():

@@ -18,7 +18,7 @@
 #   final      the four splits' DMIL runs at the test-time schedule chosen on the validation splits, both draws
 #   bundle_schedule  the shipped bundle at the schedule chosen on Kitchen-Val-Orders, on the three unseen orders
 #   sim        dmil-sim kitchen through the server with the shipped bundle on the three unseen orders
-# Two sections run side by side fill the 2 cores (each training uses one thread): `dmil` beside `baselines`;
+# Two sections (or one section on two SPLITS) run side by side fill the 2 cores (each training uses one thread): `dmil` beside `baselines`;
 # `evaluate` skips runs still training and results already written, so it can be run again as runs finish
 # (WORKERS=1 beside two trainings).
 set -euo pipefail
@@ -26,7 +26,8 @@ cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1 MUJOCO_GL=egl
 DMIL=.venv/bin/dmil
 PY=.venv/bin/python
-SPLITS=(Kitchen-TopBurner Kitchen-Microwave Kitchen-Kettle Kitchen-SlideCabinet)
+# SPLITS="Kitchen-Kettle" limits the per-split sections to some splits (two such jobs side by side fill the 2 cores).
+read -r -a SPLITS <<< "${SPLITS:-Kitchen-TopBurner Kitchen-Microwave Kitchen-Kettle Kitchen-SlideCabinet}"
 COMMON=(--data data/Kitchen --tasks-per-step 4 --steps 3000)
 
 train() {  # train <split> <name> [options...]: runs/kitchen/<split>-<name>
