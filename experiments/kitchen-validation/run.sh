@@ -21,6 +21,7 @@ cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1 MUJOCO_GL=egl
 DMIL=.venv/bin/dmil
 PY=.venv/bin/python
+source experiments/common.sh  # finished
 OUT=experiments/kitchen-validation/results
 SPLITS=(${KITCHEN_VAL_SPLITS:-Kitchen-Val-BottomBurner Kitchen-Val-LightSwitch Kitchen-Val-HingeCabinet})
 RECIPE=(--data data/Kitchen --tasks-per-step 4 --steps 3000 --num-skills 4)  # experiments/kitchen/reproduce.sh's
@@ -51,9 +52,6 @@ policy_of() {  # policy_of <run> <split>: what evaluation adapts (the run, or it
   else
     echo "${1%/}"
   fi
-}
-finished() {  # finished <run>: its checkpoint has reached its configured steps
-  $PY -c 'import json, sys; c = json.load(open(sys.argv[1] + "/checkpoint.json")); sys.exit(c["step"] < c["config"]["steps"])' "$1"
 }
 evaluate() {  # evaluate <run> <split> <name> [evaluate options...]
   local run=$1 split=$2 name=$3

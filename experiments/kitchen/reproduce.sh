@@ -26,6 +26,7 @@ cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1 MUJOCO_GL=egl
 DMIL=.venv/bin/dmil
 PY=.venv/bin/python
+source experiments/common.sh  # finished
 # SPLITS="Kitchen-Kettle" limits the per-split sections to some splits (two such jobs side by side fill the 2 cores).
 read -r -a SPLITS <<< "${SPLITS:-Kitchen-TopBurner Kitchen-Microwave Kitchen-Kettle Kitchen-SlideCabinet}"
 COMMON=(--data data/Kitchen --tasks-per-step 4 --steps 3000)
@@ -51,9 +52,6 @@ baselines() {
 ablation() {
   train Kitchen-TopBurner dmil-k2 --num-skills 2
   train Kitchen-TopBurner dmil-k8 --num-skills 8
-}
-finished() {  # finished <run>: its checkpoint has reached its configured steps
-  $PY -c 'import json, sys; c = json.load(open(sys.argv[1] + "/checkpoint.json")); sys.exit(c["step"] < c["config"]["steps"])' "$1"
 }
 evaluate() {
   for run in runs/kitchen/*/; do
