@@ -16,6 +16,7 @@
 #   figure     p(z|s) of the Kitchen-TopBurner DMIL run along its unseen task, docs/img/kitchen-topburner-dmil-skills.png
 #   bundle     the shipped bundles/kitchen: DMIL at K=4 on all 36 orders, and its run on the three unseen orders
 #   final      the four splits' DMIL runs at the test-time schedule chosen on the validation splits, both draws
+#   final_baselines  the baselines at that schedule, both draws (retrained where missing)
 #   bundle_schedule  the shipped bundle at the schedule chosen on Kitchen-Val-Orders, on the three unseen orders
 #   sim        dmil-sim kitchen through the server with the shipped bundle on the three unseen orders
 # Two sections (or one section on two SPLITS) run side by side fill the 2 cores (each training uses one thread): `dmil` beside `baselines`;
@@ -42,11 +43,14 @@ data() {
 dmil() {
   for split in "${SPLITS[@]}"; do train "$split" dmil --num-skills 4; done
 }
+declare -A BASELINE=([maml-bc]="--variant maml-bc" [bc]="--variant bc" [em]="--variant em --num-skills 4")
+train_baseline() {  # train_baseline <split> <maml-bc|bc|em>
+  # shellcheck disable=SC2086  # the options are words
+  train "$1" "$2" ${BASELINE[$2]}
+}
 baselines() {
   for split in "${SPLITS[@]}"; do
-    train "$split" maml-bc --variant maml-bc
-    train "$split" bc --variant bc
-    train "$split" em --variant em --num-skills 4
+    for m in maml-bc bc em; do train_baseline "$split" "$m"; done
   done
 }
 ablation() {
@@ -94,15 +98,28 @@ bundle() {
 # 0.05, over two training seeds), applied once to the four test splits' DMIL runs (the `dmil` section's; trained
 # here if they are missing), both demonstration draws, 1 and 3 shots, into docs/results/kitchen/final/.
 SCHEDULE=(--adapt-steps 500 --adapt-lr 0.05)
-final() {
+evaluate_final() {  # evaluate_final <split> <method>: runs/kitchen/<split>-<method> at SCHEDULE, both draws
   mkdir -p docs/results/kitchen/final
+  for draw in 0 1; do
+    local out=docs/results/kitchen/final/$1-$2-draw$draw.json
+    [ -f "$out" ] && continue
+    $DMIL evaluate "runs/kitchen/$1-$2" --data data/Kitchen --split-of "$1" --splits test --draw "$draw" \
+      --workers "${WORKERS:-1}" "${SCHEDULE[@]}" --out "$out"
+  done
+}
+final() {
   for split in "${SPLITS[@]}"; do
     train "$split" dmil --num-skills 4  # resumes; a finished run is kept
-    for draw in 0 1; do
-      local out=docs/results/kitchen/final/$split-dmil-draw$draw.json
-      [ -f "$out" ] && continue
-      $DMIL evaluate "runs/kitchen/$split-dmil" --data data/Kitchen --split-of "$split" --splits test --draw "$draw" \
-        --workers "${WORKERS:-1}" "${SCHEDULE[@]}" --out "$out"
+    evaluate_final "$split" dmil
+  done
+}
+# The baselines at DMIL's chosen schedule (no sweep of their own on Kitchen: the same schedule for every method, as
+# Table 2's first columns have at 50 steps), retrained with the `baselines` section's settings where missing.
+final_baselines() {
+  for split in "${SPLITS[@]}"; do
+    for m in maml-bc bc em; do
+      train_baseline "$split" "$m"
+      evaluate_final "$split" "$m"
     done
   done
 }
