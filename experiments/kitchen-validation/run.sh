@@ -16,6 +16,8 @@
 #                              still improving; SCHEDULE_RUN=dmil-inner1: on the --inner-demos 1 runs)
 #   analyse                    analyse.py on each split's reference run
 #   floor03                    the object joint positions' std floored at 0.3, on Kitchen-Val-HingeCabinet
+#   freeze                     the reference with the dimensions its training never moved fed as constants
+#                              (freeze_unmoved.py), 500 steps at lr 0.05; and the retrained reference's draw 0 again
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1 MUJOCO_GL=egl
@@ -91,6 +93,20 @@ analyse() {
   # the comparison: the shipped bundle, which trained on every order (BottomBurner's unseen one included)
   [ -f "$OUT/analysis/bundle-kitchen-Kitchen-Val-BottomBurner.json" ] || $PY experiments/kitchen-validation/analyse.py \
     bundles/kitchen Kitchen-Val-BottomBurner --out "$OUT/analysis/bundle-kitchen-Kitchen-Val-BottomBurner.json"
+}
+freeze() {  # the reference with the dimensions its training never moved fed as constants (freeze_unmoved.py), 500 steps
+  local sched=(--adapt-steps 500 --adapt-lr 0.05)
+  for split in "${SPLITS[@]}"; do
+    local run=runs/kitchen-validation/$split-dmil
+    train "$split" dmil  # resumes; a finished run is kept
+    [ -d "$run-frozen" ] || $PY experiments/kitchen-validation/freeze_unmoved.py "$run" "$split" "$run-frozen"
+    evaluate "$run-frozen" "$split" "$split-dmil-frozen-steps500-lr0.05" "${sched[@]}"  # nothing left to refuse
+    # the check that a retrained reference is the run the comparison's results came from: its draw 0 again
+    local rerun=$OUT/rerun/$split-dmil-steps500-lr0.05-draw0.json
+    mkdir -p "$OUT/rerun"
+    [ -f "$rerun" ] || $DMIL evaluate "$(policy_of "$run" "$split")" --data data/Kitchen --split-of "$split" \
+      --splits test --eval-block 1 --draw 0 --workers "${WORKERS:-1}" --out "$rerun" "${sched[@]}"
+  done
 }
 
 for section in "$@"; do "$section"; done
