@@ -238,6 +238,9 @@ def test_kitchen_table_averages_demo_draws_and_shows_fist_beside_the_paper() -> 
     assert "demo draw 1)" not in header  # the draw's own column is hidden
     ones = [cell_stats(r, "test", 1, "completed_any_order")[0] for r in results]
     assert f"{sum(ones) / 2:.3f}±" in row and f"[{ones[0]:.3f}, {ones[1]:.3f}]" in row and row.endswith("| 3.6 |")
+    copy = results[0] | {"file": "an-edited-copy.json"}  # one label, one suite, one draw twice: not repeats
+    header = tables([*results, copy], key="completed_any_order", means_only=True).splitlines()[0]
+    assert "mean over demo draws" not in header and "[an-edited-copy.json]" in header
 
 
 def test_report_by_schedule_on_the_first_episodes() -> None:

@@ -254,7 +254,13 @@ def repeat_groups(results: list[dict], what: str, schedule: bool) -> dict[tuple[
     groups: dict[tuple[str, tuple], list[int]] = {}
     for i, r in enumerate(results):
         groups.setdefault((method_name(without_repeat(r, what), schedule), schedule_of(r)), []).append(i)
-    return groups
+    # two results of one suite at one repeat are two things the label does not tell apart (e.g. a run and an edited
+    # copy of it): not repeats of one method, so neither is averaged
+    return {
+        key: members
+        for key, members in groups.items()
+        if len({(results[i]["suite"], repeat_of(results[i], what)) for i in members}) == len(members)
+    }
 
 
 def repeated(results: list[dict], schedule: bool) -> set[int]:
