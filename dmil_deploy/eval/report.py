@@ -355,12 +355,12 @@ def kitchen_table(results: list[dict], key: str, with_paper: bool = True, means_
         cells = [cell(r, "test", k, key) for k in (1, 3)]
         if any(cells) and i not in hidden:
             by_name.setdefault(name, {})[r["suite"]] = " / ".join(c or "—" for c in cells)
-    for what in ("seed", "draw"):
-        for name, cells in repeat_rows(ordered, key, False, what).items():
-            for column, pair in cells.items():
-                suite, split = column.rsplit("/", 1)
-                if split == "test":
-                    by_name.setdefault(name, {})[suite] = " / ".join(c or "—" for c in pair)
+    repeats = repeat_rows(ordered, key, False, "seed") | repeat_rows(ordered, key, False, "draw")
+    for name, cells in repeats.items():
+        for column, pair in cells.items():
+            suite, split = column.rsplit("/", 1)
+            if split == "test":
+                by_name.setdefault(name, {})[suite] = " / ".join(c or "—" for c in pair)
     names = list(by_name)
     published = any(r["suite"] in KITCHEN_SUITES for r in results)
     paper = PAPER_KITCHEN | FIST_KITCHEN if with_paper and published else {}

@@ -55,11 +55,11 @@ policy_of() {  # policy_of <run> <split>: what evaluation adapts (the run, or it
     echo "${1%/}"
   fi
 }
-evaluate() {  # evaluate <run> <split> <name> [evaluate options...]
+evaluate() {  # evaluate <run> <split> <name> [evaluate options...]   (DRAWS="0": one draw only)
   local run=$1 split=$2 name=$3
   shift 3
-  mkdir -p "$OUT"
-  for draw in 0 1; do
+  mkdir -p "$(dirname "$OUT/$name")"
+  for draw in ${DRAWS:-0 1}; do
     [ -f "$OUT/$name-draw$draw.json" ] && continue
     $DMIL evaluate "$run" --data data/Kitchen --split-of "$split" --splits test --eval-block 1 --draw "$draw" \
       --workers "${WORKERS:-1}" --out "$OUT/$name-draw$draw.json" "$@"
@@ -102,10 +102,7 @@ freeze() {  # the reference with the dimensions its training never moved fed as 
     [ -d "$run-frozen" ] || $PY experiments/kitchen-validation/freeze_unmoved.py "$run" "$split" "$run-frozen"
     evaluate "$run-frozen" "$split" "$split-dmil-frozen-steps500-lr0.05" "${sched[@]}"  # nothing left to refuse
     # the check that a retrained reference is the run the comparison's results came from: its draw 0 again
-    local rerun=$OUT/rerun/$split-dmil-steps500-lr0.05-draw0.json
-    mkdir -p "$OUT/rerun"
-    [ -f "$rerun" ] || $DMIL evaluate "$(policy_of "$run" "$split")" --data data/Kitchen --split-of "$split" \
-      --splits test --eval-block 1 --draw 0 --workers "${WORKERS:-1}" --out "$rerun" "${sched[@]}"
+    DRAWS=0 evaluate "$(policy_of "$run" "$split")" "$split" "rerun/$split-dmil-steps500-lr0.05" "${sched[@]}"
   done
 }
 

@@ -15,10 +15,15 @@ import argparse
 from dmil_deploy.eval.report import KITCHEN_SPLITS, load_results
 
 
+def untouched_position(result: dict) -> int:
+    """Where the result's split puts its untouched object in the unseen order (0-based)."""
+    split = KITCHEN_SPLITS[result["suite"]]
+    return split.order.index(split.excluded)
+
+
 def stops(result: dict) -> list[dict]:
     """One row per k: episodes, and how many reached / completed / went past the untouched object."""
-    split = KITCHEN_SPLITS[result["suite"]]
-    p = split.order.index(split.excluded)
+    p = untouched_position(result)
     rows = []
     for row in result["per_task"]:
         in_order = [int(e["score"]["completed_in_order"]) for e in row["episodes"]]
@@ -46,7 +51,7 @@ def main() -> None:
     print("|---" * (len(columns) + 2) + "|")
     for r in results:
         split = KITCHEN_SPLITS[r["suite"]]
-        where = f"{split.excluded} ({split.order.index(split.excluded) + 1} of {len(split.order)})"
+        where = f"{split.excluded} ({untouched_position(r) + 1} of {len(split.order)})"
         for row in stops(r):
             print(f"| {r['file'].removesuffix('.json')} | {where} | " + " | ".join(str(v) for v in row.values()) + " |")
 
