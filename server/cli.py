@@ -150,9 +150,10 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit("dmil-server: no bundle to serve: pass --bundle PATH (or NAME=PATH), or set DMIL_BUNDLES")
     import uvicorn
 
-    from server.app import ServerSettings, create_app, random_server_id
+    from server.app import create_app
     from server.rate_limit import RateLimit, parse_max_action_delta
     from server.registry import ROBOT_ID  # a server id is a key chunk like a robot id
+    from server.settings import ServerSettings, random_server_id
 
     if args.adapt_threads < 1:
         raise SystemExit(f"dmil-server: --adapt-threads must be at least 1 (got {args.adapt_threads})")

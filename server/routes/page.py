@@ -7,15 +7,16 @@ the existing API (stop, resume, rollback, delete, POST /adapt) with the operator
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from importlib.resources import files
 from typing import Any
 
-from fastapi import FastAPI, Request
+from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, Response
 
 from server.bodies import error_responses
 from server.registry import Registry
+from server.routes.request import authorize_read, settings
 
 # No inline or remote script or style: everything the page runs and wears comes from this server, as files.
 CSP = (
@@ -53,26 +54,28 @@ def live_view(registry: Registry, server: dict[str, Any]) -> dict[str, Any]:
     return {"server": {**server, "models": models, "now": time.time()}, "robots": robots}
 
 
-def add_operator_page(app: FastAPI, server: dict[str, Any], authorize_read: Callable[[Request], None]) -> None:
-    """The page's routes. `server`: what the page shows of the server (id, read rule, whether a token is set);
-    `authorize_read` raises 401 where reading robots needs the token."""
-    assets = {route: (files("server").joinpath("ui", name).read_bytes(), ctype)
-              for route, (name, ctype) in ASSETS.items()}  # fmt: skip
+def shown(request: Request) -> dict[str, Any]:
+    """What the page shows of the server: its id, its read rule, whether a token is set."""
+    given = settings(request)
+    return {"server_id": given.server_id, "reads": given.reads, "token_required": given.token is not None}
 
-    def asset(route: str):
-        body, ctype = assets[route]
 
-        async def serve() -> Response:
-            return Response(body, media_type=ctype, headers=PAGE_HEADERS)
+def asset_route(body: bytes, ctype: str) -> Callable[[], Awaitable[Response]]:
+    async def serve() -> Response:
+        return Response(body, media_type=ctype, headers=PAGE_HEADERS)
 
-        return serve
+    return serve
 
-    for route in ASSETS:
-        app.add_api_route(route, asset(route), methods=["GET"], include_in_schema=False)
 
-    @app.get("/ui/live", responses=error_responses(401))
-    async def ui_live(request: Request):
-        """The operator page's live feed: every robot (as GET /robots/{id}) with its act rate, compute-time
-        percentiles, skill strip, drops and errors. With --reads robots it needs the bearer token."""
-        authorize_read(request)
-        return JSONResponse(live_view(request.app.state.registry, server), headers=FEED_HEADERS)
+router = APIRouter()
+for route, (name, ctype) in ASSETS.items():  # read once, at import
+    content = files("server").joinpath("ui", name).read_bytes()
+    router.add_api_route(route, asset_route(content, ctype), methods=["GET"], include_in_schema=False)
+
+
+@router.get("/ui/live", responses=error_responses(401))
+async def ui_live(request: Request):
+    """The operator page's live feed: every robot (as GET /robots/{id}) with its act rate, compute-time
+    percentiles, skill strip, drops and errors. With --reads robots it needs the bearer token."""
+    authorize_read(request)
+    return JSONResponse(live_view(request.app.state.registry, shown(request)), headers=FEED_HEADERS)
