@@ -2,8 +2,9 @@
 
 `ActClient.act(obs)` never hangs and never repeats stale motion: it sends the observation with a fresh `seq`,
 waits at most `timeout` (default: one control period), discards late replies, and on a timeout, an error or
-"no server serves this robot" returns the model's hold action (zero motion, last gripper command kept) and
-counts the miss. Given the robot's reply key (what `PUT /robots/{id}` and `/adapt` return), it signs its queries
+"no server serves this robot" returns the model's hold action and counts the miss: per channel kind, zero on a velocity
+or delta channel, the last command on a gripper, and on an absolute channel the last target applied (before any, the
+robot's own reading of that joint in the observation it was asked about: never zero). Given the robot's reply key (what `PUT /robots/{id}` and `/adapt` return), it signs its queries
 and accepts only replies signed with that key: a reply from anyone else is dropped and counted (`stats.forged`).
 Without the key it warns (`UnsignedRepliesWarning`) unless told `unsigned=True`: it would apply anyone's actions.
 """
@@ -158,7 +159,7 @@ class ActClient:
             act_key(robot_id), timeout=self.timeout, consolidation=zenoh.ConsolidationMode.NONE
         )
         wait_for_match(self.querier, deadline)
-        self.last_action = np.asarray(self.spec["hold_action"], dtype=np.float32)
+        self.last_action: np.ndarray | None = None  # what the robot last applied: fresh, or a hold
         self.seq = 0
 
     def _attachment(self, kind: str, seq: int, payload: bytes, budget_us: float | None = None) -> bytes:
@@ -196,8 +197,10 @@ class ActClient:
         finally:
             querier.undeclare()
 
-    def hold_action(self) -> np.ndarray:
-        return hold_action(self.spec, self.last_action)
+    def hold_action(self, obs=None) -> np.ndarray:
+        """What the robot applies with no fresh action (see the module's docstring). Before any act, an absolute
+        channel needs the robot's reading: `obs`, the observation vector (ValueError without it)."""
+        return hold_action(self.spec, self.last_action, None if obs is None else np.asarray(obs, np.float32))
 
     def act(self, obs) -> ActResult:
         obs = np.ascontiguousarray(obs, dtype="<f4")
@@ -252,7 +255,8 @@ class ActClient:
         except Exception as err:
             reason = f"error:{type(err).__name__}"
         self.stats.misses[reason] += 1
-        return ActResult(self.hold_action(), False, latency_us=(time.perf_counter() - start) * 1e6, reason=reason)
+        self.last_action = self.hold_action(obs)  # what the robot applies now: an absolute channel stays held there
+        return ActResult(self.last_action, False, latency_us=(time.perf_counter() - start) * 1e6, reason=reason)
 
     def close(self) -> None:
         self.querier.undeclare()

@@ -236,13 +236,43 @@ def error_reason(payload: bytes) -> str:
 # -------------------------------------------------------------------------------------------------- behaviour
 
 
-def hold_action(spec: dict, last_action: np.ndarray | None) -> np.ndarray:
-    """What a robot does with no fresh action: zero motion; each gripper channel keeps the last command sent
-    (the spec's `hold_action` value before any), since a zero there could open the hand."""
+HOLD_KINDS = ("velocity", "delta", "absolute", "gripper")  # what each action channel is (docs/embodiments.md)
+
+
+def channel_kinds(spec: dict) -> tuple[list[str], list[int | None]]:
+    """Each action channel's kind and, for an absolute channel, the observation dimension that reads its joint.
+    A spec written before channels had kinds: gripper on `channels.gripper`, velocity elsewhere. ValueError names a
+    malformed entry."""
+    channels, act_dim = spec["channels"], int(spec.get("act_dim", len(spec["hold_action"])))
+    kinds = channels.get("kinds")
+    if kinds is None:
+        grippers = set(channels["gripper"])
+        return ["gripper" if c in grippers else "velocity" for c in range(act_dim)], [None] * act_dim
+    readings = channels.get("readings") or [None] * act_dim
+    if len(kinds) != act_dim or len(readings) != act_dim or not set(kinds) <= set(HOLD_KINDS):
+        raise ValueError(f"the spec's channels.kinds must be {act_dim} of {list(HOLD_KINDS)}, with one reading each")
+    for c, (kind, reading) in enumerate(zip(kinds, readings, strict=True)):
+        if kind == "absolute" and not (type(reading) is int and 0 <= reading < int(spec.get("obs_dim", reading + 1))):
+            raise ValueError(f"the spec's absolute action channel {c} names no observation dimension to hold at")
+    return list(kinds), list(readings)
+
+
+def hold_action(spec: dict, last_action: np.ndarray | None, obs: np.ndarray | None = None) -> np.ndarray:
+    """What a robot does with no fresh action, per channel kind: zero on a velocity or delta channel (the spec's
+    `hold_action`); the last command on a gripper (a zero there could open the hand), the spec's value before any;
+    on an absolute channel the last action applied, and before any the robot's own reading of that joint in `obs`
+    (zero would send the arm across its workspace). ValueError when an absolute channel has neither."""
     hold = np.asarray(spec["hold_action"], dtype=np.float32).copy()
-    grippers = spec["channels"]["gripper"]
-    if last_action is not None and grippers:
-        hold[grippers] = np.asarray(last_action, dtype=np.float32)[grippers]
+    kinds, readings = channel_kinds(spec)
+    kept = [c for c, kind in enumerate(kinds) if kind in ("gripper", "absolute")]
+    if last_action is not None:
+        hold[kept] = np.asarray(last_action, dtype=np.float32)[kept]
+        return hold
+    absolute = [c for c, kind in enumerate(kinds) if kind == "absolute"]
+    if absolute:
+        if obs is None:
+            raise ValueError("an absolute action channel holds at the robot's reading, and none was given")
+        hold[absolute] = np.asarray(obs, dtype=np.float32)[[readings[c] for c in absolute]]
     return hold
 
 

@@ -3,20 +3,21 @@
 
 Each limited channel's change from the robot's reference, the last action the server served it, is clipped to
 +-delta, after the policy's clip to the action bounds, and the result is clipped to the bounds again (the bounds
-win). One value limits every motion channel and leaves the gripper channels (the spec's `channels.gripper`) free: a
-gripper command is binary, and a ramped one would half-close the hand. A comma list gives one delta per action
-channel, the grippers' included (`inf`: not limited).
+win). One value limits every motion channel (velocity, delta and absolute; on an absolute channel it limits the step
+from the last target applied) and leaves the gripper channels (the spec's `channels.gripper`) free: a gripper command
+is binary, and a ramped one would half-close the hand. A comma list gives one delta per action channel, the grippers'
+included (`inf`: not limited).
 
 The reference is the robot's last served action (what its controller was last told), so that a version switch
 (adaptation, rollback) while the robot moves cannot make it jump. Where there is none (a robot just registered, or
-restored at a restart) it is the hold action, and a stop sets it to the hold action (what a stopped robot is served),
-so that a robot that was stopped starts again from rest. A stopped robot's hold action itself is never limited.
+restored at a restart) it is the hold action (on an absolute channel, the joint's reading in the observation), and a
+stop sets it to the hold action (what a stopped robot is served), so that a robot that was stopped starts again from
+rest. A stopped robot's hold action itself is never limited.
 """
 
 from __future__ import annotations
 
 import math
-import threading
 from typing import Any
 
 import numpy as np
@@ -41,7 +42,6 @@ class RateLimit:
 
     def __init__(self, deltas: tuple[float, ...]) -> None:
         self.deltas = deltas
-        self.lock = threading.Lock()  # a robot's reference is read and replaced under it: no two replies interleave
         self._per_model: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
     def check(self, specs: dict[str, dict[str, Any]]) -> None:

@@ -58,12 +58,15 @@ class Robot:
     stopped: bool = False
     adapting: bool = False
     history: list[dict[str, Any]] = field(default_factory=list)
-    last_action: np.ndarray | None = None  # what the robot was last sent (its gripper value is held)
+    last_action: np.ndarray | None = None  # what the robot was last sent (its gripper and absolute values are held)
     failure: str | None = None  # why a restored robot is set aside (it is then never served)
     reply_key: str = field(default_factory=new_reply_key, repr=False)  # signs its replies (protocol.sign)
     deleted: bool = False
     lock: threading.Lock = field(default_factory=threading.Lock)  # the adapting claim
     ops: threading.Lock = field(default_factory=threading.Lock)  # one lifecycle operation at a time
+    # last_action is read and replaced under it, by this robot's act replies and its stop: one robot's acts never
+    # wait on another's, and a stop's hold reference is never overwritten by a reply computed before the stop
+    act_lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
     live: RobotLive = field(default_factory=RobotLive, repr=False)  # what the operator page shows (server/live.py)
 
     @contextmanager

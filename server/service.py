@@ -112,7 +112,9 @@ class RobotService:
         robot = self.registry.serving(robot_id)
         await in_thread(self.registry.set_stopped, robot, stopped)
         if stopped:  # what it is sent from now on; resumed, --max-action-delta ramps its motion up from rest
-            robot.last_action = hold_action(self.registry.models[robot.model].spec, robot.last_action)
+            with robot.act_lock:  # an act reply in flight re-reads `stopped` under it and sends the hold instead
+                if robot.last_action is not None:  # none yet: the next act holds at the robot's own readings
+                    robot.last_action = hold_action(self.registry.models[robot.model].spec, robot.last_action)
         return robot
 
     async def delete(self, robot_id: str) -> None:

@@ -206,13 +206,8 @@ class ZenohServer:
                     f"observation must be {obs_dim} little-endian float32 ({4 * obs_dim} bytes); got {len(raw)} bytes",
                 )
             active = robot.active  # one read: an adaptation installing a new version swaps this reference
-            stopped = robot.stopped
-            if stopped:
-                action, skill = hold_action(spec, robot.last_action), -1
-                robot.last_action = action
-            else:
-                action, skill = active.policy.act(obs)
-                action = self._served(robot, spec, action)
+            action, skill = (None, -1) if robot.stopped else active.policy.act(obs)
+            action, stopped = self._served(robot, spec, action, obs)
             payload, skill = encode_floats(action), int(skill)
             mac = act_reply_mac(robot.reply_key, robot.robot_id, meta.get("nonce"), seq, active.version, skill,
                                 stopped, payload)  # fmt: skip
@@ -228,19 +223,24 @@ class ZenohServer:
         except Exception as err:
             self._error(query, "internal", f"{type(err).__name__}: {err}", robot, "act")
 
-    def _served(self, robot: Robot, spec: dict, action) -> Any:
-        """The policy's action as it is sent, and from now on the robot's last action: with --max-action-delta, each
-        limited channel's change from the last action sent (none yet: the hold action) is clipped to its delta."""
-        if self.rate_limit is None:
-            robot.last_action = action
-            return action
-        with self.rate_limit.lock:  # the reference is read and replaced as one step
-            reference = robot.last_action if robot.last_action is not None else hold_action(spec, None)
-            action, limited = self.rate_limit.limit(robot.model, spec, action, reference)
+    def _served(self, robot: Robot, spec: dict, action, obs) -> tuple[Any, bool]:
+        """The action as it is sent, and from now on the robot's last action; and whether the robot is stopped. A
+        stopped robot (`action` None, or stopped while it was computed) is sent its hold action (its kinds: zero
+        motion, the last gripper command, an absolute channel's last target or, before any, its reading in `obs`).
+        With --max-action-delta, each limited channel's change from the last action sent (none yet: the hold action)
+        is clipped to its delta."""
+        limited = False
+        with robot.act_lock:  # the reference is read and replaced as one step; a stop takes the same lock
+            if action is None or robot.stopped:
+                action = robot.last_action = hold_action(spec, robot.last_action, obs)
+                return action, True
+            if self.rate_limit is not None:
+                reference = robot.last_action if robot.last_action is not None else hold_action(spec, None, obs)
+                action, limited = self.rate_limit.limit(robot.model, spec, action, reference)
             robot.last_action = action
         if limited:
             self.metrics.rate_limited(robot.robot_id)
-        return action
+        return action, False
 
     def _error(self, query: zenoh.Query, code: str, detail: str, robot: Robot, where: str) -> None:
         self.metrics.error(code)

@@ -54,7 +54,9 @@ def test_spec_carries_what_the_protocol_needs(bundle) -> None:
     spec = bundle.spec
     assert spec["format"] == "dmil-bundle/1" and spec["name"] == "syn-model"
     assert spec["embodiment"] == "point-mass-synthetic/1" and (spec["obs_dim"], spec["act_dim"]) == (2, 2)
-    assert spec["obs_keys"] == [{"key": "pos", "dim": 2}] and spec["channels"] == {"motion": [0, 1], "gripper": []}
+    assert spec["obs_keys"] == [{"key": "pos", "dim": 2}] and spec["channels"] == {
+        "motion": [0, 1], "gripper": [], "kinds": ["delta", "delta"], "readings": [None, None]
+    }
     assert spec["hold_action"] == [0.0, 0.0] and spec["num_skills"] == 3
     for key in ("normalization", "control_rate_hz", "adaptation", "training_config", "architecture"):
         assert key in spec

@@ -36,6 +36,7 @@ from dmil_deploy.algo.networks import Hierarchy
 from dmil_deploy.data.demos import Normalizer
 from dmil_deploy.deploy.graph import Limits
 from dmil_deploy.embodiments import EMBODIMENTS, SLOT_KINDS, Embodiment, EmbodimentMismatch, check_spec, parse_key
+from dmil_deploy.protocol import channel_kinds
 from dmil_deploy.settings import ADAPT_LEVELS
 
 FORMAT = "dmil-bundle/1"
@@ -259,8 +260,8 @@ def reexport_bundle(
         except EmbodimentMismatch as err:
             raise BundleError(f"{source}: {err}") from None
     spec["obs_limits"] = obs_limits_of(spec["obs_bounds"], bundle.normalizer, margin, emb)
-    if emb is not None:
-        spec["obs_kinds"] = dict(emb.obs_kinds)
+    if emb is not None:  # what the embodiment says of the channels: their kinds and what an absolute one holds at
+        spec["obs_kinds"], spec["channels"] = dict(emb.obs_kinds), emb.channels()
     spec["name"] = name or spec["name"]
     if schedule:
         unknown = sorted(set(schedule) - {"steps", "lr", "chosen_on"})
@@ -304,6 +305,7 @@ def bundle_from_parts(spec: dict[str, Any], tensors: dict[str, torch.Tensor], pa
         low = np.asarray(spec["act_bounds"]["low"], np.float32)
         high = np.asarray(spec["act_bounds"]["high"], np.float32)
         limits = spec_limits(spec)
+        channel_kinds(spec)
     except (KeyError, TypeError, ValueError) as err:
         raise BundleError(f"spec.json: missing or malformed field ({err})") from err
     if cfg.num_skills != k or len(low) != act_dim or len(high) != act_dim or len(norm.obs_mean) != obs_dim:
