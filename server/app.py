@@ -23,7 +23,7 @@ from fastapi.openapi.utils import get_openapi
 
 from dmil_deploy.protocol import zenoh_config
 from server.adaptation import AdaptationPool
-from server.bodies import AdaptBody, DrainUnreadBody, RegisterBody, RollbackBody
+from server.bodies import AdaptBody, BodyDeadline, DrainUnreadBody, RegisterBody, RollbackBody
 from server.metrics import Metrics
 from server.registry import Registry
 from server.routes import ROUTERS
@@ -92,6 +92,8 @@ def create_app(settings: ServerSettings) -> FastAPI:
     )
     app.state.settings, app.state.metrics = settings, Metrics()
     app.openapi = lambda: openapi_document(app)  # type: ignore[method-assign]
+    # inside DrainUnreadBody (added later, so outermost), which must drain past the deadline the app was refused at
+    app.add_middleware(BodyDeadline, max_s=settings.body_deadline_s)
     # an early answer (413 on a declared length, 401 to an upload) reaches a client that is still sending its body
     app.add_middleware(DrainUnreadBody, max_bytes=2 * settings.max_body_bytes, max_s=settings.body_timeout_s)
     add_error_handlers(app)

@@ -1,4 +1,5 @@
-"""Request bodies: one reader (a size limit, declared or counted, and an idle timeout between chunks), a bounded
+"""Request bodies: one reader (a size limit, declared or counted, an idle timeout between chunks, and, through the
+BodyDeadline middleware, a deadline for the whole body), a bounded
 JSON parser, the schemas that validate each body (they are also what the OpenAPI document shows), and the
 multipart parser. Every failure is a ServerError with a 4xx status and a specific code.
 """
@@ -38,8 +39,8 @@ def too_large(limit: int, size: str) -> ServerError:
 
 async def read_body(request: Request, limit: int, idle_timeout: float) -> bytes:
     """The request body, at most `limit` bytes whether its length is declared or it is chunked, with at most
-    `idle_timeout` seconds between chunks. An over-long declared length is refused before any of it is read
-    (the connection then closes)."""
+    `idle_timeout` seconds between chunks (and the whole of it within BodyDeadline's bound). An over-long declared
+    length is refused before any of it is read (the connection then closes)."""
     declared = declared_length(request)
     if declared is not None and declared > limit:
         raise too_large(limit, f"the declared body of {declared} bytes")
@@ -68,6 +69,41 @@ async def read_body(request: Request, limit: int, idle_timeout: float) -> bytes:
 def has_body(headers: list[tuple[bytes, bytes]]) -> bool:
     """Whether a request announces a body (a non-zero Content-Length, or a Transfer-Encoding)."""
     return any(k == b"transfer-encoding" or (k == b"content-length" and v.strip() != b"0") for k, v in headers)
+
+
+class BodyDeadline:
+    """ASGI middleware bounding the time of a request's whole body: it must have arrived `max_s` seconds after the
+    request's head, or the app's next read of it raises a 408 `body_too_slow`. The reader's idle timeout alone lets a
+    client trickle a byte per timeout and hold a request for hours. Once the body has ended, reads (of a disconnect)
+    pass through unbounded."""
+
+    def __init__(self, app, max_s: float) -> None:
+        self.app, self.max_s = app, max_s
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "http" or not has_body(scope["headers"]):
+            await self.app(scope, receive, send)
+            return
+        loop = asyncio.get_running_loop()
+        deadline, received, ended = loop.time() + self.max_s, 0, False
+
+        async def bounded() -> dict:
+            nonlocal received, ended
+            if ended:
+                return await receive()
+            try:
+                message = await asyncio.wait_for(receive(), deadline - loop.time())
+            except TimeoutError:
+                raise self.too_slow(received) from None
+            received += len(message.get("body", b""))
+            ended = message["type"] != "http.request" or not message.get("more_body", False)
+            return message
+
+        await self.app(scope, bounded, send)
+
+    def too_slow(self, received: int) -> ServerError:
+        limit = f"{self.max_s:g} s, the most a body may take (--body-deadline-s)"
+        return ServerError(408, "body_too_slow", f"received {received} bytes of the body in {limit}")
 
 
 class DrainUnreadBody:
@@ -181,7 +217,8 @@ ERROR_STATUSES = {
     400: "truncated: the body is shorter than its Content-Length; bad_request: a Content-Length that is no byte count",
     401: "unauthorized: missing or wrong bearer token",
     404: "unknown_model, unknown_robot, unknown_version",
-    408: "body_timeout: the body stalled (no byte for --body-timeout-s)",
+    408: "body_timeout: the body stalled (no byte for --body-timeout-s); body_too_slow: the whole body took longer "
+    "than --body-deadline-s",
     409: "adapting, bound_to_other_model, robot_failed, version_unreadable, owned_elsewhere",
     413: "too_large: a body (declared or counted) or an upload's unpacked contents over --max-body-mb",
     415: "unsupported_media_type: neither JSON nor multipart, or an upload neither .npz, .hdf5 nor .parquet",

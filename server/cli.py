@@ -38,6 +38,11 @@ class ServerOptions:
     body_timeout_s: float = option(
         10.0, "longest wait for the next chunk of a request body before answering 408", env="DMIL_BODY_TIMEOUT_S"
     )
+    body_deadline_s: float = option(
+        300.0, "longest time a whole request body may take before answering 408 body_too_slow (a client sending a "
+        "byte per --body-timeout-s cannot hold a request longer; 300 s: 64 MiB at 2 Mbit/s)",
+        env="DMIL_BODY_DEADLINE_S",
+    )  # fmt: skip
     backend: str = option(
         "numpy", "how policies compute actions (the same backend for every robot and after a restart; auto: the "
         "fastest, measured at each install)",
@@ -157,6 +162,8 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.adapt_threads < 1:
         raise SystemExit(f"dmil-server: --adapt-threads must be at least 1 (got {args.adapt_threads})")
+    if not args.body_timeout_s > 0 or not args.body_deadline_s > 0:
+        raise SystemExit("dmil-server: --body-timeout-s and --body-deadline-s must be positive")
     if args.server_id is not None and not ROBOT_ID.fullmatch(args.server_id):
         raise SystemExit(f"dmil-server: --server-id {args.server_id!r} must match [A-Za-z0-9_-]{{1,64}}")
     register_embodiments(args.embodiment)
@@ -180,6 +187,7 @@ def main(argv: list[str] | None = None) -> int:
         keep_versions=args.keep_versions,
         max_body_bytes=int(args.max_body_mb * 1024 * 1024),
         body_timeout_s=args.body_timeout_s,
+        body_deadline_s=args.body_deadline_s,
         backend=args.backend,
         adapt_threads=args.adapt_threads,
         reads=args.reads,

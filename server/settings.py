@@ -27,6 +27,7 @@ class ServerSettings:
     keep_versions: int = 5
     max_body_bytes: int = 64 * 1024 * 1024
     body_timeout_s: float = 10.0  # the longest wait for the next chunk of a request body
+    body_deadline_s: float = 300.0  # the longest time a whole request body may take
     server_id: str = field(default_factory=random_server_id)
     adapt_workers: int = 1
     adapt_threads: int = 1  # torch threads of each adaptation worker

@@ -26,6 +26,8 @@ pytestmark = pytest.mark.server
 MiB = 2**20
 LIMIT = 64 * MiB  # the server's default --max-body-mb
 BODY_TIMEOUT_S = 4.0  # the server's --body-timeout-s here: also how long it drains an early-answered body
+BODY_DEADLINE_S = 6.0  # the server's --body-deadline-s here: the most a whole body may take
+TRICKLE_S = 1.0  # a trickling client's byte this often: well within the idle timeout, so only the deadline stops it
 CHUNK = b"x" * (64 * 1024)
 
 
@@ -34,7 +36,8 @@ def server(tmp_path_factory):
     root = tmp_path_factory.mktemp("http-limits")
     cfg = make_config("synthetic", hidden=16, depth=2, adapt={"steps": 5, "lr": 0.05})
     bundle = initialised_bundle(root / "tiny", cfg, generic(3, 2), obs_bound=1.0)
-    srv = ServerProcess([str(bundle)], root / "s", extra=["--body-timeout-s", str(BODY_TIMEOUT_S)]).wait_ready()
+    limits = ["--body-timeout-s", str(BODY_TIMEOUT_S), "--body-deadline-s", str(BODY_DEADLINE_S)]
+    srv = ServerProcess([str(bundle)], root / "s", extra=limits).wait_ready()
     yield srv
     srv.stop()
 
@@ -157,6 +160,23 @@ def test_a_client_that_stops_sending_is_answered_at_once_and_closed_after_the_bo
     waited = time.monotonic() - start
     assert_too_large(Exchange(bytes(data), len(CHUNK), None, True, closed))
     assert answered < 2 and closed == "eof" and BODY_TIMEOUT_S - 0.5 < waited < BODY_TIMEOUT_S + 4, (answered, waited)
+
+
+def test_a_body_trickled_a_byte_at_a_time_is_refused_at_the_body_deadline(server) -> None:
+    """Every byte comes within the idle timeout, so only the whole body's deadline ends the request: 408
+    body_too_slow at --body-deadline-s, not when the client (here: 1000 bytes at a byte a second) is done."""
+    start, data, ended = time.monotonic(), bytearray(), None
+    with socket.create_connection(("127.0.0.1", server.http_port), timeout=10) as sock:
+        sock.sendall(server_harness.request_head("1000").replace("\n", "\r\n").encode() + b"\r\n")
+        while not complete(bytes(data)) and not ended and time.monotonic() - start < BODY_DEADLINE_S + 6:
+            sock.sendall(b"x")
+            select.select([sock], [], [], TRICKLE_S)
+            ended = read_ready(sock, data)
+    answered = time.monotonic() - start
+    assert complete(bytes(data)), f"no answer after {answered:.1f} s of a byte every {TRICKLE_S:g} s ({ended})"
+    status, headers, got = Exchange(bytes(data), 0, None, True, "open").answer()
+    assert (status, got["error"]) == (408, "body_too_slow") and "--body-deadline-s" in got["detail"], got
+    assert headers["connection"] == "close" and BODY_DEADLINE_S - 0.5 < answered < BODY_DEADLINE_S + 3, answered
 
 
 def test_requests_whose_bodies_are_read_keep_their_connection(server) -> None:
