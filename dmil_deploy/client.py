@@ -2,10 +2,12 @@
 
 `ActClient.act(obs)` never hangs and never repeats stale motion: it sends the observation with a fresh `seq`,
 waits at most `timeout` (default: one control period), discards late replies, and on a timeout, an error or
-"no server serves this robot" returns the model's hold action and counts the miss: per channel kind, zero on a velocity
-or delta channel, the last command on a gripper, and on an absolute channel the last target applied (before any, the
-robot's own reading of that joint in the observation it was asked about: never zero). Given the robot's reply key (what `PUT /robots/{id}` and `/adapt` return), it signs its queries
-and accepts only replies signed with that key: a reply from anyone else is dropped and counted (`stats.forged`).
+"no server serves this robot" returns the model's hold action and counts the miss: per channel kind, zero on a
+velocity or delta channel, the last command on a gripper, and on an absolute channel the last target applied (before
+any, the robot's own reading of that joint in the observation it was asked about: never zero).
+
+Given the robot's reply key (what `PUT /robots/{id}` and `/adapt` return), it signs its queries and accepts only
+replies signed with that key: a reply from anyone else is dropped and counted (`stats.forged`).
 Without the key it warns (`UnsignedRepliesWarning`) unless told `unsigned=True`: it would apply anyone's actions.
 """
 

@@ -21,6 +21,7 @@ from serving import tiny_demo
 
 from dmil_deploy.cli import main
 from dmil_deploy.data.format import read_manifest, read_task_file, write_task_file
+from dmil_deploy.data.importers.common import ImportChoices
 from dmil_deploy.data.importers.lerobot import import_lerobot
 from dmil_deploy.data.importers.robomimic import import_robomimic
 
@@ -64,12 +65,24 @@ def frames_table(episodes: dict[int, dict[str, np.ndarray]], fixed: bool, start:
     return pa.table(columns)
 
 
-def lerobot_dataset(root: Path, version: str, episodes: dict[int, dict[str, np.ndarray]], tasks=TASKS) -> Path:
+# An SO-100's motors as LeRobot names them: each action an absolute target of the joint the state reads by that name
+STATE_NAMES = ["shoulder_pan.pos", "elbow_flex.pos", "wrist_roll.pos", "gripper.pos"]
+ACTION_NAMES = ["shoulder_pan.pos", "elbow_flex.pos", "gripper.pos"]
+
+
+def lerobot_dataset(
+    root: Path, version: str, episodes: dict[int, dict[str, np.ndarray]], tasks=TASKS, named: bool = True
+) -> Path:
     """A LeRobotDataset directory: v2.1 one parquet file per episode and meta/tasks.jsonl; v3.0 two files holding
     several episodes each (rows shuffled: the importer orders them by frame_index) and meta/tasks.parquet as
-    pandas writes it (the task strings as the index)."""
+    pandas writes it (the task strings as the index). `named`: info.json names the motors, as an SO-100's does."""
     (root / "meta").mkdir(parents=True)
     info = {"codebase_version": version, "robot_type": "so100", "fps": FPS, "total_episodes": len(episodes)}
+    if named:
+        info["features"] = {
+            "observation.state": {"dtype": "float32", "shape": [4], "names": STATE_NAMES},
+            "action": {"dtype": "float32", "shape": [3], "names": ACTION_NAMES},
+        }
     (root / "meta" / "info.json").write_text(json.dumps(info))
     data = root / "data" / "chunk-000"
     data.mkdir(parents=True)
@@ -127,7 +140,13 @@ def test_a_lerobot_dataset_comes_back_exactly_grouped_by_task(tmp_path, version)
     assert manifest["source"]["path"] == str(src.resolve())
     assert (manifest["obs_dim"], manifest["act_dim"], manifest["control_rate_hz"]) == (4, 3, float(FPS))
     assert manifest["obs_keys"] == [{"key": "observation.state", "dim": 4}]
-    assert manifest["act_low"] == actions.min(0).tolist() and manifest["act_high"] == actions.max(0).tolist()
+    low, high = actions.min(0).astype(float), actions.max(0).astype(float)
+    assert np.allclose(manifest["act_low"], low - 0.1 * (high - low), rtol=0, atol=1e-12)  # the data range, widened
+    assert np.allclose(manifest["act_high"], high + 0.1 * (high - low), rtol=0, atol=1e-12)
+    assert manifest["act_bounds_from"] == ["data range +0.1 of it"] * 3
+    # the motors' names say what the actions are: absolute targets, each read by the state column of its name
+    assert manifest["action_kinds"] == ["absolute"] * 3 and manifest["action_readings"] == [0, 1, 3]
+    assert manifest["action_kinds_from"] == "the dataset's channel names"
     assert manifest["split"] == {"train": sorted(SLUGS.values()), "test": []}
     assert manifest["embodiment"] is None and sorted(manifest["tasks"]) == sorted(SLUGS.values())
 
@@ -152,6 +171,57 @@ def test_state_keys_are_concatenated_in_order_and_the_result_trains(tmp_path) ->
     assert sorted(ckpt.tasks) == sorted(SLUGS.values()) and ckpt.control_rate_hz == float(FPS)
     assert (ckpt.obs_dim, ckpt.act_dim) == (6, 3)
     np.testing.assert_allclose(ckpt.act_low, manifest["act_low"], rtol=0, atol=0)
+    # the motors are absolute targets, each read by the state value of its name (after environment_state's two)
+    assert manifest["action_kinds"] == ["absolute"] * 3 and manifest["action_readings"] == [2, 3, 5]
+    with pytest.warns(UserWarning, match="exporting for 'generic'"):
+        assert main(["export", str(tmp_path / "ckpt"), "--out", str(tmp_path / "bundle")]) == 0
+    channels = json.loads((tmp_path / "bundle" / "spec.json").read_text())["channels"]
+    assert channels["kinds"] == ["absolute"] * 3 and channels["readings"] == [2, 3, 5]  # the bundle holds there
+
+
+def test_action_kinds_are_never_guessed_and_heldout_tasks_stay_out_of_training(tmp_path, monkeypatch) -> None:
+    unnamed = lerobot_dataset(tmp_path / "unnamed", "v2.1", EPISODES, named=False)
+    with pytest.raises(ValueError, match=r"not recorded in the dataset: give --action-kinds"):
+        import_lerobot(unnamed, tmp_path / "o1", progress=False)
+    with pytest.raises(ValueError, match=r"--action-readings: give one observation dimension per absolute channel"):
+        import_lerobot(unnamed, tmp_path / "o2", progress=False, choices=ImportChoices(["absolute"]))
+    named = lerobot_dataset(tmp_path / "named", "v2.1", EPISODES)
+    with pytest.raises(ValueError, match=r"channel 0: the dataset names it as absolute, but --action-kinds says velo"):
+        import_lerobot(named, tmp_path / "o3", progress=False, choices=ImportChoices(["velocity"]))
+    kinds = ["delta", "delta", "gripper"]
+    out = tmp_path / "held"
+    cli = ["import", "lerobot", str(unnamed), "--out", str(out), "--action-kinds", *kinds, "--heldout", TASKS[1]]
+    assert main(cli) == 0
+    manifest = read_manifest(out)
+    assert manifest["action_kinds"] == kinds and manifest["action_kinds_from"] == "--action-kinds"
+    assert manifest["split"] == {"train": [SLUGS[0], SLUGS[2]], "test": [SLUGS[1]]}
+    assert not (out / "train" / f"{SLUGS[1]}.npz").exists()  # the held-out task: every episode in fewshot/
+    assert len(read_task_file(out / "fewshot" / f"{SLUGS[1]}.npz")) == EPISODE_TASKS.count(1)
+    with pytest.raises(ValueError, match=r"--heldout: no task \['no such task'\]"):
+        import_lerobot(unnamed, tmp_path / "o4", progress=False, choices=ImportChoices(kinds, heldout=["no such task"]))
+    # an embodiment file declaring kinds and physical limits: the kinds and the bounds come from it
+    arm = {"format": "dmil-embodiment/1", "name": "test-so-arm", "version": 1,
+           "observation": [{"key": "observation.state", "dim": 4}],
+           "actions": [{"name": "pan", "kind": "absolute", "reading": "observation.state[0]", "low": -3.0, "high": 3.0},
+                       {"name": "lift", "kind": "absolute", "reading": "observation.state[1]"},
+                       {"name": "grip", "kind": "gripper", "low": -1.0, "high": 1.0}],
+           "hold_action": [None, None, -1.0]}  # fmt: skip
+    (tmp_path / "arm.json").write_text(json.dumps(arm))
+    monkeypatch.chdir(tmp_path)  # --embodiment is a path relative to where the command runs, not to the data
+    assert main(["import", "lerobot", str(unnamed), "--out", "emb", "--embodiment", "arm.json"]) == 0
+    manifest = read_manifest(tmp_path / "emb")
+    assert manifest["action_kinds"] == ["absolute", "absolute", "gripper"]
+    assert manifest["action_readings"] == [0, 1, None]
+    assert manifest["act_low"][0] == -3.0 and manifest["act_high"][2] == 1.0
+    assert manifest["act_bounds_from"] == ["embodiment limits", "data range +0.1 of it", "embodiment limits"]
+    manifest["embodiment"] = None
+    (tmp_path / "emb" / "manifest.json").write_text(json.dumps(manifest))
+    train = ["train", "--data", "emb", "--out", "run", "--preset", "synthetic", "--steps", "1", "--hidden", "8"]
+    assert main([*train, "--embodiment", "arm.json", "--window", "4"]) == 0  # arm.json here, not emb/arm.json
+    from dmil_deploy.train.checkpoint import load_checkpoint
+
+    ckpt = load_checkpoint(tmp_path / "run")
+    assert ckpt.extra["embodiment"] == "test-so-arm/1" and ckpt.act_low[0] == -3.0
 
 
 def bad_value(e: int, key: str = "action") -> dict[int, dict]:
@@ -260,7 +330,9 @@ def robomimic_file(path: Path, demos: dict[str, int], env_args: dict | None = No
     return arrays
 
 
-ENV_ARGS = {"env_name": "Lift", "env_version": "1.5.2", "type": 1, "env_kwargs": {"control_freq": 20, "robots": ["x"]}}
+CONTROLLER = {"type": "BASIC", "body_parts": {"right": {"type": "OSC_POSE", "input_type": "delta", "gripper": {}}}}
+ENV_ARGS = {"env_name": "Lift", "env_version": "1.5.2", "type": 1,
+            "env_kwargs": {"control_freq": 20, "robots": ["x"], "controller_configs": CONTROLLER}}  # fmt: skip
 KEYS = ["robot0_eef_quat", "robot0_eef_pos", "object"]
 
 
@@ -285,8 +357,12 @@ def test_a_robomimic_file_comes_back_exactly_in_numeric_demo_order(tmp_path) -> 
     assert manifest["split"] == {"train": ["lift-ph"], "test": []} and manifest["suite"] == "lift_ph"
     task = manifest["tasks"]["lift-ph"]
     assert (task["task"], task["source_demos"], task["episodes"], task["steps"]) == ("Lift (ph)", order, 3, 12)
-    actions = np.concatenate([arrays[n]["actions"] for n in order]).astype(np.float32)
-    assert manifest["act_low"] == actions.min(0).tolist() and manifest["act_high"] == actions.max(0).tolist()
+    actions = np.concatenate([arrays[n]["actions"] for n in order]).astype(np.float32).astype(float)
+    low, high = actions.min(0), actions.max(0)
+    assert np.allclose(manifest["act_low"], low - 0.1 * (high - low), rtol=0, atol=1e-12)  # the data range, widened
+    assert np.allclose(manifest["act_high"], high + 0.1 * (high - low), rtol=0, atol=1e-12)
+    # robosuite's OSC_POSE controller (env_args): six displacements, then the gripper
+    assert manifest["action_kinds"] == ["delta"] * 6 + ["gripper"] and manifest["action_readings"] == [None] * 7
     with np.load(out / "train" / "lift-ph.npz", allow_pickle=False) as f:
         assert f["episode_ends"].tolist() == [3, 7, 12]
     only = import_robomimic(tmp_path / "lift_ph.hdf5", tmp_path / "valid", KEYS, filter_key="valid", progress=False)
@@ -326,7 +402,12 @@ def test_a_malformed_robomimic_file_is_refused_with_what_to_do(tmp_path) -> None
         ValueError, match=r"can.hdf5: data.attrs\['env_args'\] gives no control rate.*--control-rate-hz"
     ):
         import_robomimic(path, tmp_path / "out", KEYS, progress=False)
-    assert import_robomimic(path, tmp_path / "out", KEYS, control_rate_hz=10, progress=False)["control_rate_hz"] == 10
+    with pytest.raises(ValueError, match=r"what the 7 action channels command is not recorded.*--action-kinds"):
+        import_robomimic(path, tmp_path / "out", KEYS, control_rate_hz=10, progress=False)  # no controller named
+    kinds = ImportChoices(["delta"] * 6 + ["gripper"])
+    assert import_robomimic(path, tmp_path / "out", KEYS, control_rate_hz=10, progress=False, choices=kinds)[
+        "control_rate_hz"
+    ] == 10
     with pytest.raises(ValueError) as err:
         import_robomimic(path, tmp_path / "o2", ["robot0_eef_pos", "robot0_joint_pos"], control_rate_hz=10)
     assert "can.hdf5: data/demo_0/obs has no ['robot0_joint_pos']; its obs keys are ['agentview_image'" in str(
@@ -458,7 +539,7 @@ def malformed_cases(tmp_path: Path) -> dict[str, tuple[str, bytes, int, str, str
         "parquet claiming 400k rows": ("e.parquet", bomb_parquet(), 413, "too_large", "400000 rows"),
         "hdf5 without the model's obs key": (
             "d.hdf5", standard_robomimic(tmp_path / "k.hdf5", [9], obs_key="object"), 422, "malformed_hdf5",
-            "the model's obs_keys are ['state'], the file's obs keys ['object', 'robot0_eef_pos']",
+            "its obs keys are ['object', 'robot0_eef_pos'] (the model's obs_keys: ['state'])",
         ),
     }  # fmt: skip
 
@@ -473,11 +554,12 @@ def test_malformed_uploads_of_the_new_formats_get_a_4xx_naming_the_problem(tiny_
 
 
 def test_a_server_without_pyarrow_answers_415_naming_the_extra(monkeypatch) -> None:
-    from server.errors import ServerError
-    from server.uploads import demos_from_parquet
+    from dmil_deploy.data.readers import read_upload
+    from dmil_deploy.settings import InputError
+    from server.uploads import upload_error
 
     data = parquet_bytes(lerobot_episodes(tiny_demo(3, 15)))
     monkeypatch.setitem(sys.modules, "pyarrow", None)  # `import pyarrow` raises ImportError
-    with pytest.raises(ServerError) as err:
-        demos_from_parquet(data, [{"key": "state", "dim": 3}], 10**6)
-    assert err.value.status == 415 and "dmil-deploy[import]" in err.value.detail
+    with pytest.raises(InputError) as err:
+        read_upload(data, "e.parquet", [("state", 3)], 10**6)
+    assert upload_error(err.value).status == 415 and "dmil-deploy[import]" in err.value.detail

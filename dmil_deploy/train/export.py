@@ -68,7 +68,12 @@ def embodiment_of_checkpoint(ckpt, ref: str | None, gripper_channels: tuple[int,
         "Describe the robot in an embodiment file (docs/embodiments.md) and give it with --embodiment FILE",
         stacklevel=2,
     )
-    return generic(ckpt.obs_dim, ckpt.act_dim, gripper_channels)
+    kinds = ckpt.extra.get("action_kinds")  # what `dmil import` recorded of the channels
+    grippers = tuple(c for c, k in enumerate(kinds or ()) if k == "gripper")
+    if kinds and gripper_channels and tuple(gripper_channels) != grippers:
+        raise ValueError(f"--gripper-channels {list(gripper_channels)} disagrees with the data's action kinds {kinds}")
+    readings = tuple(ckpt.extra.get("action_readings") or ())
+    return generic(ckpt.obs_dim, ckpt.act_dim, gripper_channels, tuple(kinds or ()), readings)
 
 
 def bundle_from_checkpoint(checkpoint: str | Path, name: str | None = None) -> Bundle:

@@ -72,21 +72,48 @@ def add_parser(sub) -> None:
         p.add_argument(
             "--embodiment",
             default=None,
-            metavar="NAME/VERSION",
-            help="recorded in the manifest for `dmil train`: the robot's embodiment key or embodiment file "
-            "(default: none)",
+            metavar="FILE_OR_KEY",
+            help="recorded in the manifest for `dmil train`: the robot's embodiment file (a path, relative to where "
+            "the command runs) or a built-in embodiment's key NAME/VERSION (default: none). A file that declares "
+            "its action kinds gives them (and its channels' physical limits, the action bounds)",
         )
+        add_action_options(p)
         p.add_argument("--force", action="store_true", help="replace the data of a non-empty OUT")
 
 
+ACTION_KINDS_HELP = (
+    "what each action channel commands: velocity, delta (both held by zero when no fresh action arrives), "
+    "absolute (a joint target: held at the last target applied, before any at the joint's reading) or gripper "
+    "(held at its last command); one kind for every channel, or one per channel, separated by spaces. Needed when "
+    "neither the embodiment file nor the dataset's channel names (LeRobot's *.pos, *.vel) say: there is no default"
+)
+READINGS_HELP = (
+    "one observation dimension (an index, separated by spaces) per absolute channel, in channel order: the one "
+    "that reads that channel's joint, where a robot holds before its first action (default: LeRobot's "
+    "observation column of the same name)"
+)
+HELDOUT_HELP = (
+    "tasks (names or file names, separated by spaces) kept out of training: every episode goes to "
+    "fewshot/<task>.npz and the task to the test split, so `dmil heldout --splits test` measures tasks the model "
+    "never saw"
+)
+
+
+def add_action_options(parser) -> None:
+    list_argument(parser, "--action-kinds", commas=False, metavar="KIND", help=ACTION_KINDS_HELP)
+    list_argument(parser, "--action-readings", kind=int, commas=False, metavar="DIM", help=READINGS_HELP)
+    list_argument(parser, "--heldout", commas=False, metavar="TASK", help=HELDOUT_HELP)
+
+
 def run(args: argparse.Namespace) -> int:
-    from dmil_deploy.data.importers.common import recorded_embodiment
+    from dmil_deploy.data.importers.common import ImportChoices, recorded_embodiment
 
     common = {
         "fewshot_per_task": args.fewshot_per_task,
         "control_rate_hz": args.control_rate_hz,
         "embodiment": recorded_embodiment(args.embodiment),
         "force": args.force,
+        "choices": ImportChoices(args.action_kinds, args.action_readings, args.heldout),
     }
     if args.source == "lerobot":
         from dmil_deploy.data.importers.lerobot import import_lerobot
