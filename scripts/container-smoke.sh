@@ -6,6 +6,8 @@
 #      not signed with the robot's reply key is refused (the image's protected reads mode);
 #   4. the robot's adapted version survives `stop` + `start` of the container (the state volume);
 # then removes everything it created (containers, volume, the image tag if it built it), also on failure.
+# Before all that it fails if the image is over LIMIT_MB (1400): CI (.ci/run) runs this, so an image that grows
+# (a dependency added to the server extra, a removal in the Dockerfile undone) fails a submission.
 #
 # Uses `docker` where an engine answers, otherwise `podman` with host networking (the server then listens on
 # 127.0.0.1). Where no python:3.11-slim image can be pulled, podman builds on a base image made locally with
@@ -72,15 +74,18 @@ if [ "$ENGINE" = podman ] && ! podman image exists python:3.11-slim && ! podman 
     tar -C "$rootfs" -c . | podman import - localhost/python:3.11-slim >/dev/null
     rm -rf "$rootfs"
   fi
-  base_args=(--pull=never --from localhost/python:3.11-slim)
+  base_args=(--pull=never --build-arg BASE_IMAGE=localhost/python:3.11-slim)  # both stages of the Dockerfile
 fi
 log "building $IMAGE with $ENGINE"
 "${BUILD[@]}" "${base_args[@]}" -t "$IMAGE" . >"$OUT/build.log" 2>&1 || { tail -40 "$OUT/build.log"; exit 1; }
 built=1
 size_mb=$($ENGINE image inspect "$IMAGE" --format '{{.Size}}' | awk '{printf "%d", $1 / 1e6}')
 log "image $IMAGE: ${size_mb} MB; largest layers:"
-$ENGINE history --format '{{.Size}}\t{{.CreatedBy}}' "$IMAGE" | sort -h -r | head -5 | cut -c1-150
-[ "$size_mb" -le 1500 ] || { log "the image is over 1.5 GB"; exit 1; }
+$ENGINE history --format '{{.Size}}\t{{.CreatedBy}}' "$IMAGE" | awk -F'\t' '{  # "749 MB", "507kB": in MB
+  n = $1 + 0; u = toupper($1); m = u ~ /GB/ ? n * 1e3 : u ~ /MB/ ? n : u ~ /KB/ ? n / 1e3 : n / 1e6
+  printf "%10.1f MB  %s\n", m, substr($2, 1, 110) }' | sort -n -r | head -4
+LIMIT_MB=${LIMIT_MB:-1400}  # 1319 MB on the local debootstrap base (python:3.11-slim is smaller)
+[ "$size_mb" -le "$LIMIT_MB" ] || { log "the image is over $LIMIT_MB MB: what grew? (Dockerfile, the server extra)"; exit 1; }
 
 # ---------------------------------------------------------------------------------------------- 1. no token
 log "1. without a token the container must exit at once"
