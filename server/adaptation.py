@@ -7,7 +7,9 @@ loads the bundle from its directory once and receives the validated demonstratio
 adapted weights as safetensors bytes and the report as plain data (between our own processes on this machine;
 nothing from outside is unpickled). The server builds the one policy that will serve from them, checks its actions
 on the demonstrations' states, and installs it on its own thread (so an install never waits behind another robot's
-adaptation), writing the weights as the worker returned them.
+adaptation), writing the weights as the worker returned them. An uploaded file is parsed there too
+(`read_upload`): libhdf5 and pyarrow are native parsers of untrusted bytes, and a crash of theirs ends a worker
+(restarted), never the process that serves the robots.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from concurrent.futures.process import BrokenProcessPool
 
 from dmil_deploy.algo.dmil import LevelParams
 from dmil_deploy.data.demos import Demo
+from dmil_deploy.data.readers import read_upload
 from dmil_deploy.deploy.adaptation import adapt_validated, checked_policy
 from dmil_deploy.deploy.adaptation_report import AdaptationReport
 from dmil_deploy.deploy.bundle import Bundle, load_bundle
@@ -91,19 +94,29 @@ class AdaptationPool:
 
         if bundle.path is None:
             raise ValueError("a bundle served by the server has a directory")
-        loop = asyncio.get_running_loop()
-        try:
-            raw, report = await loop.run_in_executor(
-                self.pool, _adapt_in_worker, str(bundle.path), bundle.name, demos, vars(settings), clipped
-            )
-        except BrokenProcessPool:  # a worker died (killed, out of memory): the next adaptation gets a new one
-            self.pool = self._start()
-            raise
+        raw, report = await self._in_worker(
+            _adapt_in_worker, str(bundle.path), bundle.name, demos, vars(settings), clipped
+        )
         params = LevelParams.from_flat(load(raw))
-        policy = await loop.run_in_executor(
+        policy = await asyncio.get_running_loop().run_in_executor(
             None, checked_policy, bundle, params, AdaptationReport(**report), demos, backend
         )
         return policy, raw
+
+    async def read_upload(self, data: bytes, filename: str, slots: list[tuple[str, int]], budget: int) -> list[Demo]:
+        """`dmil_deploy.data.readers.read_upload` in a worker; its InputError comes back as it is, and a worker
+        that died reading (a native crash) raises BrokenProcessPool."""
+        return await self._in_worker(read_upload, data, filename, slots, budget)
+
+    async def _in_worker(self, fn, *args):
+        pool = self.pool
+        try:
+            return await asyncio.get_running_loop().run_in_executor(pool, fn, *args)
+        except BrokenProcessPool:  # a worker died (a crash, killed, out of memory): the next call gets a new one
+            if self.pool is pool:  # once, however many calls it broke
+                pool.shutdown(wait=False)
+                self.pool = self._start()
+            raise
 
     def close(self) -> None:
         processes = list(getattr(self.pool, "_processes", {}).values())  # an adaptation under way is abandoned

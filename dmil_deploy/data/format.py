@@ -9,7 +9,7 @@
         success_steps  int64   (E,)           first step at which the task succeeded (-1: not recorded)
 
 A user's own robot data in this layout (any obs_dim / act_dim; seeds and success_steps may be omitted) trains
-with `dmil train --data <root>`. Files are read with `allow_pickle=False`.
+with `dmil train --data <root>`. Files are read by dmil_deploy/data/readers/npz.py, never with pickle.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from dmil_deploy.data.demos import Demo
+from dmil_deploy.data.readers.npz import read_npz
 from dmil_deploy.files import atomic_write
 
 SPLITS = ("train", "fewshot")
@@ -40,21 +41,13 @@ def write_task_file(path: str | Path, demos: list[Demo]) -> None:
 
 
 def read_task_file(path: str | Path) -> list[Demo]:
+    """A task file's episodes, by the one .npz reader (headers checked against sizes, no pickle): InputError, a
+    ValueError, naming the file."""
     path = Path(path)
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            obs, act, ends = f["observations"], f["actions"], f["episode_ends"]
-            seeds = f["seeds"] if "seeds" in f else np.full(len(ends), -1)
-            success = f["success_steps"] if "success_steps" in f else np.full(len(ends), -1)
-    except (KeyError, ValueError, OSError) as err:
-        raise ValueError(f"{path}: not a demonstration file ({err})") from err
-    if len(obs) != len(act) or (len(ends) and ends[-1] != len(obs)) or np.any(np.diff(ends, prepend=0) <= 0):
-        raise ValueError(f"{path}: observations, actions and episode_ends disagree")
-    starts = np.concatenate([[0], ends[:-1]])
-    return [
-        Demo(obs[s:e], act[s:e], {"seed": int(sd), "success_step": int(ss), "task": path.stem})
-        for s, e, sd, ss in zip(starts, ends, seeds, success, strict=True)
-    ]
+    demos = read_npz(path, str(path), training=True)
+    for demo in demos:
+        demo.info["task"] = path.stem
+    return demos
 
 
 def load_split(root: str | Path, split: str = "train", tasks: list[str] | None = None) -> dict[str, list[Demo]]:

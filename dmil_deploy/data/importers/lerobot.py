@@ -8,7 +8,8 @@ package, no video): every parquet file under data/, rows grouped by `episode_ind
 
 The state of a frame is the `observation.state` column (or the named columns concatenated in order, each a
 fixed-length number vector per frame), its action the `action` column; an episode's task is its rows' `task_index`
-through the tasks table. The server's `.parquet` upload (server/uploads.py) reads with the same functions.
+through the tasks table. Each file is read by dmil_deploy/data/readers/parquet.py, the reader of POST /adapt's
+`.parquet` uploads too.
 """
 
 from __future__ import annotations
@@ -18,84 +19,14 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from dmil_deploy.data.demos import Demo
 from dmil_deploy.data.importers.common import ImportedTask, check_episode, check_out, write_dataset
+from dmil_deploy.data.readers.parquet import ACTION, INDEX_COLUMNS, STATE, check_columns, episodes, read_frames
 
 VERSIONS = ("v2.0", "v2.1", "v3.0")
-STATE, ACTION = "observation.state", "action"
-INDEX_COLUMNS = ("episode_index", "frame_index", "task_index")
 LAYOUT = "meta/info.json, meta/tasks.jsonl (v2.x) or meta/tasks.parquet (v3.0), data/chunk-XXX/*.parquet"
-
-
-# ---------------------------------------------------------------------------------------------- frames of a table
-
-
-def check_columns(present: list[str], wanted: list[str], where: str, hint: str = "") -> None:
-    missing = [c for c in wanted if c not in present]
-    if missing:
-        name = f"column {missing[0]!r}" if len(missing) == 1 else f"columns {missing}"
-        listed = f"{present[:50]}{' and more' if len(present) > 50 else ''}"
-        raise ValueError(f"{where} has no {name}; its columns are {listed}{hint}")
-
-
-def table_frames(table: pa.Table, keys: list[str], where: str) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-    """({key: float32 (rows, dim)} for each of `keys`, {name: int64 (rows,)} for each INDEX_COLUMNS the table has)."""
-    values = {key: column_matrix(table.column(key), key, where) for key in keys}
-    index = {}
-    for name in INDEX_COLUMNS:
-        if name in table.column_names:
-            column = table.column(name)
-            if column.null_count or not pa.types.is_integer(column.type):
-                raise ValueError(f"{where}: column {name!r} must hold integers without nulls (it is {column.type})")
-            index[name] = column.to_numpy().astype(np.int64)
-    return values, index
-
-
-def column_matrix(column: pa.ChunkedArray, name: str, where: str) -> np.ndarray:
-    """A column of fixed-length number vectors (or of numbers) as a float32 (rows, dim) matrix; nested vectors
-    (rows, a, b) are flattened to a * b values per row."""
-    array = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
-    rows, width = len(array), 1
-    while pa.types.is_list(array.type) or pa.types.is_large_list(array.type) or pa.types.is_fixed_size_list(array.type):
-        if array.null_count:
-            raise ValueError(f"{where}: column {name!r} has empty (null) rows")
-        lengths = pc.list_value_length(array).to_numpy(zero_copy_only=False)
-        if len(lengths) and lengths.min() != lengths.max():
-            odd = int(np.flatnonzero(lengths != lengths[0])[0])
-            raise ValueError(
-                f"{where}: column {name!r} is ragged: row 0 holds {lengths[0]} values, row {odd} holds {lengths[odd]}; "
-                "every frame's vector must have the same length"
-            )
-        width *= int(lengths[0]) if len(lengths) else 0
-        array = array.flatten()
-    if array.null_count:
-        raise ValueError(f"{where}: column {name!r} has null values")
-    if not (pa.types.is_floating(array.type) or pa.types.is_integer(array.type)):
-        raise ValueError(f"{where}: column {name!r} holds {column.type}, not numbers")
-    return array.to_numpy(zero_copy_only=False).astype(np.float32).reshape(rows, width)
-
-
-def episodes(index: dict[str, np.ndarray], rows: int, where: str) -> list[tuple[int, np.ndarray]]:
-    """[(episode_index, its rows ordered by frame_index)], by episode_index; one episode (-1) without the column."""
-    episode = index.get("episode_index", np.full(rows, -1, np.int64))
-    frame = index.get("frame_index", np.arange(rows, dtype=np.int64))
-    if not rows:
-        return []
-    order = np.lexsort((frame, episode))
-    starts = np.flatnonzero(np.diff(episode[order], prepend=episode[order][:1] - 1))
-    out = []
-    for begin, end in zip(starts, [*starts[1:], rows], strict=True):
-        picked = order[begin:end]
-        repeated = np.flatnonzero(np.diff(frame[picked]) == 0)
-        if len(repeated):
-            raise ValueError(
-                f"{where}: episode {episode[picked[0]]} has frame_index {frame[picked[repeated[0]]]} more than once"
-            )
-        out.append((int(episode[picked[0]]), picked))
-    return out
 
 
 # ---------------------------------------------------------------------------------------------- a dataset directory
@@ -180,22 +111,19 @@ def import_lerobot(
     index: dict[str, list[np.ndarray]] = {k: [] for k in INDEX_COLUMNS}
     source: list[np.ndarray] = []
     for n, path in enumerate(tqdm(files, desc="reading", unit="file", disable=quiet)):
-        present = pq.read_schema(path).names
-        check_columns(present, [*keys, action_key, *INDEX_COLUMNS], str(path), hint)
-        table = pq.read_table(path, columns=[*keys, action_key, *INDEX_COLUMNS])
-        if not table.num_rows:
+        frames = read_frames(path, [*keys, action_key], str(path), index=INDEX_COLUMNS, hint=hint)
+        if not frames.rows:
             continue
-        file_values, file_index = table_frames(table, [*keys, action_key], str(path))
-        for k, v in file_values.items():
+        for k, v in frames.values.items():
             if values[k] and values[k][0].shape[1] != v.shape[1]:
                 raise ValueError(
                     f"{path}: column {k!r} holds {v.shape[1]} values per frame where {files[source[0][0]]} holds "
                     f"{values[k][0].shape[1]}; every frame's vector must have the same length"
                 )
             values[k].append(v)
-        for k, v in file_index.items():
+        for k, v in frames.index.items():
             index[k].append(v)
-        source.append(np.full(table.num_rows, n, np.int32))
+        source.append(np.full(frames.rows, n, np.int32))
     if not source:
         raise ValueError(f"{root}/data: its {len(files)} .parquet files hold no rows")
     columns = {k: np.concatenate(v) for k, v in values.items()}
