@@ -25,11 +25,6 @@ TASK_FILE_NAMES = (
 )
 
 
-def natural_key(name: str) -> list:
-    """Sort key that orders the numbers inside names by value: demo_2 before demo_10."""
-    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", name)]
-
-
 def task_file_names(names: list[str]) -> dict[str, str]:
     """{task name: a filesystem-safe, unique file name} (TASK_FILE_NAMES says how)."""
     out: dict[str, str] = {}
