@@ -10,7 +10,6 @@ them in CI) and selenium (the dev extra). Without them the browser tests are ski
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import threading
 import time
@@ -18,7 +17,8 @@ import urllib.request
 
 import numpy as np
 import pytest
-from server_harness import TOKEN, ServerProcess, http, npz_bytes, wait_until
+from page_browser import browser_or_skip, card_text, click, enter_token, q, until
+from server_harness import TOKEN, ServerProcess, http, npz_bytes
 from serving import tiny_demo
 
 from dmil_deploy.client import ActClient, open_session
@@ -26,33 +26,6 @@ from dmil_deploy.client import ActClient, open_session
 pytestmark = pytest.mark.server
 
 MARKUP = '<img src=x onerror="window.__xss=1"><script>window.__xss=2</script>'  # a model name carrying markup
-INSTALL = "apt-get install -y chromium chromium-driver (Debian), and the dev extra's selenium"
-
-
-def browser_or_skip():
-    """A headless Chromium under Selenium; skipped (failed in CI) where it is not installed."""
-    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
-    driver_path = shutil.which("chromedriver")
-    try:
-        from selenium import webdriver
-        from selenium.webdriver.chrome.service import Service
-    except ImportError:
-        webdriver = None
-    if webdriver is None or not chromium or not driver_path:
-        missing = ", ".join(n for n, ok in [("selenium", webdriver), ("chromium", chromium),
-                                             ("chromedriver", driver_path)] if not ok)  # fmt: skip
-        message = f"the status page tests need a real browser: {missing} not found; install: {INSTALL}"
-        if os.environ.get("CI") == "true":
-            pytest.fail(message)
-        pytest.skip(message)
-    options = webdriver.ChromeOptions()
-    options.binary_location = chromium
-    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage"):
-        options.add_argument(arg)
-    options.add_argument("--window-size=1400,1100")
-    driver = webdriver.Chrome(service=Service(driver_path), options=options)
-    driver.set_script_timeout(10)
-    return driver
 
 
 @pytest.fixture(scope="module")
@@ -86,47 +59,6 @@ def page(browser, server):
     browser.execute_script("sessionStorage.clear()")
     browser.get(server.url + "/")
     return browser
-
-
-def q(driver, css: str):
-    return driver.find_elements("css selector", css)
-
-
-def card_text(driver, robot_id: str, css: str) -> str:
-    found = q(driver, f'article[data-robot="{robot_id}"] {css}')
-    return found[0].text if found else ""
-
-
-def until(condition, timeout: float = 15.0, what: str = "") -> None:
-    """Wait for `condition`; an element not drawn yet (or redrawn meanwhile) counts as not yet."""
-    from selenium.common.exceptions import StaleElementReferenceException
-
-    def holds() -> bool:
-        try:
-            return bool(condition())
-        except (IndexError, StaleElementReferenceException):
-            return False
-
-    assert wait_until(holds, timeout=timeout, interval=0.1), f"timed out waiting for {what or condition}"
-
-
-def enter_token(driver, token: str = TOKEN) -> None:
-    q(driver, "#token")[0].send_keys(token)
-    q(driver, "#token-use")[0].click()
-    until(lambda: q(driver, "#token-state")[0].get_attribute("data-set") == "yes", what="the token to be set")
-
-
-def click(driver, robot_id: str, css: str) -> None:
-    """Click a button of the robot's card (found again if the page redrew it meanwhile, as a person would)."""
-    from selenium.common.exceptions import StaleElementReferenceException
-
-    for _ in range(5):
-        try:
-            q(driver, f'article[data-robot="{robot_id}"] {css}')[0].click()
-            return
-        except StaleElementReferenceException:
-            time.sleep(0.05)
-    raise AssertionError(f"{css} of {robot_id} kept being redrawn")
 
 
 # ---------------------------------------------------------------------------------------------------- what it shows

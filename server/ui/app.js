@@ -15,6 +15,8 @@
   const cards = new Map(); // robot id -> its card's elements
   let server = null;
   let modelsKey = "";
+  let pollsSent = 0; // each poll's number, in the order sent
+  let pollShown = 0; // the newest poll whose reply is on the page: an older reply coming later is stale
 
   // ------------------------------------------------------------------ building the DOM, as text only
   function el(tag, props, ...children) {
@@ -77,6 +79,9 @@
       data = await response.json();
     } catch (err) {
       data = null;
+    }
+    if (response.ok && (data === null || typeof data !== "object")) { // a proxy's page, say: not the server's answer
+      return { ok: false, status: response.status, error: "not_json", detail: "the reply is not a JSON object" };
     }
     if (!response.ok) {
       return {
@@ -384,8 +389,7 @@
     node.textContent = message || "";
   }
 
-  async function poll(reschedule = true) {
-    const result = await call("GET", "/ui/live");
+  function showFeed(result) {
     if (result.ok) {
       banner(null);
       render(result.data);
@@ -396,7 +400,23 @@
     } else {
       banner(`Cannot read the robots: ${result.status} ${result.error}: ${result.detail}`);
     }
-    if (reschedule) setTimeout(poll, POLL_MS);
+  }
+
+  // One read of the feed. Polls overlap (an action polls at once, beside the loop): a reply older than the one on
+  // the page is dropped. Whatever a reply holds, the loop goes on: one reply that cannot be shown must not stop
+  // the page for good.
+  async function poll(reschedule = true) {
+    const number = ++pollsSent;
+    try {
+      const result = await call("GET", "/ui/live");
+      if (number < pollShown) return;
+      pollShown = number;
+      showFeed(result);
+    } catch (err) {
+      banner(`Cannot show the robots: ${err}`);
+    } finally {
+      if (reschedule) setTimeout(poll, POLL_MS);
+    }
   }
 
   async function adaptFromFile() {
