@@ -34,7 +34,7 @@ EMBODIMENT = {
     "version": 1,
     "about": "the synthetic point mass as a user's robot: a 2-d position, a 2-d displacement command",
     "observation": [{"key": "pos", "dim": 2, "least_std": 0.01}],
-    "actions": ["dx", "dy"],
+    "actions": [{"name": "dx", "kind": "delta"}, {"name": "dy", "kind": "delta"}],
     "gripper_channels": [],
     "hold_action": [0.0, 0.0],
 }
@@ -134,7 +134,7 @@ def imported(tmp_path_factory) -> dict:
     dmil("import", "lerobot", str(root / "lerobot"), "--out", str(root / "data"), "--fewshot-per-task", "2",
          "--embodiment", str(root / "point-arm.json"))  # fmt: skip
     dmil("import", "robomimic", str(root / "demos.hdf5"), "--out", str(root / "data-rm"), "--obs-keys", "pos",
-         "--task", first)  # fmt: skip
+         "--task", first, "--action-kinds", "delta")  # fmt: skip
     return {"root": root, "tasks": tasks, "episodes": episodes, "first": first}
 
 
@@ -205,5 +205,106 @@ def test_own_robot_trains_exports_serves_adapts_and_drives(imported, tmp_path) -
         assert np.abs(motion).max() > 0 and (np.abs(motion) <= np.abs(bundle.act_high).max() + 1e-6).all()
         held = np.array(arm.sent[synthetic.LENGTH + steps :])
         assert len(held) == 5 and (held[np.abs(held).sum(1) > 0].size == 0)  # stopped: the hold action, zero motion
+    finally:
+        srv.stop()
+
+
+# ---------------------------------------------------------------------------------------- an absolute-position arm
+
+ABSOLUTE = {
+    **EMBODIMENT,
+    "name": "test-point-arm-absolute",
+    "about": "the point arm commanding absolute position targets (as an SO-100 commands joint targets)",
+    "actions": [
+        {"name": "x", "kind": "absolute", "reading": "pos[0]"},
+        {"name": "y", "kind": "absolute", "reading": "pos[1]"},
+    ],
+    "hold_action": [None, None],
+}
+DELTA = 0.05  # the server's --max-action-delta: on an absolute channel, the step from the last target applied
+
+
+class AbsolutePointArm(PointArm):
+    """The point arm whose controller moves to each target it is sent: zero is a jump to the origin."""
+
+    def __init__(self, task: synthetic.PointTask, start: np.ndarray) -> None:
+        super().__init__(task)
+        self.pos = np.asarray(start, np.float64)
+
+    def teleop_command(self) -> np.ndarray:
+        return self.pos + super().teleop_command()
+
+    def send(self, action: np.ndarray) -> None:
+        action = np.asarray(action, np.float64)
+        assert action.shape == (2,) and np.isfinite(action).all()
+        self.sent.append((self.pos.copy(), action))
+        self.pos = action
+
+
+def held_where_it_was(arm: AbsolutePointArm, since: int) -> None:
+    """Every action sent from `since` on held the arm where it was, to float32 precision, and none is zero."""
+    for before, action in arm.sent[since:]:
+        np.testing.assert_allclose(action, before, rtol=0, atol=1e-6)
+        assert np.abs(action).min() > 0.1  # the arm starts away from the origin, which is where a zero would send it
+
+
+def test_an_absolute_position_arm_is_held_where_it_is_on_a_stop_a_timeout_and_a_dropped_reply(tmp_path) -> None:
+    """The documented loop drives an arm whose actions are absolute targets: a stop before the first act, a stop
+    after it, a client timeout and a server that no longer answers each hold it where it is, never at zero; and
+    --max-action-delta limits each step from the last target applied (the first from where the arm stands)."""
+    emb_file = tmp_path / "abs-arm.json"
+    emb_file.write_text(json.dumps(ABSOLUTE))
+    tasks = synthetic.make_dataset(synthetic.train_tasks()[:4], 4, seed=1)
+    absolute = {name: [type(d)(d.observations, d.observations + d.actions, d.info) for d in demos]
+                for name, demos in tasks.items()}  # fmt: skip
+    episodes = write_lerobot(tmp_path / "lerobot", absolute)
+    dmil("import", "lerobot", str(tmp_path / "lerobot"), "--out", str(tmp_path / "data"), "--fewshot-per-task", "1",
+         "--embodiment", str(emb_file))  # fmt: skip
+    assert read_manifest(tmp_path / "data")["action_kinds"] == ["absolute", "absolute"]
+    dmil("train", "--data", str(tmp_path / "data"), "--out", str(tmp_path / "run"), "--preset", "synthetic",
+         "--steps", "10", "--hidden", "16", "--depth", "1", "--tasks-per-step", "2")  # fmt: skip
+    dmil("export", str(tmp_path / "run"), "--out", str(tmp_path / "bundle"))
+    assert load_bundle(tmp_path / "bundle").spec["channels"]["readings"] == [0, 1]
+    limits = ["--embodiment", str(emb_file), "--max-action-delta", str(DELTA)]
+    srv = ServerProcess([str(tmp_path / "bundle")], tmp_path / "state", extra=limits).wait_ready()
+    loop = documented_loop()
+    arm = AbsolutePointArm(synthetic.test_tasks()[0], start=[0.45, -0.35])
+    embodiment = json.loads(emb_file.read_text())
+    try:
+        srv.client.register("abs-1")
+        srv.client.stop("abs-1")  # stopped before the robot's first act: the server holds it at its own reading
+        http, session, client, _, adapted = loop["connect"](srv.url, srv.zenoh_endpoint, TOKEN, "abs-1", emb_file,
+                                                            episodes[-1])  # fmt: skip
+        try:
+            assert adapted["version"] == 1
+            assert loop["drive"](arm, client, embodiment, 3)["stopped"] == 3
+            held_where_it_was(arm, 0)
+            http.resume("abs-1")
+            driven = loop["drive"](arm, client, embodiment, 20)
+            assert driven["fresh"] >= 15
+            steps = np.array([action - before for before, action in arm.sent[3:]])
+            assert np.abs(steps).max() <= DELTA + 1e-6  # each step from the last target applied, the first included
+            moved = len(arm.sent)
+            http.stop("abs-1")  # stopped after acting: held at the last target applied
+            assert loop["drive"](arm, client, embodiment, 3)["stopped"] == 3
+            held_where_it_was(arm, moved)
+            http.resume("abs-1")
+            impatient = type(client)(session, "abs-1", reply_key=adapted["reply_key"], timeout=1e-6)  # no reply in time
+            try:
+                timed_out = len(arm.sent)
+                counts = loop["drive"](arm, impatient, embodiment, 3)
+                assert counts["held"] == 3 and impatient.stats.misses["timeout"] == 3
+                held_where_it_was(arm, timed_out)  # a client that never had an action holds at the reading
+            finally:
+                impatient.close()
+            http.delete("abs-1")  # the server answers no more: a dropped reply
+            dropped = len(arm.sent)
+            with pytest.raises(RuntimeError, match="act queries in a row missed"):
+                loop["drive"](arm, client, embodiment, 12)
+            held_where_it_was(arm, dropped)  # the misses, and the loop's own last hold before it stops the arm
+            assert len(arm.sent) == dropped + 11
+        finally:
+            client.close()
+            session.close()
     finally:
         srv.stop()
