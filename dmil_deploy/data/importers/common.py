@@ -15,6 +15,7 @@ import numpy as np
 
 from dmil_deploy.data.demos import Demo
 from dmil_deploy.data.format import SPLITS, write_task_file
+from dmil_deploy.data.importers.actions import resolve_channels
 from dmil_deploy.files import atomic_write
 
 SLUG_MAX = 80
@@ -76,6 +77,15 @@ class ImportedTask:
     info: dict = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class ImportChoices:
+    """What the user says of a dataset beyond its files (`dmil import` options)."""
+
+    action_kinds: list[str] | None = None  # one for all channels, or one per channel (actions.py)
+    action_readings: list[int] | None = None  # per absolute channel: the observation dimension reading its joint
+    heldout: list[str] | None = None  # tasks kept out of training: every episode in fewshot/, the test split
+
+
 def write_dataset(
     out: Path,
     tasks: list[ImportedTask],
@@ -83,34 +93,46 @@ def write_dataset(
     manifest: dict,
     obs_keys: list[tuple[str, int]],
     embodiment: str | None,
+    choices: ImportChoices | None,
+    named: tuple[list, list] | None = None,
 ) -> dict:
-    """Write every task (its last `fewshot_per_task` episodes to fewshot/) and manifest.json; returns the manifest.
-    `manifest` holds what the importer knows (source, suite, control_rate_hz); the rest is computed here."""
+    """Write every task (its last `fewshot_per_task` episodes to fewshot/; every episode of a `heldout` task there,
+    in the test split, none in train) and manifest.json; returns the manifest. `manifest` holds what the importer
+    knows (source, suite, control_rate_hz), `named` what the dataset's channel names say of the action kinds
+    (actions.kinds_from_names); the rest is computed here."""
     if not tasks:
         raise ValueError("nothing to import: the dataset holds no episodes")
     if fewshot_per_task < 0:
         raise ValueError(f"--fewshot-per-task must be 0 or more, not {fewshot_per_task}")
-    short = {t.name: len(t.demos) for t in tasks if len(t.demos) <= fewshot_per_task}
+    names = task_file_names([t.name for t in tasks])
+    choices = choices or ImportChoices()
+    held = heldout_tasks(choices.heldout or [], names)
+    if len(held) == len(tasks):
+        raise ValueError("--heldout names every task: leave at least one to train on")
+    short = {t.name: len(t.demos) for t in tasks if len(t.demos) <= fewshot_per_task and t.name not in held}
     if short:
         raise ValueError(
             f"--fewshot-per-task {fewshot_per_task} would leave no episode to train on for tasks {short} "
             "(their episode counts): ask for fewer"
         )
-    names = task_file_names([t.name for t in tasks])
     all_demos = [d for t in tasks for d in t.demos]
     dims = {(d.observations.shape[1], d.actions.shape[1]) for d in all_demos}
     if len(dims) != 1:
         raise ValueError(f"the episodes disagree on (obs_dim, act_dim): {sorted(dims)}")
     (obs_dim, act_dim) = dims.pop()
+    channels = resolve_channels(act_dim, embodiment, choices.action_kinds, choices.action_readings, named)
+    if any(r is not None and r >= obs_dim for r in channels.readings):
+        raise ValueError(f"--action-readings {channels.readings}: the observation has {obs_dim} dimensions")
     actions = np.concatenate([d.actions for d in all_demos])
     for split in SPLITS:  # what an earlier import left (check_out let it through only with --force)
         for stale in (out / split).glob("*.npz"):
             stale.unlink()
     per_task = {}
     for t in tasks:
-        cut = len(t.demos) - fewshot_per_task
+        cut = 0 if t.name in held else len(t.demos) - fewshot_per_task
         train, fewshot = t.demos[:cut], t.demos[cut:]
-        write_task_file(out / "train" / f"{names[t.name]}.npz", train)
+        if train:
+            write_task_file(out / "train" / f"{names[t.name]}.npz", train)
         if fewshot:
             write_task_file(out / "fewshot" / f"{names[t.name]}.npz", fewshot)
         per_task[names[t.name]] = {
@@ -129,9 +151,11 @@ def write_dataset(
         "obs_dim": int(obs_dim),
         "act_dim": int(act_dim),
         "obs_keys": [{"key": key, "dim": int(dim)} for key, dim in obs_keys],
-        "act_low": actions.min(0).astype(float).tolist(),
-        "act_high": actions.max(0).astype(float).tolist(),
-        "split": {"train": sorted(per_task), "test": []},
+        **channels.manifest(actions),
+        "split": {
+            "train": sorted(f for f, t in per_task.items() if t["task"] not in held),
+            "test": sorted(names[t] for t in held),
+        },
         "fewshot_per_task": fewshot_per_task,
         "task_file_names": TASK_FILE_NAMES,
         "tasks": per_task,
@@ -140,6 +164,15 @@ def write_dataset(
     out.mkdir(parents=True, exist_ok=True)
     atomic_write(out / "manifest.json", lambda tmp: tmp.write_text(json.dumps(full, indent=1) + "\n"))
     return full
+
+
+def heldout_tasks(heldout: list[str], file_names: dict[str, str]) -> set[str]:
+    """The tasks `--heldout` names (by task name or by file name)."""
+    by_file = {file: task for task, file in file_names.items()}
+    unknown = [h for h in heldout if h not in file_names and h not in by_file]
+    if unknown:
+        raise ValueError(f"--heldout: no task {unknown} in the dataset; its tasks are {sorted(file_names)[:20]}")
+    return {h if h in file_names else by_file[h] for h in heldout}
 
 
 def recorded_embodiment(value: str | None) -> str | None:

@@ -22,7 +22,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from dmil_deploy.data.demos import Demo
-from dmil_deploy.data.importers.common import ImportedTask, check_episode, check_out, write_dataset
+from dmil_deploy.data.importers.actions import kinds_from_names
+from dmil_deploy.data.importers.common import ImportChoices, ImportedTask, check_episode, check_out, write_dataset
 from dmil_deploy.data.readers.parquet import ACTION, INDEX_COLUMNS, STATE, check_columns, episodes, read_frames
 
 VERSIONS = ("v2.0", "v2.1", "v3.0")
@@ -92,6 +93,7 @@ def import_lerobot(
     embodiment: str | None = None,
     force: bool = False,
     progress: bool | None = None,
+    choices: ImportChoices | None = None,
 ) -> dict:
     """Import a LeRobotDataset directory into `out` (the dmil-demos/1 layout); returns the manifest."""
     from tqdm import tqdm
@@ -169,4 +171,20 @@ def import_lerobot(
     }
     obs_keys = [(k, columns[k].shape[1]) for k in keys]
     imported = [by_task[i] for i in sorted(by_task)]
-    return write_dataset(out, imported, fewshot_per_task, manifest, obs_keys, embodiment)
+    state_names = [n for k in keys for n in slot_names(info, k, columns[k])]
+    named = kinds_from_names(feature_names(info, action_key), state_names)
+    return write_dataset(out, imported, fewshot_per_task, manifest, obs_keys, embodiment, choices, named)
+
+
+def feature_names(info: dict, key: str) -> list[str] | None:
+    """meta/info.json's names of a feature's values (a list, or LeRobot's {"motors": [...]}), None if it has none."""
+    names = (info.get("features", {}).get(key) or {}).get("names")
+    if isinstance(names, dict) and len(names) == 1:
+        names = next(iter(names.values()))
+    return [str(n) for n in names] if isinstance(names, list) and all(isinstance(n, str) for n in names) else None
+
+
+def slot_names(info: dict, key: str, values: np.ndarray) -> list[str | None]:
+    """The names of a state column's values, None each where info.json names none (or of another count)."""
+    names = feature_names(info, key)
+    return list(names) if names is not None and len(names) == values.shape[1] else [None] * values.shape[1]

@@ -11,7 +11,8 @@ from pathlib import Path
 import numpy as np
 
 from dmil_deploy.data.demos import Demo
-from dmil_deploy.data.importers.common import ImportedTask, check_episode, check_out, write_dataset
+from dmil_deploy.data.importers.actions import kinds_from_controller
+from dmil_deploy.data.importers.common import ImportChoices, ImportedTask, check_episode, check_out, write_dataset
 from dmil_deploy.data.readers.hdf5 import read_robomimic
 
 
@@ -26,6 +27,7 @@ def import_robomimic(
     embodiment: str | None = None,
     force: bool = False,
     progress: bool | None = None,
+    choices: ImportChoices | None = None,
 ) -> dict:
     """Import robomimic files, one task each (named `task` when there is one file, else each file's stem), into
     `out` (the dmil-demos/1 layout); returns the manifest."""
@@ -64,7 +66,9 @@ def import_robomimic(
         "control_rate_hz": float(rates.pop()),
     }
     obs_slots = [(k, read[0]["dims"][k]) for k in obs_keys]
-    return write_dataset(out, tasks, fewshot_per_task, manifest, obs_slots, embodiment)
+    act_dim = read[0]["demos"][0].actions.shape[1] if read[0]["demos"] else 0
+    named = kinds_from_controller(read[0]["env_args"], act_dim)
+    return write_dataset(out, tasks, fewshot_per_task, manifest, obs_slots, embodiment, choices, named)
 
 
 def read_file(path: Path, obs_keys: list[str], filter_key: str | None, control_rate_hz: float | None, progress):
