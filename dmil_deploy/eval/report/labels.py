@@ -1,0 +1,69 @@
+"""A result's row label (its variant and the settings that tell it apart) and the rows' order."""
+
+from __future__ import annotations
+
+from collections import Counter
+
+from dmil_deploy.algo.config import VARIANTS
+
+ORDER = list(VARIANTS)  # the registry's order: DMIL, the baselines, the ablations
+
+
+def method_name(result: dict, schedule: bool = False) -> str:
+    """The row label: the variant, its non-default settings, and (always with `schedule`, otherwise only when the
+    evaluation overrode it) the test-time adaptation schedule."""
+    cfg = result["train_config"]
+    variant = VARIANTS[cfg["variant"]]
+    name = variant.label
+    extras = []
+    one_skill = "num_skills" in variant.fixes  # K = 1: no K to report, and no skills to keep continuous
+    if not one_skill and cfg["num_skills"] != 3:
+        extras.append(f"K={cfg['num_skills']}")
+    if cfg["continuity"] == 0 and not one_skill:
+        extras.append("no continuity")
+    if cfg.get("seed", 0) != 0:
+        extras.append(f"training seed {cfg['seed']}")
+    ev = result.get("eval_config", {})
+    if ev.get("draw", 0) != 0:
+        extras.append(f"demo draw {ev['draw']}")
+    overrides = adapt_overrides(ev)
+    if schedule or "steps" in overrides or "lr" in overrides:
+        steps, lr = schedule_of(result)
+        extras.append(f"test-time {steps} steps, lr {lr:g}")
+    if "levels" in overrides:
+        extras.append({"both": "test-time HI+LI", "high": "test-time HI only", "low": "test-time LI only"}[
+            overrides["levels"]])  # fmt: skip
+    return name + (f" ({', '.join(extras)})" if extras else "")
+
+
+def adapt_overrides(config: dict) -> dict:
+    """The adaptation settings a recorded evaluation or held-out config gave, in either shape: `adapt` (a nested
+    AdaptSettings) or, in results written before it, `adapt_steps` / `adapt_lr` / `adapt_levels`."""
+    if "adapt" in config:
+        return {k: v for k, v in config["adapt"].items() if v is not None}
+    return {k.removeprefix("adapt_"): v for k, v in config.items() if k.startswith("adapt_") and v is not None}
+
+
+def schedule_of(result: dict) -> tuple[int, float]:
+    done = result["per_task"][0]["adaptation"]
+    return int(done["steps"]), float(done["lr"])
+
+
+def unique_names(results: list[dict], schedule: bool = False) -> list[str]:
+    """Each result's row label; two results of one suite with the same label (e.g. one method in two observation
+    layouts) are told apart by their file names rather than one silently replacing the other."""
+    names = [method_name(r, schedule) for r in results]
+    count = Counter((n, r["suite"]) for n, r in zip(names, results, strict=True))
+    return [
+        f"{n} [{r['file']}]" if count[(n, r["suite"])] > 1 and "file" in r else n
+        for n, r in zip(names, results, strict=True)
+    ]
+
+
+def row_order(result: dict) -> tuple:
+    """DMIL, then the baselines, then the ablations; within a variant K=3 first, then by K, continuity, seed and
+    demonstration draw."""
+    cfg = result["train_config"]
+    k = cfg["num_skills"]
+    draw = result.get("eval_config", {}).get("draw", 0)
+    return (ORDER.index(cfg["variant"]), k != 3, k, -cfg["continuity"], cfg.get("seed", 0), draw)
