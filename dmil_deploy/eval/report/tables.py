@@ -34,9 +34,9 @@ def tables(
     if kitchen:
         out.append(kitchen_table(kitchen, key, with_paper and not schedule, means_only))
     for suite in sorted({r["suite"] for r in results} - {"ML10", "ML45", *KITCHEN_SPLITS}):
-        out.append(
-            table([r for r in results if r["suite"] == suite], key, [f"{suite}/train", f"{suite}/test"], {}, schedule)
-        )
+        columns = [f"{suite}/train", f"{suite}/test"]
+        suite_results = [r for r in results if r["suite"] == suite]
+        out.append(table(suite_results, key, columns, paper={}, schedule=schedule, means_only=means_only))
     if heldout:
         out.append(heldout_table(heldout))
     return "\n\n".join(out)
