@@ -119,18 +119,21 @@ def _default(f: dataclasses.Field) -> Any:
     return f.default_factory()
 
 
-def _help(f: dataclasses.Field, default: Any) -> str:
+def _help(f: dataclasses.Field, default: Any, is_list: bool = False) -> str:
     shown = (" ".join(map(str, default)) or "none") if isinstance(default, list | tuple) else default
     text = f.metadata.get("help", "")
+    env = f.metadata.get("env")
+    # the flag takes its values separated by spaces, the variable (one string) separated by commas: say both
+    variable = f" (env {env}{', comma-separated' if is_list else ''})" if env else ""
     if default is dataclasses.MISSING:
-        return text
+        return text + variable
     if default is not None:  # None: the help says what leaving it out means
         text += f" (default: {shown})"
-    return text + (f" (env {f.metadata['env']})" if f.metadata.get("env") else "")
+    return text + variable
 
 
 def _add_field(group, f: dataclasses.Field, kind: Any, is_list: bool, prefix: str, default: Any) -> None:
-    meta, dest, text = f.metadata, f"{prefix}{f.name}".replace("-", "_"), _help(f, default)
+    meta, dest, text = f.metadata, f"{prefix}{f.name}".replace("-", "_"), _help(f, default, is_list)
     choices = meta.get("choices")
     if meta.get("positional"):
         group.add_argument(dest, type=kind, choices=choices, help=text)

@@ -368,15 +368,39 @@ class ServerClient:
         """The served models' metadata (KServe v2 style; `parameters` holds the embodiment, layout and bounds)."""
         return self._call("GET", "/v2/models")["models"]
 
-    def check_embodiment(self, embodiment: str, model: str | None = None) -> None:
-        """Refuse (EmbodimentMismatch) to drive this robot with a model made for other observations: `model`
-        (default: the only one served) must be for `embodiment` (name/version, what the robot produces)."""
+    def check_embodiment(self, embodiment: str, model: str | None = None, robot_id: str | None = None) -> None:
+        """Refuse (EmbodimentMismatch) to drive a robot with a model made for other observations. The model checked
+        is the one that will drive it: the model `robot_id` is bound to, once it is registered; else `model`; else
+        the only one served. With several served and neither named there is nothing to check against, and the
+        check refuses (ValueError) rather than pass unchecked."""
         from dmil_deploy.embodiments import check_robot
 
+        bound = self._bound_model(robot_id)
+        if bound is not None and model is not None and model != bound:
+            raise ValueError(f"robot {robot_id!r} is bound to model {bound!r}, not {model!r}")
+        model = bound or model
         models = self.models()
         chosen = [m for m in models if m["name"] == model] if model else models
-        if len(chosen) == 1:
-            check_robot(chosen[0]["parameters"], embodiment)
+        names = [m["name"] for m in models]
+        if not chosen:
+            raise ValueError(f"the server serves no model {model!r} (it serves {names})")
+        if len(chosen) > 1:
+            raise ValueError(
+                f"the server serves {len(chosen)} models ({names}): name the model or the robot, so that the check is "
+                "against the one that drives it"
+            )
+        check_robot(chosen[0]["parameters"], embodiment)
+
+    def _bound_model(self, robot_id: str | None) -> str | None:
+        """The model a registered robot is bound to; None for no robot or one not registered yet."""
+        if robot_id is None:
+            return None
+        try:
+            return self.robot(robot_id)["model"]
+        except HTTPError as err:
+            if err.status == 404:
+                return None
+            raise
 
     def robots(self) -> list[dict]:
         """Every robot this server holds, those set aside at start-up (state "failed") included."""

@@ -78,7 +78,7 @@ def run(cfg: SimConfig, make_adapter, progress=print) -> SimReport:
     out.mkdir(parents=True, exist_ok=True)
     embodiment = EMBODIMENTS[SIMULATORS[cfg.env].embodiment].key  # what this arm's observations are
     http = ServerClient(cfg.server, cfg.token)
-    http.check_embodiment(embodiment, cfg.model)
+    http.check_embodiment(embodiment, cfg.model, cfg.robot_id)
     # 1. The demonstration: the scripted expert stands in for a person teleoperating the robot.
     demos = fewshot_demos(adapter, cfg.shots, block=cfg.seed)
     start = time.perf_counter()

@@ -12,7 +12,7 @@ import torch
 from dmil_deploy.algo.config import PRESETS, TrainConfig, make_config
 from dmil_deploy.algo.dmil import LevelParams, hierarchy_actions
 from dmil_deploy.cli import build_parser, config_from_args
-from dmil_deploy.cli_args import build
+from dmil_deploy.cli_args import add_options, build
 from dmil_deploy.data.demos import Demo, demos_to_batch
 from dmil_deploy.envs import synthetic
 from dmil_deploy.eval.fewshot import EvalConfig
@@ -167,6 +167,16 @@ def test_list_options_take_spaces_and_still_split_commas_with_a_warning() -> Non
     assert build(EvalConfig, parse(["evaluate", "ckpt", "--data", "d", "--out", "o"])) == EvalConfig()
     with pytest.raises(SystemExit):  # a value of the wrong type is refused by argparse, naming the flag
         parse(["evaluate", "ckpt", "--data", "d", "--out", "o", "--shots", "one"])
+
+
+def test_a_list_options_help_says_its_variable_takes_commas() -> None:
+    """The flag takes values separated by spaces, its environment variable (one string) by commas: the help says so."""
+    from server.cli import ServerOptions
+
+    parser = __import__("argparse").ArgumentParser()
+    add_options(parser, ServerOptions)
+    text = " ".join(parser.format_help().split())
+    assert "(env DMIL_BUNDLES, comma-separated)" in text and "(env DMIL_PORT)" in text
 
 
 def test_task_lists_keep_the_commas_of_kitchen_task_names() -> None:

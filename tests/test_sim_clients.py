@@ -81,6 +81,11 @@ def test_dmil_sim_end_to_end(sawyer_bundle, panda_bundle, kitchen_bundle, tmp_pa
         emb, other = ARMS[model]
         with pytest.raises(EmbodimentMismatch, match=f"for {ARMS[other][0].name}/.*produces {emb.key}"):
             srv.client.check_embodiment(emb.key, model=other)
+        with pytest.raises(EmbodimentMismatch, match=f"is for {emb.name}/.*produces {ARMS[other][0].key}"):
+            srv.client.check_embodiment(ARMS[other][0].key, robot_id=robot)  # against the model the robot is bound to
+        srv.client.check_embodiment(emb.key, robot_id=robot)
+        with pytest.raises(ValueError, match=r"serves \d models .*name the model or the robot"):
+            srv.client.check_embodiment(emb.key)  # two models served, none named: refused, not skipped
         # Every action came from the server, but for a late reply or two on a loaded machine (one timeout in 80
         # queries was seen under load); a server that is broken or gone misses every query, and any other miss
         # (forged, malformed, an error reply, no server) is a failure.
