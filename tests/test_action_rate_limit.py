@@ -235,3 +235,42 @@ def test_the_server_refuses_a_bad_limit(bundle, tmp_path) -> None:
         server_main([*base, "--max-action-delta", "0.1,0.2"])
     with pytest.raises(SystemExit, match="every delta must be a number above 0"):
         server_main([*base, "--max-action-delta", "-1"])
+
+
+def test_a_stop_is_not_overwritten_by_an_act_reply_computed_before_it(bundle, raw, tmp_path) -> None:
+    """The race of a stop with an act in flight, in its one bad order: the reply's action is computed, the operator's
+    stop completes, then the reply is served. The reply must be the hold action (stopped), and the robot's reference
+    must stay the hold, so that on resume --max-action-delta ramps from rest. Real objects of the server, in this
+    process: a Zenoh session on loopback, the registry of the bundle, the rate limit."""
+    import asyncio
+
+    import zenoh
+
+    from dmil_deploy.protocol import zenoh_config
+    from server.metrics import Metrics
+    from server.registry import Registry
+    from server.service import RobotService
+    from server.zenoh_io import ZenohServer
+
+    registry = Registry({"grip": load_bundle(bundle)}, tmp_path / "state")
+    session = zenoh.open(zenoh_config("peer"))
+    try:
+        zs = ZenohServer(session, registry, Metrics(), "race-test", rate_limit=RateLimit((DELTA,)))
+        service = RobotService(registry, zs, None, Metrics(), "numpy")
+        robot, _ = registry.register("racer", "grip")
+        spec = registry.models["grip"].spec
+        served, stopped = zs._served(robot, spec, raw(OBS_A), OBS_A)  # the robot is moving
+        assert not stopped and np.abs(served[MOTION]).max() > 0
+        in_flight = raw(OBS_B)  # an act reply computed while the robot was still serving ...
+        asyncio.run(service.set_stopped("racer", True))  # ... and the operator's stop lands before it is sent
+        hold = robot.last_action.copy()
+        assert (hold[MOTION] == 0).all() and hold[GRIPPER] == served[GRIPPER]
+        action, stopped = zs._served(robot, spec, in_flight, OBS_B)
+        assert stopped and np.array_equal(action, hold)  # the hold is sent, not the stale reply
+        assert np.array_equal(robot.last_action, hold)  # and the reference stays at rest
+        asyncio.run(service.set_stopped("racer", False))
+        resumed, _ = zs._served(robot, spec, raw(OBS_B), OBS_B)
+        assert np.abs(resumed[MOTION]).max() <= DELTA + ROUNDING  # resumed from rest
+        zs.close()
+    finally:
+        session.close()
