@@ -65,8 +65,10 @@ async def demos_from_upload(
 
 
 def model_slots(reg: Registry, robot_id: str, model: str | None) -> list[tuple[str, int]]:
-    """(key, dim) of each observation slot of the model the robot adapts."""
-    return [(k["key"], int(k["dim"])) for k in reg.models[reg.model_for(robot_id, model)].spec["obs_keys"]]
+    """(name, dim) of each observation slot of the model the robot adapts, in order: the name an .hdf5 or .parquet
+    upload holds it under, its embodiment's `source_key` where it has one, else the slot's key."""
+    slots = reg.models[reg.model_for(robot_id, model)].spec["obs_keys"]
+    return [(k.get("source_key", k["key"]), int(k["dim"])) for k in slots]
 
 
 def upload_error(err: InputError) -> ServerError:

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from server_harness import TOKEN, ServerProcess, repo_env
 
+from dmil_deploy.client import HTTPError
 from dmil_deploy.data.format import read_manifest, read_task_file
 from dmil_deploy.deploy.bundle import load_bundle
 from dmil_deploy.envs import synthetic
@@ -77,15 +78,15 @@ def write_lerobot(root: Path, tasks: dict[str, list]) -> list[Path]:
     return files
 
 
-def write_robomimic(path: Path, demos: list) -> None:
-    """robomimic's layout, with the members a real file has beside the ones read."""
+def write_robomimic(path: Path, demos: list, key: str = "pos") -> None:
+    """robomimic's layout, with the members a real file has beside the ones read (the position as obs/<key>)."""
     with h5py.File(path, "w") as f:
         data = f.create_group("data")
         data.attrs["env_args"] = json.dumps({"env_name": "PointArm", "env_kwargs": {"control_freq": RATE_HZ}})
         for i, demo in enumerate(demos):
             g = data.create_group(f"demo_{i}")
             g.attrs["num_samples"] = len(demo)
-            g.create_dataset("obs/pos", data=demo.observations)
+            g.create_dataset(f"obs/{key}", data=demo.observations)
             g.create_dataset("actions", data=demo.actions)
             g.create_dataset("states", data=np.zeros((len(demo), 5)))
             g.create_dataset("rewards", data=np.zeros(len(demo)))
@@ -214,7 +215,9 @@ def test_own_robot_trains_exports_serves_adapts_and_drives(imported, tmp_path) -
 ABSOLUTE = {
     **EMBODIMENT,
     "name": "test-point-arm-absolute",
-    "about": "the point arm commanding absolute position targets (as an SO-100 commands joint targets)",
+    "about": "the point arm commanding absolute position targets (as an SO-100 commands joint targets); its "
+    "recorder writes the position as 'arm_xy'",
+    "observation": [{"key": "pos", "dim": 2, "least_std": 0.01, "source_key": "arm_xy"}],
     "actions": [
         {"name": "x", "kind": "absolute", "reading": "pos[0]"},
         {"name": "y", "kind": "absolute", "reading": "pos[1]"},
@@ -264,7 +267,9 @@ def test_an_absolute_position_arm_is_held_where_it_is_on_a_stop_a_timeout_and_a_
     dmil("train", "--data", str(tmp_path / "data"), "--out", str(tmp_path / "run"), "--preset", "synthetic",
          "--steps", "10", "--hidden", "16", "--depth", "1", "--tasks-per-step", "2")  # fmt: skip
     dmil("export", str(tmp_path / "run"), "--out", str(tmp_path / "bundle"))
-    assert load_bundle(tmp_path / "bundle").spec["channels"]["readings"] == [0, 1]
+    spec = load_bundle(tmp_path / "bundle").spec
+    assert spec["channels"]["readings"] == [0, 1]
+    assert spec["obs_keys"] == [{"key": "pos", "dim": 2, "source_key": "arm_xy"}]
     limits = ["--embodiment", str(emb_file), "--max-action-delta", str(DELTA)]
     srv = ServerProcess([str(tmp_path / "bundle")], tmp_path / "state", extra=limits).wait_ready()
     loop = documented_loop()
@@ -297,6 +302,13 @@ def test_an_absolute_position_arm_is_held_where_it_is_on_a_stop_a_timeout_and_a_
                 held_where_it_was(arm, timed_out)  # a client that never had an action holds at the reading
             finally:
                 impatient.close()
+            # an upload holds the slot under its source_key (the recorder's name), not under the slot's key
+            write_robomimic(tmp_path / "recorded.hdf5", absolute[sorted(absolute)[0]][:1], key="arm_xy")
+            assert http.adapt_file("abs-1", str(tmp_path / "recorded.hdf5"))["version"] == 2
+            write_robomimic(tmp_path / "by-slot-key.hdf5", absolute[sorted(absolute)[0]][:1], key="pos")
+            with pytest.raises(HTTPError, match="arm_xy") as refused:
+                http.adapt_file("abs-1", str(tmp_path / "by-slot-key.hdf5"))
+            assert 400 <= refused.value.status < 500 and http.robot("abs-1")["version"] == 2
             http.delete("abs-1")  # the server answers no more: a dropped reply
             dropped = len(arm.sent)
             with pytest.raises(RuntimeError, match="act queries in a row missed"):

@@ -76,6 +76,9 @@ class Embodiment:
     # this and its kind's applies): how a user widens the limits of a slot their new tasks move further.
     obs_least_margin: tuple[tuple[str, float], ...] = ()
     about: str = ""  # what the layout is and why, for people (the file's "about")
+    # The name under which a demonstration file holds a slot, where it is not the slot's key (an .hdf5's obs/<name>,
+    # a LeRobot .parquet's column): POST /adapt reads an upload's slots by these names.
+    obs_source_keys: tuple[tuple[str, str], ...] = ()
     # Each action channel's kind (ACTION_KINDS); () : "gripper" on the gripper channels, "velocity" elsewhere (what a
     # file whose actions are plain names means).
     action_kinds: tuple[str, ...] = ()
@@ -87,7 +90,8 @@ class Embodiment:
     def __post_init__(self) -> None:
         slots = {key for key, _ in self.obs_keys}
         named = (("obs_std_floor", self.obs_std_floor), ("obs_kinds", self.obs_kinds))
-        for what, pairs in (*named, ("obs_least_margin", self.obs_least_margin)):
+        others = (("obs_least_margin", self.obs_least_margin), ("source_key", self.obs_source_keys))
+        for what, pairs in (*named, *others):
             unknown = sorted({key for key, _ in pairs} - slots)
             if unknown:
                 raise ValueError(f"embodiment {self.name}: {what} names slots it does not have: {unknown}")
@@ -189,13 +193,18 @@ class Embodiment:
     def to_spec(self) -> dict:
         return {
             "embodiment": self.key,
-            "obs_keys": [{"key": k, "dim": n} for k, n in self.obs_keys],
+            "obs_keys": self.spec_obs_keys(),
             "obs_names": self.obs_names,
             "act_names": list(self.act_names),
             "channels": self.channels(),
             "hold_action": list(self.hold_action),
             "obs_kinds": dict(self.obs_kinds),
         }
+
+    def spec_obs_keys(self) -> list[dict[str, Any]]:
+        """The spec's `obs_keys`: each slot's key and dim, and its `source_key` where a file names it otherwise."""
+        sources = dict(self.obs_source_keys)
+        return [{"key": k, "dim": n, **({"source_key": sources[k]} if k in sources else {})} for k, n in self.obs_keys]
 
     def channels(self) -> dict[str, Any]:
         """The spec's `channels`: motion and gripper channel indices, each channel's kind, and the observation
@@ -232,10 +241,11 @@ class Embodiment:
     def to_file_dict(self) -> dict[str, Any]:
         """The embodiment file's content (`dmil-embodiment/1`)."""
         floor, kinds, margins = dict(self.obs_std_floor), dict(self.obs_kinds), dict(self.obs_least_margin)
+        sources = dict(self.obs_source_keys)
         slots = []
         for key, dim in self.obs_keys:
             slot: dict[str, Any] = {"key": key, "dim": dim}
-            extras = (("kind", kinds), ("least_std", floor), ("least_margin", margins))
+            extras = (("kind", kinds), ("least_std", floor), ("least_margin", margins), ("source_key", sources))
             slot |= {field: values[key] for field, values in extras if key in values}
             slots.append(slot)
         out = {"format": FILE_FORMAT, "name": self.name, "version": self.version, "about": self.about}

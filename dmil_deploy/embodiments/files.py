@@ -11,7 +11,7 @@ from typing import Any
 from dmil_deploy.embodiments.embodiment import ACTION_KINDS, FILE_FORMAT, SLOT_KINDS, Embodiment, dimension_names
 
 NAME = re.compile(r"[a-z0-9][a-z0-9._-]{0,63}", re.ASCII)
-SLOT_FIELDS = {"key", "dim", "kind", "least_std", "least_margin", "about"}
+SLOT_FIELDS = {"key", "dim", "kind", "least_std", "least_margin", "source_key", "about"}
 ACTION_FIELDS = {"name", "kind", "reading", "low", "high", "about"}
 FILE_FIELDS = {"format", "name", "version", "about", "observation", "actions", "gripper_channels", "hold_action"}
 
@@ -41,7 +41,7 @@ def embodiment_from_dict(data: Any, where: str = "the embodiment") -> Embodiment
     slots = data.get("observation")
     if not isinstance(slots, list) or not slots:
         raise fail('\'observation\' must be a non-empty list of slots {"key": ..., "dim": ...} in order')
-    obs_keys, extras = [], {"kind": [], "least_std": [], "least_margin": []}
+    obs_keys, extras = [], {"kind": [], "least_std": [], "least_margin": [], "source_key": []}
     for i, slot in enumerate(slots):
         key, dim = _slot(slot, i, fail)
         if key in dict(obs_keys):
@@ -62,6 +62,7 @@ def embodiment_from_dict(data: Any, where: str = "the embodiment") -> Embodiment
         obs_std_floor=tuple(extras["least_std"]),
         obs_kinds=tuple(extras["kind"]),
         obs_least_margin=tuple(extras["least_margin"]),
+        obs_source_keys=tuple(extras["source_key"]),
         about=about,
     )
 
@@ -81,6 +82,10 @@ def _slot(slot: Any, i: int, fail) -> tuple[str, int]:
 
 
 def _slot_extra(value: Any, field: str, key: str, fail) -> Any:
+    if field == "source_key":
+        if not isinstance(value, str) or not value or not value.isprintable():
+            raise fail(f"observation slot {key!r}: 'source_key' must be a non-empty name (a file's obs/<name>)")
+        return value
     if field == "kind":
         if value not in SLOT_KINDS:
             raise fail(f"observation slot {key!r}: 'kind' must be one of {sorted(SLOT_KINDS)}, not {value!r}")
