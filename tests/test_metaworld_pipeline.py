@@ -160,6 +160,16 @@ def test_train_and_evaluate_commands(suite, tmp_path) -> None:
         assert len(row["episodes"]) == 2 and 0.0 <= row["success"] <= 1.0
         assert all(SEED_BASE["eval"] <= e["seed"] < SEED_BASE["eval"] + SEED_RANGE for e in row["episodes"])
         assert len(row["demo_seeds"]) == row["k"] and row["adaptation"]["steps"] == 3
+    # each episode's distance from the demonstrations it adapted on: its object and goal against the nearest one's
+    row = result["per_task"][0]
+    demos = [d for d in read_task_file(root / "fewshot" / f"{row['task']}.npz") if d.info["seed"] in row["demo_seeds"]]
+    scene = np.r_[4:7, 36:39]  # obj1_pos, goal_pos
+    adapter = MetaworldAdapter(row["task"])
+    for e in row["episodes"]:
+        start = np.asarray(adapter.reset(e["seed"]), np.float64)[scene]
+        nearest = min(np.linalg.norm(np.asarray(d.observations[0], np.float64)[scene] - start) for d in demos)
+        assert e["demo_distance"] == pytest.approx(nearest, abs=1e-6) and e["demo_distance"] > 0
+    adapter.close()
     assert "code_version" in result and result["train_seconds"] > 0
     # The test-time schedule can be overridden per evaluation (the schedule study in docs/results/metaworld.md)
     # and is recorded.

@@ -15,6 +15,9 @@ class Simulator:
     module: str  # holds `suite_tasks(suite)` and the adapter class
     adapter: str
     embodiment: str  # the name of its robot's embodiment (dmil_deploy/embodiments/builtin), which bundles record
+    # The observation slots that place a variation's scene (the object, the goal), which each episode draws anew:
+    # `dmil evaluate` records how far each episode's scene lies from its demonstrations' (none: a fixed scene).
+    scene: tuple[str, ...] = ()
 
     def _module(self):
         return importlib.import_module(self.module)
@@ -41,6 +44,7 @@ SIMULATORS: dict[str, Simulator] = {
         "dmil_deploy.envs.metaworld.adapter",
         "MetaworldAdapter",
         "sawyer-metaworld",
+        scene=("obj1_pos", "goal_pos"),
     ),
     "robosuite": Simulator(
         "robosuite",
@@ -48,6 +52,7 @@ SIMULATORS: dict[str, Simulator] = {
         "dmil_deploy.envs.robosuite.adapter",
         "RobosuiteAdapter",
         "panda-robosuite",
+        scene=("object_a_pos", "object_b_pos"),
     ),
     "kitchen": Simulator(
         "kitchen",

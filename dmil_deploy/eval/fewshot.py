@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from dmil_deploy.embodiments import EMBODIMENTS
 from dmil_deploy.envs.registry import simulator
 from dmil_deploy.envs.rollout import Episode, eval_seed, run_episode
 from dmil_deploy.settings import AdaptSettings, adapt_option
@@ -59,8 +60,9 @@ class EvalConfig:
             raise ValueError(f"eval_block must be 0 or more, not {self.eval_block}")
 
 
-def episode_row(episode: Episode) -> dict:
-    """An evaluation episode as its result row: success within the limit and within the authors' 300 steps."""
+def episode_row(episode: Episode, scene: SceneDistance | None = None) -> dict:
+    """An evaluation episode as its result row: success within the limit and within the authors' 300 steps, and
+    how far its scene lies from the demonstrations adapted on (`scene`; a simulator with a fixed scene has none)."""
     first = episode.first_success
     return {
         "seed": episode.seed,
@@ -69,7 +71,31 @@ def episode_row(episode: Episode) -> dict:
         "first_success": first,
         "steps": episode.steps,
         **({"score": episode.score} if episode.score else {}),
+        **({"demo_distance": scene.of(episode.observations[0])} if scene and episode.observations else {}),
     }
+
+
+@dataclass(frozen=True)
+class SceneDistance:
+    """How far an episode's scene (its first observation's scene slots: the object's and the goal's positions) lies
+    from the nearest demonstration's first one, in the slots' units (metres): what tells an episode near its
+    demonstration from one far from it."""
+
+    dims: np.ndarray  # the observation dimensions of the scene slots
+    demo_scenes: np.ndarray  # [demos, len(dims)]
+
+    @classmethod
+    def of_demos(cls, env: str, demos: list) -> SceneDistance | None:
+        sim = simulator(env)
+        if not sim.scene:
+            return None
+        slices = EMBODIMENTS[sim.embodiment].slices
+        dims = np.concatenate([np.arange(slices[k].start, slices[k].stop) for k in sim.scene])
+        return cls(dims, np.stack([np.asarray(d.observations[0], np.float64)[dims] for d in demos]))
+
+    def of(self, obs: np.ndarray) -> float:
+        scene = np.asarray(obs, np.float64)[self.dims]
+        return float(np.linalg.norm(self.demo_scenes - scene, axis=1).min())
 
 
 BEST_OF = 5  # the authors' Kitchen evaluation keeps the best 5 of 20 rollouts; reported beside, never as the headline
@@ -105,9 +131,10 @@ def eval_job(args: tuple) -> dict:
     settings = replace(cfg.adapt, seed=cfg.draw if cfg.adapt.seed is None else cfg.adapt.seed)
     policy = adapt(bundle, demos, settings, backend="numpy")
     adapter = simulator(env).make_adapter(task)
+    scene = SceneDistance.of_demos(env, demos)
     start = time.perf_counter()
     episodes = [
-        episode_row(run_episode(adapter, policy, eval_seed(i, cfg.eval_block), cfg.max_steps))
+        episode_row(run_episode(adapter, policy, eval_seed(i, cfg.eval_block), cfg.max_steps), scene)
         for i in range(cfg.episodes)
     ]
     adapter.close()

@@ -7,7 +7,7 @@
 #   ml10_differences ml10_differences_seed1 validate_ml10 validate_ml10_reference validate_ml10_differences
 #   differences differences_seed1 validate_differences validate_differences_seed1
 #   ml10_steps6000 ml10_steps6000_seed1 validate_ml10_steps6000 validate_ml10_steps6000_seed1
-#   baseline_schedules
+#   baseline_schedules near_far
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1
@@ -109,6 +109,20 @@ baseline_schedules() {
   for schedule in 50:0.05 150:0.05 20:0.05 50:0.1 50:0.02; do  # the recipe's first: every method has it early
     for method in bc em maml-bc; do experiments/one-demo/schedule.sh ML45 "runs/ml45-$method" "$schedule"; done
   done
+}
+
+# "One demonstration, every position": the reference (retrained) on the validation tasks again, now that each episode
+# records its distance from the demonstration; then success near and far from it (near_far.py), per task and pooled.
+near_far() {
+  local out=experiments/one-demo/results/near-far
+  mkdir -p "$out"
+  # shellcheck disable=SC2086
+  for draw in 0 1; do
+    [ -f "$out/ml45-dev-reference-draw$draw.json" ] || $DMIL evaluate runs/one-demo/ml45-dev-reference \
+      --data data/ML45 --out "$out/ml45-dev-reference-draw$draw.json" --splits train --tasks ${VALIDATION[ML45]} \
+      --eval-block 1 --draw "$draw" --workers 1
+  done
+  .venv/bin/python experiments/one-demo/near_far.py "$out"/ml45-dev-reference-draw*.json --k 1
 }
 
 for section in "$@"; do "$section"; done
