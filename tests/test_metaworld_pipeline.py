@@ -187,6 +187,21 @@ def test_train_and_evaluate_commands(suite, tmp_path) -> None:
     # ... as can the tasks (a validation set) and the block of evaluation seeds
     assert [r["task"] for r in override["per_task"]] == [result["per_task"][0]["task"]]
     assert override["per_task"][0]["episodes"][0]["seed"] == SEED_BASE["eval"] + 2 * SEED_BLOCK
+    # the demonstration played back with no learning, on the same demonstrations and episodes, labelled as such
+    played = subprocess.run(
+        [*dmil, "evaluate", str(ckpt), "--data", str(root), "--out", str(tmp_path / "lookup.json"), "--episodes",
+         "1", "--shots", "1", "--max-steps", "20", "--workers", "1", "--playback", "lookup",
+         "--tasks", result["per_task"][0]["task"]],
+        capture_output=True,
+        text=True,
+    )  # fmt: skip
+    assert played.returncode == 0, played.stderr
+    lookup = json.loads((tmp_path / "lookup.json").read_text())
+    assert lookup["per_task"][0]["adaptation"] == {"playback": "lookup"}
+    assert lookup["per_task"][0]["demo_seeds"] == result["per_task"][0]["demo_seeds"]  # the same demonstration
+    from dmil_deploy.eval.report import method_name
+
+    assert method_name(lookup) == "nearest-state lookup (no learning)"
     held = subprocess.run(
         [*dmil, "heldout", str(ckpt), "--data", str(root), "--out", str(tmp_path / "heldout.json"), "--shots", "0,1",
          "--draws", "2"],

@@ -141,6 +141,11 @@ class Embodiment:
             out[key], start = slice(start, start + dim), start + dim
         return out
 
+    def dims_of(self, slots) -> np.ndarray:
+        """The observation dimensions of these slots, in the order given."""
+        slices = self.slices
+        return np.concatenate([np.arange(slices[k].start, slices[k].stop) for k in slots])
+
     def min_obs_std(self) -> np.ndarray:
         """The normaliser's least std per observation dimension (`obs_std_floor`, else MIN_STD)."""
         floor = dict(self.obs_std_floor)

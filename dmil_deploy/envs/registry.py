@@ -18,6 +18,8 @@ class Simulator:
     # The observation slots that place a variation's scene (the object, the goal), which each episode draws anew:
     # `dmil evaluate` records how far each episode's scene lies from its demonstrations' (none: a fixed scene).
     scene: tuple[str, ...] = ()
+    # The slots `dmil evaluate --playback lookup` compares states by (none: the whole observation).
+    lookup: tuple[str, ...] = ()
 
     def _module(self):
         return importlib.import_module(self.module)
@@ -60,6 +62,7 @@ SIMULATORS: dict[str, Simulator] = {
         "dmil_deploy.envs.kitchen.adapter",
         "KitchenAdapter",
         "franka-kitchen",
+        lookup=("robot_joint_pos", "object_qpos"),  # the joints and the objects, not their velocities
     ),
 }
 

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from dmil_deploy.deploy.playback import PLAYBACK, playback_policy
 from dmil_deploy.embodiments import EMBODIMENTS
 from dmil_deploy.envs.registry import simulator
 from dmil_deploy.envs.rollout import Episode, eval_seed, run_episode
@@ -53,6 +54,15 @@ class EvalConfig:
         metadata={"help": "which block of evaluation seeds (0: the final tables'; a validation study takes another)"},
     )
     adapt: AdaptSettings = adapt_option("test-time adaptation (left out: the run's own; the seed: the draw)")
+    playback: str | None = field(
+        default=None,
+        metadata={
+            "help": "instead of adapting, play the demonstrations back with no learning: replay (the first one's "
+            "actions, open loop) or lookup (the action of the nearest demonstration state, searched 20 steps ahead "
+            "of the last used); the checkpoint's weights are not used. The bar an adapted policy must clear",
+            "choices": list(PLAYBACK),
+        },
+    )
 
     def __post_init__(self) -> None:
         self.adapt = AdaptSettings.of(self.adapt).check()
@@ -89,8 +99,7 @@ class SceneDistance:
         sim = simulator(env)
         if not sim.scene:
             return None
-        slices = EMBODIMENTS[sim.embodiment].slices
-        dims = np.concatenate([np.arange(slices[k].start, slices[k].stop) for k in sim.scene])
+        dims = EMBODIMENTS[sim.embodiment].dims_of(sim.scene)
         return cls(dims, np.stack([np.asarray(d.observations[0], np.float64)[dims] for d in demos]))
 
     def of(self, obs: np.ndarray) -> float:
@@ -116,6 +125,12 @@ def choose_demos(demos: list, k: int, draw: int, task: str) -> list:
     return [demos[i] for i in sorted(rng.choice(len(demos), size=k, replace=False))]
 
 
+def lookup_dims(env: str) -> np.ndarray | None:
+    """The observation dimensions a playback lookup compares: the simulator's lookup slots (None: all)."""
+    sim = simulator(env)
+    return EMBODIMENTS[sim.embodiment].dims_of(sim.lookup) if sim.lookup else None
+
+
 def eval_job(args: tuple) -> dict:
     checkpoint, data, env, task, k, cfg = args
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -128,8 +143,12 @@ def eval_job(args: tuple) -> dict:
 
     bundle = load_policy_source(checkpoint)
     demos = choose_demos(read_fewshot(data, task, k), k, cfg.draw, task)
-    settings = replace(cfg.adapt, seed=cfg.draw if cfg.adapt.seed is None else cfg.adapt.seed)
-    policy = adapt(bundle, demos, settings, backend="numpy")
+    if cfg.playback:
+        policy, adaptation = playback_policy(cfg.playback, demos, lookup_dims(env)), {"playback": cfg.playback}
+    else:
+        settings = replace(cfg.adapt, seed=cfg.draw if cfg.adapt.seed is None else cfg.adapt.seed)
+        policy = adapt(bundle, demos, settings, backend="numpy")
+        adaptation = policy.report.to_dict()
     adapter = simulator(env).make_adapter(task)
     scene = SceneDistance.of_demos(env, demos)
     start = time.perf_counter()
@@ -145,7 +164,7 @@ def eval_job(args: tuple) -> dict:
         "success_300": float(np.mean([e["success_300"] for e in episodes])),
         **({"score": mean_scores(episodes)} if episodes and "score" in episodes[0] else {}),
         "demo_seeds": [d.info.get("seed") for d in demos],
-        "adaptation": policy.report.to_dict(),
+        "adaptation": adaptation,
         "episodes": episodes,
         "rollout_seconds": time.perf_counter() - start,
     }

@@ -7,12 +7,18 @@ from collections import Counter
 from dmil_deploy.algo.config import VARIANTS
 
 ORDER = list(VARIANTS)  # the registry's order: DMIL, the baselines, the ablations
+# `dmil evaluate --playback`: the demonstration itself with no learning, the bar the methods must clear
+PLAYBACK_LABELS = {"replay": "demonstration replayed (no learning)", "lookup": "nearest-state lookup (no learning)"}
 
 
 def method_name(result: dict, schedule: bool = False) -> str:
     """The row label: the variant, its non-default settings, and (always with `schedule`, otherwise only when the
     evaluation overrode it) the test-time adaptation schedule."""
     cfg = result["train_config"]
+    ev = result.get("eval_config", {})
+    if ev.get("playback"):  # the checkpoint's weights played no part: no variant, no schedule
+        draw = ev.get("draw", 0)
+        return PLAYBACK_LABELS[ev["playback"]] + (f" (demo draw {draw})" if draw else "")
     variant = VARIANTS[cfg["variant"]]
     name = variant.label
     extras = []
@@ -23,7 +29,6 @@ def method_name(result: dict, schedule: bool = False) -> str:
         extras.append("no continuity")
     if cfg.get("seed", 0) != 0:
         extras.append(f"training seed {cfg['seed']}")
-    ev = result.get("eval_config", {})
     if ev.get("draw", 0) != 0:
         extras.append(f"demo draw {ev['draw']}")
     overrides = adapt_overrides(ev)
@@ -46,6 +51,8 @@ def adapt_overrides(config: dict) -> dict:
 
 def schedule_of(result: dict) -> tuple[int, float]:
     done = result["per_task"][0]["adaptation"]
+    if "playback" in done:  # no adaptation: no schedule
+        return 0, 0.0
     return int(done["steps"]), float(done["lr"])
 
 
@@ -65,5 +72,8 @@ def row_order(result: dict) -> tuple:
     demonstration draw."""
     cfg = result["train_config"]
     k = cfg["num_skills"]
-    draw = result.get("eval_config", {}).get("draw", 0)
+    ev = result.get("eval_config", {})
+    draw = ev.get("draw", 0)
+    if ev.get("playback"):  # after every method
+        return (len(ORDER) + list(PLAYBACK_LABELS).index(ev["playback"]), False, 0, 0, 0, draw)
     return (ORDER.index(cfg["variant"]), k != 3, k, -cfg["continuity"], cfg.get("seed", 0), draw)
