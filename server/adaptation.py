@@ -7,50 +7,38 @@ loads the bundle from its directory once and receives the validated demonstratio
 adapted weights as safetensors bytes and the report as plain data (between our own processes on this machine;
 nothing from outside is unpickled). The server builds the one policy that will serve from them, checks its actions
 on the demonstrations' states, and installs it on its own thread (so an install never waits behind another robot's
-adaptation), writing the weights as the worker returned them. An uploaded file is parsed there too
-(`read_upload`): libhdf5 and pyarrow are native parsers of untrusted bytes, and a crash of theirs ends a worker
-(restarted), never the process that serves the robots.
+adaptation), writing the weights as the worker returned them. Uploaded files are read in a process of their own
+(`readers`, server/reader_pool.py).
 """
 
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import multiprocessing as mp
 import os
 import threading
-import time
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 
 from dmil_deploy.algo.dmil import LevelParams
 from dmil_deploy.data.demos import Demo
-from dmil_deploy.data.readers import read_upload
 from dmil_deploy.deploy.adaptation import adapt_validated, checked_policy
 from dmil_deploy.deploy.adaptation_report import AdaptationReport
 from dmil_deploy.deploy.bundle import Bundle, load_bundle
 from dmil_deploy.deploy.hierarchy_policy import HierarchyPolicy
 from dmil_deploy.settings import AdaptSettings
+from server.reader_pool import ReaderPool, exit_with_parent, lower_priority
 
-WORKER_NICENESS = 10  # below the server's serving threads
 _BUNDLES: dict[tuple[str, str], Bundle] = {}  # a worker's loaded bundles, by (path, the server's name for it)
 
 
 def _init_worker(server_pid: int, threads: int) -> None:
-    threading.Thread(target=_exit_with_parent, args=(server_pid,), daemon=True).start()
+    threading.Thread(target=exit_with_parent, args=(server_pid,), daemon=True).start()
     os.environ["OMP_NUM_THREADS"] = str(threads)
     import torch
 
     torch.set_num_threads(threads)
-    with contextlib.suppress(OSError):  # not permitted here: adapt at the same priority
-        os.nice(WORKER_NICENESS)
-
-
-def _exit_with_parent(parent: int) -> None:
-    """A worker outlives no server: killed (kill -9) or gone, its worker exits within a second."""
-    while os.getppid() == parent:
-        time.sleep(1.0)
-    os._exit(0)
+    lower_priority()
 
 
 def _adapt_in_worker(path: str, name: str, demos: list[Demo], settings: dict, clipped: int) -> tuple[bytes, dict]:
@@ -70,11 +58,11 @@ def _ping() -> int:
 
 class AdaptationPool:
     """Worker processes for adaptations (`workers` at a time; the others wait their turn), `threads` torch threads
-    each (the server's --adapt-threads)."""
+    each (the server's --adapt-threads); and the process that reads uploads (`readers`)."""
 
     def __init__(self, workers: int = 1, threads: int = 1) -> None:
         self.workers, self.threads = max(1, workers), max(1, threads)
-        self.pool = self._start()
+        self.pool, self.readers = self._start(), ReaderPool()
 
     def _start(self) -> ProcessPoolExecutor:
         context = mp.get_context("spawn")
@@ -103,11 +91,6 @@ class AdaptationPool:
         )
         return policy, raw
 
-    async def read_upload(self, data: bytes, filename: str, slots: list[tuple[str, int]], budget: int) -> list[Demo]:
-        """`dmil_deploy.data.readers.read_upload` in a worker; its InputError comes back as it is, and a worker
-        that died reading (a native crash) raises BrokenProcessPool."""
-        return await self._in_worker(read_upload, data, filename, slots, budget)
-
     async def _in_worker(self, fn, *args):
         pool = self.pool
         try:
@@ -119,6 +102,7 @@ class AdaptationPool:
             raise
 
     def close(self) -> None:
+        self.readers.close()
         processes = list(getattr(self.pool, "_processes", {}).values())  # an adaptation under way is abandoned
         for process in processes:
             process.terminate()

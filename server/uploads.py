@@ -1,15 +1,13 @@
 """Demonstrations from a request: JSON, or an uploaded file (.npz, robomimic .hdf5, LeRobot .parquet) read by the
-format's one reader (dmil_deploy/data/readers/, which `dmil import` uses too) in an adaptation worker process; and
+format's one reader (dmil_deploy/data/readers/, which `dmil import` uses too) in a process of its own; and
 POST /adapt's two body forms, parsed into (robot, model, demos, settings).
 
 Every failure is a ServerError with a 4xx status and a specific code (the readers' InputError, naming the file),
-except a worker that died reading (500 adaptation_failed); nothing a reader allocates exceeds the body limit.
+except a reader that died or hung on the file (500 adaptation_failed); a reader allocates within the body limit.
 """
 
 from __future__ import annotations
 
-import logging
-from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
 from fastapi import Request
@@ -23,7 +21,6 @@ from server.bodies import AdaptBody, DemoBody, adapt_settings, parse_multipart, 
 from server.errors import ServerError, bad
 from server.registry import Registry
 
-log = logging.getLogger("dmil.server")
 UPLOAD_STATUS = {"too_large": 413, "unsupported_media_type": 415}  # a reader's InputError code -> the status
 
 
@@ -48,20 +45,15 @@ def _demo(obs: Any, act: Any, where: str) -> Demo:
 async def demos_from_upload(
     request: Request, reg: Registry, robot_id: str, model: str | None, upload: UploadFile, limit: int
 ) -> list[Demo]:
-    """An uploaded file's demonstrations, read in an adaptation worker by its format's reader (picked by the file
-    name's extension), within `limit` bytes unpacked; an .hdf5 or .parquet holds the model's slots by name."""
+    """An uploaded file's demonstrations, read by its format's reader (picked by the file name's extension) in the
+    reader process (server/reader_pool.py), within `limit` bytes unpacked; an .hdf5 or .parquet holds the model's
+    slots by name."""
     filename = upload.filename or ""
     try:
         slots = [] if upload_format(filename) == "npz" else model_slots(reg, robot_id, model)
-        return await request.app.state.adaptations.read_upload(await upload.read(), filename, slots, limit)
+        return await request.app.state.adaptations.readers.read(await upload.read(), filename, slots, limit)
     except InputError as err:
         raise upload_error(err) from err
-    except BrokenProcessPool:
-        log.error("the adaptation worker ended while reading upload %r (restarted)", filename[:80])
-        raise ServerError(
-            500, "adaptation_failed",
-            f"{filename!r:.80}: the worker reading it ended (a crash of the file's parser); nothing changed",
-        ) from None  # fmt: skip
 
 
 def model_slots(reg: Registry, robot_id: str, model: str | None) -> list[tuple[str, int]]:

@@ -78,7 +78,9 @@ def read_file(path: Path, obs_keys: list[str], filter_key: str | None, control_r
 
     quiet = None if progress is None else not progress  # None: a bar only on a terminal
     bar = lambda names: tqdm(names, desc=f"{path.name} demos", unit="demo", disable=quiet)  # noqa: E731
-    read = read_robomimic(path, obs_keys, str(path), filter_key=filter_key, named_by="--obs-keys", each=bar)
+    read = read_robomimic(
+        path, obs_keys, str(path), filter_key=filter_key, named_by="--obs-keys", each=bar, env_args=True
+    )
     rate = control_rate_hz or read.env_args.get("env_kwargs", {}).get("control_freq")
     if not isinstance(rate, int | float) or rate <= 0:
         raise ValueError(

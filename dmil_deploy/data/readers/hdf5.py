@@ -27,7 +27,7 @@ LAYOUT = "robomimic layout: data/<demo>/actions, data/<demo>/obs/<key>"
 class RobomimicFile:
     demos: list[Demo]
     names: list[str]  # data/<name> of each demo, in order
-    env_args: dict  # data.attrs["env_args"], {} without it
+    env_args: dict  # data.attrs["env_args"] when asked for, else (or without it) {}
     dims: dict[str, int]  # each obs key's values per step
 
 
@@ -50,11 +50,13 @@ def read_robomimic(
     dims: dict[str, int] | None = None,
     named_by: str = "the obs keys asked for",
     each: Callable[[list[str]], Iterable[str]] = iter,
+    env_args: bool = False,
 ) -> RobomimicFile:
     """The demos of a robomimic file (bytes or a path). `dims`: each key's values per step that the caller needs
     (checked key by key: bad_size); else every demo must share the first one's. `named_by`: who asked for the keys
-    (`--obs-keys`, `the model's obs_keys`), for the messages; `each` wraps the demo names read (a progress bar).
-    Raises InputError naming `where`."""
+    (`--obs-keys`, `the model's obs_keys`), for the messages; `each` wraps the demo names read (a progress bar);
+    `env_args`: read data.attrs["env_args"] too (attributes are read only when asked for: a corrupt attribute
+    message can loop libhdf5 forever). Raises InputError naming `where`."""
     try:
         import h5py
     except ImportError as err:
@@ -69,7 +71,7 @@ def read_robomimic(
             names = _demo_names(cx, f, data, filter_key)
             wanted = dict(dims or {})
             demos = [_demo(cx, data, name, obs_keys, wanted) for name in each(names)]
-            return RobomimicFile(demos, names, _env_args(cx, data), wanted)
+            return RobomimicFile(demos, names, _env_args(cx, data) if env_args else {}, wanted)
 
 
 def _demo_names(cx: _Context, f, data, filter_key: str | None) -> list[str]:
