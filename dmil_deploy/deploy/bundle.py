@@ -262,6 +262,11 @@ def reexport_bundle(
     spec["obs_limits"] = obs_limits_of(spec["obs_bounds"], bundle.normalizer, margin, emb)
     if emb is not None:  # what the embodiment says of the channels: their kinds and what an absolute one holds at
         spec["obs_kinds"], spec["channels"] = dict(emb.obs_kinds), emb.channels()
+        # and of the slots: their frames and the action model, which the server's demonstration generation reads
+        spec["obs_keys"] = emb.spec_obs_keys()
+        spec.pop("action_model", None)
+        if emb.action_model is not None:
+            spec["action_model"] = emb.action_model.to_dict()
     spec["name"] = name or spec["name"]
     if schedule:
         unknown = sorted(set(schedule) - {"steps", "lr", "chosen_on"})

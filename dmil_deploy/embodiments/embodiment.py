@@ -10,6 +10,8 @@ from typing import Any
 
 import numpy as np
 
+from dmil_deploy.embodiments.frames import ActionModel, check_frames
+
 FILE_FORMAT = "dmil-embodiment/1"
 MIN_STD = 1e-3  # the normaliser's least std (data/demos.py) where an embodiment sets no floor
 
@@ -86,6 +88,12 @@ class Embodiment:
     action_readings: tuple[int | None, ...] = ()
     # Per action channel: its declared physical (low, high), else None (the data's range, widened, is used).
     action_limits: tuple[tuple[float, float] | None, ...] = ()
+    # What demonstration generation needs (frames.py): each position slot's frame ("hand", "object:1", "goal", ...),
+    # the slots holding the previous step's value of their frame, and what the action channels do to the hand.
+    # None of them: no generation for this robot.
+    obs_frames: tuple[tuple[str, str], ...] = ()
+    obs_previous: tuple[str, ...] = ()
+    action_model: ActionModel | None = None
 
     def __post_init__(self) -> None:
         slots = {key for key, _ in self.obs_keys}
@@ -99,6 +107,14 @@ class Embodiment:
         if bad:
             raise ValueError(f"embodiment {self.name}: unknown slot kinds {bad}; known: {sorted(SLOT_KINDS)}")
         self._check_actions()
+        check_frames(self)
+
+    @property
+    def generates(self) -> bool:
+        """Whether demonstrations can be generated for this robot: it declares an action model and the hand's slot."""
+        return self.action_model is not None and any(
+            frame == "hand" and key not in self.obs_previous for key, frame in self.obs_frames
+        )
 
     def _check_actions(self) -> None:
         """Fill the per-channel defaults and refuse kinds that disagree with the gripper channels or lack a reading."""
@@ -204,12 +220,21 @@ class Embodiment:
             "channels": self.channels(),
             "hold_action": list(self.hold_action),
             "obs_kinds": dict(self.obs_kinds),
+            **({"action_model": self.action_model.to_dict()} if self.action_model else {}),
         }
 
     def spec_obs_keys(self) -> list[dict[str, Any]]:
-        """The spec's `obs_keys`: each slot's key and dim, and its `source_key` where a file names it otherwise."""
-        sources = dict(self.obs_source_keys)
-        return [{"key": k, "dim": n, **({"source_key": sources[k]} if k in sources else {})} for k, n in self.obs_keys]
+        """The spec's `obs_keys`: each slot's key and dim, its `source_key` where a file names it otherwise, and its
+        `frame` (and `previous`) where it has one: what the server's demonstration generation reads."""
+        sources, frames = dict(self.obs_source_keys), dict(self.obs_frames)
+        out = []
+        for key, dim in self.obs_keys:
+            slot: dict[str, Any] = {"key": key, "dim": dim}
+            slot |= {"source_key": sources[key]} if key in sources else {}
+            slot |= {"frame": frames[key]} if key in frames else {}
+            slot |= {"previous": True} if key in self.obs_previous else {}
+            out.append(slot)
+        return out
 
     def channels(self) -> dict[str, Any]:
         """The spec's `channels`: motion and gripper channel indices, each channel's kind, and the observation
@@ -246,12 +271,13 @@ class Embodiment:
     def to_file_dict(self) -> dict[str, Any]:
         """The embodiment file's content (`dmil-embodiment/1`)."""
         floor, kinds, margins = dict(self.obs_std_floor), dict(self.obs_kinds), dict(self.obs_least_margin)
-        sources = dict(self.obs_source_keys)
+        sources, frames = dict(self.obs_source_keys), dict(self.obs_frames)
         slots = []
         for key, dim in self.obs_keys:
             slot: dict[str, Any] = {"key": key, "dim": dim}
             extras = (("kind", kinds), ("least_std", floor), ("least_margin", margins), ("source_key", sources))
-            slot |= {field: values[key] for field, values in extras if key in values}
+            slot |= {field: values[key] for field, values in (*extras, ("frame", frames)) if key in values}
+            slot |= {"previous": True} if key in self.obs_previous else {}
             slots.append(slot)
         out = {"format": FILE_FORMAT, "name": self.name, "version": self.version, "about": self.about}
         return out | {
@@ -259,6 +285,7 @@ class Embodiment:
             "actions": self.action_entries(),
             "gripper_channels": list(self.gripper_channels),
             "hold_action": self.file_hold_action(),
+            **({"action_model": self.action_model.to_dict()} if self.action_model else {}),
         }
 
     def file_hold_action(self) -> list[float | None]:
@@ -274,7 +301,8 @@ class Embodiment:
         listed = json.dumps(actions) if all(isinstance(a, str) for a in actions) else (
             "[\n" + ",\n".join(f"    {json.dumps(a)}" for a in actions) + "\n  ]")  # fmt: skip
         tail = f',\n  "actions": {listed}'
-        tail += "".join(f',\n  "{k}": {json.dumps(data[k])}' for k in ("gripper_channels", "hold_action"))
+        rest = [k for k in data if k not in ("format", "name", "version", "about")]  # the hold, the action model
+        tail += "".join(f',\n  "{k}": {json.dumps(data[k])}' for k in rest)
         path = Path(path)
         path.write_text(f'{head},\n  "observation": [\n{slots}\n  ]{tail}\n}}\n')
         return path

@@ -9,11 +9,14 @@ from pathlib import Path
 from typing import Any
 
 from dmil_deploy.embodiments.embodiment import ACTION_KINDS, FILE_FORMAT, SLOT_KINDS, Embodiment, dimension_names
+from dmil_deploy.embodiments.frames import action_model_from, frame_parts
 
 NAME = re.compile(r"[a-z0-9][a-z0-9._-]{0,63}", re.ASCII)
-SLOT_FIELDS = {"key", "dim", "kind", "least_std", "least_margin", "source_key", "about"}
+SLOT_FIELDS = {"key", "dim", "kind", "least_std", "least_margin", "source_key", "frame", "previous", "about"}
 ACTION_FIELDS = {"name", "kind", "reading", "low", "high", "about"}
-FILE_FIELDS = {"format", "name", "version", "about", "observation", "actions", "gripper_channels", "hold_action"}
+FILE_FIELDS = {
+    "format", "name", "version", "about", "observation", "actions", "gripper_channels", "hold_action", "action_model",
+}  # fmt: skip
 
 
 class EmbodimentFileError(ValueError):
@@ -41,7 +44,8 @@ def embodiment_from_dict(data: Any, where: str = "the embodiment") -> Embodiment
     slots = data.get("observation")
     if not isinstance(slots, list) or not slots:
         raise fail('\'observation\' must be a non-empty list of slots {"key": ..., "dim": ...} in order')
-    obs_keys, extras = [], {"kind": [], "least_std": [], "least_margin": [], "source_key": []}
+    obs_keys, extras = [], {"kind": [], "least_std": [], "least_margin": [], "source_key": [], "frame": []}
+    previous = []
     for i, slot in enumerate(slots):
         key, dim = _slot(slot, i, fail)
         if key in dict(obs_keys):
@@ -50,10 +54,22 @@ def embodiment_from_dict(data: Any, where: str = "the embodiment") -> Embodiment
         for field in extras:
             if field in slot:
                 extras[field].append((key, _slot_extra(slot[field], field, key, fail)))
+        if _previous(slot, key, fail):
+            previous.append(key)
     actions = _actions(data, obs_keys, fail)
+    model = data.get("action_model")
+    if model is not None:
+        model = action_model_from(model, len(actions["act_names"]), fail)
     about = data.get("about", "")
     if not isinstance(about, str):
         raise fail("'about' must be text")
+    try:
+        return _embodiment(name, version, about, obs_keys, extras, actions, previous, model)
+    except ValueError as err:  # what the record itself checks (frames that generation could not use)
+        raise fail(str(err).removeprefix(f"embodiment {name}: ")) from None
+
+
+def _embodiment(name, version, about, obs_keys, extras, actions, previous, model) -> Embodiment:
     return Embodiment(
         name=name,
         obs_keys=tuple(obs_keys),
@@ -64,6 +80,9 @@ def embodiment_from_dict(data: Any, where: str = "the embodiment") -> Embodiment
         obs_least_margin=tuple(extras["least_margin"]),
         obs_source_keys=tuple(extras["source_key"]),
         about=about,
+        obs_frames=tuple(extras["frame"]),
+        obs_previous=tuple(previous),
+        action_model=model,
     )
 
 
@@ -81,7 +100,23 @@ def _slot(slot: Any, i: int, fail) -> tuple[str, int]:
     return key, dim
 
 
+def _previous(slot: dict, key: str, fail) -> bool:
+    """A slot's `previous` flag: it holds its frame's value at the step before (true), else absent or false."""
+    value = slot.get("previous", False)
+    if not isinstance(value, bool):
+        raise fail(f"observation slot {key!r}: 'previous' must be true or false")
+    if value and "frame" not in slot:
+        raise fail(f"observation slot {key!r}: 'previous' needs the slot's 'frame' (the frame it held a step before)")
+    return value
+
+
 def _slot_extra(value: Any, field: str, key: str, fail) -> Any:
+    if field == "frame":
+        try:
+            frame_parts(value if isinstance(value, str) else "")
+        except ValueError as err:
+            raise fail(f"observation slot {key!r}: {err}") from None
+        return value
     if field == "source_key":
         if not isinstance(value, str) or not value or not value.isprintable():
             raise fail(f"observation slot {key!r}: 'source_key' must be a non-empty name (a file's obs/<name>)")
