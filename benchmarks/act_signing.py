@@ -3,23 +3,25 @@
 Three measurements, each alternating signed and unsigned so that the machine's load falls on both alike:
 
 1. **Pieces, warm**: each piece of the act path's protocol work in a tight loop (`--rounds` rounds; in each round
-   the signed piece, then the unsigned one, each timed on its own):
-   - `client query`: the query's attachment as `ActClient._attachment` builds it (signed: `query_mac`, then
-     `query_attachment` with the nonce, the mac and the budget; unsigned: `query_attachment` with the nonce and
-     the budget);
+   the signed piece, then the unsigned one, each timed on its own; the order swapped every round):
+   - `client query`: the query's attachment, by the `ActClient`'s own `_attachment` (signed: the query's mac,
+     the nonce and the budget; unsigned: the nonce and the budget);
    - `server parse+verify`: `parse_attachment` of that attachment and, signed, the `verify` that a server in the
      protected reads mode (`--reads robots`) runs (`ZenohServer._check_reader`); an open server only parses;
    - `server reply`: `act_reply_mac` and `reply_attachment`, as `ZenohServer._on_act` builds every reply (it
      signs every reply, for both clients: the two rows are the same work);
-   - `client reply`: `parse_attachment` of the reply's attachment and, signed, the `verify` of `ActClient._signed`.
+   - `client reply`: `parse_attachment` of the reply's attachment and the `ActClient`'s own `_signed` (signed:
+     the reply's mac checked; unsigned: nothing to check).
 2. **Pieces, paced**: the same pieces, one round per 10 ms tick (as a robot at 100 Hz runs them: caches cool down
    between ticks), signed and unsigned alternating tick by tick.
-3. **Round trip**: a real `dmil-server` on 127.0.0.1 (cpu preset size, initialised weights), two real `ActClient`s
-   of one robot in one Zenoh session, one with the robot's reply key (what a robot runs) and one `unsigned=True`,
-   alternating query by query at 100 Hz (`--seconds`). The server's own time per reply (`compute_us`, which it
-   measures from the query's arrival to just before the reply, the reply's mac included) is reported beside it.
+3. **Round trip**: a real `dmil-server` on 127.0.0.1 (cpu preset size, initialised weights), the same two
+   `ActClient`s of one robot in one Zenoh session, one with the robot's reply key (what a robot runs) and one
+   `unsigned=True`, alternating query by query at 100 Hz (`--seconds`). The server's own time per reply
+   (`compute_us`: from the query's arrival to just before the reply, the reply's mac included) is reported beside
+   it.
 
     python benchmarks/act_signing.py [--seconds 20] [--rounds 20000] [--paced-seconds 10]
+    python benchmarks/act_signing.py --same unsigned      # two equal clients: how far apart the method measures them
 
 Last line: one JSON object with every figure; "e2e_ratio_p50" / "e2e_ratio_p99" are the signed client's round
 trip over the unsigned one's.
@@ -29,7 +31,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import secrets
 import tempfile
 import time
 import warnings
@@ -37,67 +38,50 @@ from pathlib import Path
 
 import numpy as np
 
-from dmil_deploy.protocol import (
-    act_reply_mac,
-    new_reply_key,
-    parse_attachment,
-    query_attachment,
-    query_mac,
-    reply_attachment,
-    verify,
-)
+from dmil_deploy.protocol import act_reply_mac, parse_attachment, reply_attachment, verify
 
 OBS_DIM, ACT_DIM, PERIOD = 39, 4, 0.010
 PIECES = ("client query", "server parse+verify", "server reply", "client reply")
 
 
-def pieces(key: str | None, robot_id: str, nonce: str, seq: int, obs: bytes, action: bytes, budget_us: float):
-    """One act's protocol work, piece by piece, as the client and the server do it; yields (piece, ns)."""
-    clock = time.perf_counter_ns
+def pieces(client, key: str, seq: int, obs: bytes, action: bytes) -> tuple[int, int, int, int]:
+    """One act's protocol work, piece by piece (ns each): the client's through `client`'s own methods, the server's
+    through the protocol functions `ZenohServer._check_reader` and `_on_act` call, with the robot's reply `key`."""
+    clock, robot_id, signed = time.perf_counter_ns, client.robot_id, client.reply_key is not None
     t = clock()
-    if key is None:
-        query = query_attachment(seq, nonce, budget_us=budget_us)
-    else:
-        query = query_attachment(seq, nonce, query_mac(key, "act-query", robot_id, nonce, seq, obs), budget_us)
+    query = client._attachment("act-query", seq, obs, client.timeout * 1e6)
     t1 = clock()
     meta = parse_attachment(query)
-    if key is not None and not verify(meta.get("mac"), key, "act-query", robot_id, nonce, meta.get("seq"), obs):
+    if signed and not verify(meta.get("mac"), key, "act-query", robot_id, meta.get("nonce"), meta.get("seq"), obs):
         raise RuntimeError("the query's mac does not verify")
     t2 = clock()
-    server_key = key or SERVER_KEY  # the server signs every reply with the robot's key, signed client or not
-    mac = act_reply_mac(server_key, robot_id, meta.get("nonce"), meta.get("seq"), 3, 1, False, action)
+    mac = act_reply_mac(key, robot_id, meta.get("nonce"), meta.get("seq"), 3, 1, False, action)
     reply = reply_attachment(meta.get("seq"), 3, 1, 123.4, False, mac)
     t3 = clock()
     got = parse_attachment(reply)
-    if key is not None:
-        signed = (nonce, seq, got.get("version"), got.get("skill"), got.get("stopped"), action)
-        if not verify(got.get("mac"), key, "act-reply", robot_id, *signed):
-            raise RuntimeError("the reply's mac does not verify")
+    if not client._signed(got, "act-reply", seq, got.get("version"), got.get("skill"), got.get("stopped"), action):
+        raise RuntimeError("the reply's mac does not verify")
     t4 = clock()
     return t1 - t, t2 - t1, t3 - t2, t4 - t3
 
 
-SERVER_KEY = new_reply_key()
-
-
-def profile_pieces(rounds: int, pace: float | None) -> dict:
+def profile_pieces(clients: dict, key: str, rounds: int, pace: float | None) -> dict:
     """Per piece, signed and unsigned: p50 and p99 in microseconds over `rounds` rounds (`pace`: one round per
-    `pace` seconds, alternating signed and unsigned round by round; None: back to back, both in every round)."""
-    key, robot_id, nonce = new_reply_key(), "cpu0", secrets.token_hex(8)
+    `pace` seconds, alternating signed and unsigned round by round; None: back to back, both in every round, the
+    order swapped every round)."""
     rng = np.random.default_rng(0)
     obs = rng.standard_normal((256, OBS_DIM)).astype("<f4")
     actions = rng.uniform(-1, 1, (256, ACT_DIM)).astype("<f4")
-    times = {"signed": [], "unsigned": []}
+    times: dict[str, list] = {"signed": [], "unsigned": []}
     next_t = time.perf_counter()
     for r in range(rounds):
-        args = (robot_id, nonce, r + 1, obs[r % 256].tobytes(), actions[r % 256].tobytes(), 10000.0)
+        args = (key, 10**6 + r, obs[r % 256].tobytes(), actions[r % 256].tobytes())
         if pace is None:
-            order = ("signed", "unsigned") if r % 2 == 0 else ("unsigned", "signed")
-            for name in order:
-                times[name].append(pieces(key if name == "signed" else None, *args))
+            for name in ("signed", "unsigned") if r % 2 == 0 else ("unsigned", "signed"):
+                times[name].append(pieces(clients[name], *args))
         else:
             name = "signed" if r % 2 == 0 else "unsigned"
-            times[name].append(pieces(key if name == "signed" else None, *args))
+            times[name].append(pieces(clients[name], *args))
             next_t += pace
             time.sleep(max(0.0, next_t - time.perf_counter()))
     out: dict = {}
@@ -112,66 +96,77 @@ def profile_pieces(rounds: int, pace: float | None) -> dict:
     return out
 
 
-def round_trip(seconds: float, kinds: tuple[str, str] = ("signed", "unsigned")) -> dict:
-    """A real dmil-server and two ActClients of one robot (by default one signed, one unsigned; `kinds` may name
-    the same kind twice, a check of the comparison itself) alternating query by query at 100 Hz; figures keyed by
-    "signed" and "unsigned" (the first and second client)."""
-    from dmil_deploy.algo.config import make_config
-    from dmil_deploy.client import ActClient, open_session
-    from dmil_deploy.deploy.bundle import initialised_bundle
-    from dmil_deploy.embodiments import SAWYER_METAWORLD
-    from server.launch import ServerProcess
+class Served:
+    """While inside: a real dmil-server on 127.0.0.1 (cpu preset size, initialised weights) serving robot "cpu0",
+    and two ActClients of it in one Zenoh session, `clients["signed"]` and `clients["unsigned"]` (by default the
+    first with the robot's reply key, the second `unsigned=True`; `kinds` may name one kind twice)."""
 
+    def __init__(self, kinds: tuple[str, str] = ("signed", "unsigned")) -> None:
+        self.kinds = kinds
+
+    def __enter__(self) -> Served:
+        from dmil_deploy.algo.config import make_config
+        from dmil_deploy.client import ActClient, open_session
+        from dmil_deploy.deploy.bundle import initialised_bundle
+        from dmil_deploy.embodiments import SAWYER_METAWORLD
+        from server.launch import ServerProcess
+
+        self.tmp = tempfile.TemporaryDirectory()
+        tmp = Path(self.tmp.name)
+        bundle = initialised_bundle(tmp / "cpu", make_config("cpu"), SAWYER_METAWORLD)
+        self.server = ServerProcess([f"cpu={bundle}"], tmp / "state", token=None, extra=["--insecure"]).wait_ready()
+        self.key = self.server.client.register("cpu0", "cpu")["reply_key"]
+        self.session = open_session([self.server.zenoh_endpoint], mode="peer")
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # neither client may warn: the unsigned one says it is meant
+            self.clients = {
+                name: ActClient(self.session, "cpu0", reply_key=self.key, spec_timeout=10.0)
+                if kind == "signed"
+                else ActClient(self.session, "cpu0", unsigned=True, spec_timeout=10.0)
+                for name, kind in zip(("signed", "unsigned"), self.kinds, strict=True)
+            }
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for client in self.clients.values():
+            client.close()
+        self.session.close()
+        self.server.stop()
+        self.tmp.cleanup()
+
+
+def round_trip(clients: dict, seconds: float) -> dict:
+    """The two clients' `act` alternating query by query at 100 Hz for `seconds` (after 20 uncounted each)."""
     rng = np.random.default_rng(0)
     states = rng.standard_normal((1000, OBS_DIM)).astype(np.float32)
-    with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
-        bundle = initialised_bundle(tmp / "cpu", make_config("cpu"), SAWYER_METAWORLD)
-        server = ServerProcess([f"cpu={bundle}"], tmp / "state", token=None, extra=["--insecure"]).wait_ready()
-        try:
-            key = server.client.register("cpu0", "cpu")["reply_key"]
-            session = open_session([server.zenoh_endpoint], mode="peer")
-            with warnings.catch_warnings():
-                warnings.simplefilter("error")  # neither client may warn: the unsigned one says so
-                clients = {
-                    name: ActClient(session, "cpu0", reply_key=key, spec_timeout=10.0)
-                    if kind == "signed"
-                    else ActClient(session, "cpu0", unsigned=True, spec_timeout=10.0)
-                    for name, kind in zip(("signed", "unsigned"), kinds, strict=True)
-                }
-            for client in clients.values():  # warm-up, not counted
-                for i in range(20):
-                    client.act(states[i])
-                client.stats.latencies_us.clear()
-            compute = {name: [] for name in clients}
-            misses = {name: 0 for name in clients}
-            sent = {name: 0 for name in clients}
-            next_t, end, tick = time.perf_counter(), time.perf_counter() + seconds, 0
-            while next_t < end:
-                name = "signed" if tick % 2 == 0 else "unsigned"
-                result = clients[name].act(states[tick % len(states)])
-                sent[name] += 1
-                if result.fresh:
-                    compute[name].append(result.compute_us)
-                else:
-                    misses[name] += 1
-                tick += 1
-                next_t += PERIOD
-                time.sleep(max(0.0, next_t - time.perf_counter()))
-            out = {}
-            for name, client in clients.items():
-                lat = np.array(client.stats.latencies_us or [np.nan])
-                out[name] = {
-                    "p50_us": float(np.percentile(lat, 50)), "p99_us": float(np.percentile(lat, 99)),
-                    "max_us": float(np.max(lat)), "misses": misses[name], "queries": sent[name],
-                    "forged": client.stats.forged,
-                    "server_compute_p50_us": float(np.percentile(compute[name] or [np.nan], 50)),
-                    "server_compute_p99_us": float(np.percentile(compute[name] or [np.nan], 99)),
-                }  # fmt: skip
-                client.close()
-            session.close()
-        finally:
-            server.stop()
+    for client in clients.values():
+        for i in range(20):
+            client.act(states[i])
+        client.stats.latencies_us.clear()
+        client.stats.forged = 0
+    compute: dict[str, list] = {name: [] for name in clients}
+    misses, sent = dict.fromkeys(clients, 0), dict.fromkeys(clients, 0)
+    next_t, end, tick = time.perf_counter(), time.perf_counter() + seconds, 0
+    while next_t < end:
+        name = "signed" if tick % 2 == 0 else "unsigned"
+        result = clients[name].act(states[tick % len(states)])
+        sent[name] += 1
+        if result.fresh:
+            compute[name].append(result.compute_us)
+        else:
+            misses[name] += 1
+        tick += 1
+        next_t += PERIOD
+        time.sleep(max(0.0, next_t - time.perf_counter()))
+    out = {}
+    for name, client in clients.items():
+        lat = np.array(client.stats.latencies_us or [np.nan])
+        out[name] = {
+            "p50_us": float(np.percentile(lat, 50)), "p99_us": float(np.percentile(lat, 99)),
+            "max_us": float(np.max(lat)), "misses": misses[name], "queries": sent[name], "forged": client.stats.forged,
+            "server_compute_p50_us": float(np.percentile(compute[name] or [np.nan], 50)),
+            "server_compute_p99_us": float(np.percentile(compute[name] or [np.nan], 99)),
+        }  # fmt: skip
     return out
 
 
@@ -197,7 +192,8 @@ def main() -> None:
     )  # fmt: skip
     args = parser.parse_args()
     if args.same:
-        e2e = round_trip(args.seconds, (args.same, args.same))
+        with Served((args.same, args.same)) as served:
+            e2e = round_trip(served.clients, args.seconds)
         a, b = e2e["signed"], e2e["unsigned"]
         ratio = a["p50_us"] / b["p50_us"]
         print(f"two {args.same} clients: p50 {a['p50_us']:.0f} / {b['p50_us']:.0f} us ({ratio:.3f}x), "
@@ -205,11 +201,12 @@ def main() -> None:
         print(json.dumps({"same": args.same, "e2e": e2e}))
         return
     out: dict = {"seconds": args.seconds, "rounds": args.rounds, "paced_seconds": args.paced_seconds}
-    out["warm"] = profile_pieces(args.rounds, None)
-    show_pieces(f"pieces, warm ({args.rounds} rounds back to back)", out["warm"])
-    out["paced"] = profile_pieces(int(args.paced_seconds / PERIOD), PERIOD)
-    show_pieces(f"pieces, paced (one round per {PERIOD * 1e3:g} ms, alternating)", out["paced"])
-    out["e2e"] = e2e = round_trip(args.seconds)
+    with Served() as served:
+        out["warm"] = profile_pieces(served.clients, served.key, args.rounds, None)
+        show_pieces(f"pieces, warm ({args.rounds} rounds back to back)", out["warm"])
+        out["paced"] = profile_pieces(served.clients, served.key, int(args.paced_seconds / PERIOD), PERIOD)
+        show_pieces(f"pieces, paced (one round per {PERIOD * 1e3:g} ms, alternating)", out["paced"])
+        out["e2e"] = e2e = round_trip(served.clients, args.seconds)
     print(f"\nround trip through dmil-server on 127.0.0.1, ActClient, alternating at {1 / PERIOD:g} Hz:")
     for name in ("signed", "unsigned"):
         r = e2e[name]

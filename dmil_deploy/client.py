@@ -29,6 +29,7 @@ import numpy as np
 from dmil_deploy.protocol import (
     DEFAULT_ENDPOINT,
     PREFIX,
+    Signer,
     act_key,
     decode_floats,
     encode_floats,
@@ -36,9 +37,7 @@ from dmil_deploy.protocol import (
     hold_action,
     parse_attachment,
     query_attachment,
-    query_mac,
     spec_key,
-    verify,
     zenoh_config,
 )
 
@@ -148,6 +147,8 @@ class ActClient:
 
         self.session, self.robot_id, self.reply_key = session, robot_id, reply_key
         self.nonce = secrets.token_hex(8)  # binds the server's signed replies to this client's queries
+        self._signing: tuple = (None, None)  # the (reply key, nonce) of self._signers
+        self._signers: dict[str, Signer] = {}
         self.stats = ActStats()
         deadline = time.monotonic() + spec_timeout
         self.spec = spec or self.fetch_spec(spec_timeout)
@@ -164,15 +165,24 @@ class ActClient:
         self.last_action: np.ndarray | None = None  # what the robot last applied: fresh, or a hold
         self.seq = 0
 
+    def _signer(self, kind: str) -> Signer:
+        """The `Signer` of this client's messages of `kind` (the robot and the nonce absorbed once), made on first use
+        and again whenever the reply key or the nonce has been changed."""
+        if self._signing != (self.reply_key, self.nonce):
+            self._signing, self._signers = (self.reply_key, self.nonce), {}
+        found = self._signers.get(kind)
+        if found is None:
+            found = self._signers[kind] = Signer(self.reply_key, kind, self.robot_id, self.nonce)
+        return found
+
     def _attachment(self, kind: str, seq: int, payload: bytes, budget_us: float | None = None) -> bytes:
         if self.reply_key is None:
             return query_attachment(seq, self.nonce, budget_us=budget_us)
-        mac = query_mac(self.reply_key, kind, self.robot_id, self.nonce, seq, payload)
-        return query_attachment(seq, self.nonce, mac, budget_us)
+        return query_attachment(seq, self.nonce, self._signer(kind).mac(seq, payload), budget_us)
 
     def _signed(self, meta: dict, kind: str, *parts) -> bool:
         """Whether a reply is the server's (always, without a reply key); counts one that is not."""
-        if self.reply_key is None or verify(meta.get("mac"), self.reply_key, kind, self.robot_id, self.nonce, *parts):
+        if self.reply_key is None or self._signer(kind).verify(meta.get("mac"), *parts):
             return True
         self.stats.forged += 1
         return False

@@ -74,11 +74,25 @@ def query_attachment(
 ) -> bytes:
     """{"seq"}; from a client that holds the robot's reply key, its session `nonce` and the query's `mac`; with a
     `budget_us` (how long the client waits for this reply), also `sent_us` (its clock, now) so that the server can
-    drop the query unanswered once it has waited past the budget (`server.zenoh_io.Staleness`)."""
-    extra = {k: v for k, v in (("nonce", nonce), ("mac", mac)) if v is not None}
+    drop the query unanswered once it has waited past the budget (`server.zenoh_io.Staleness`). The JSON that
+    `json.dumps` writes, built directly because it is on every act query's path."""
+    text = b'{"seq": ' + _dumps(seq)
+    if nonce is not None:
+        text += b', "nonce": ' + _dumps(nonce)
+    if mac is not None:
+        text += b', "mac": ' + _dumps(mac)
     if budget_us is not None:
-        extra |= {"budget_us": round(budget_us, 1), "sent_us": round(time.time() * 1e6)}
-    return json.dumps({"seq": seq, **extra}).encode()
+        text += b', "budget_us": ' + _dumps(round(budget_us, 1)) + b', "sent_us": %d' % round(time.time() * 1e6)
+    return text + b"}"
+
+
+def _dumps(part: Any) -> bytes:
+    """`json.dumps(part)` as bytes (NaN and infinities as it writes them), without its cost for the usual parts."""
+    if type(part) is float:
+        return repr(part).encode() if part - part == 0.0 else json.dumps(part).encode()
+    if part is None or type(part) in (bool, int) or (type(part) is str and _PLAIN.fullmatch(part)):
+        return _json_bytes(part)
+    return json.dumps(part).encode()
 
 
 def reply_attachment(
@@ -107,7 +121,6 @@ def new_reply_key() -> str:
     return secrets.token_hex(32)
 
 
-_KEYS: dict[str | bytes, Any] = {}  # key -> its keyed HMAC-SHA256 (a server signs with a few keys, many times a second)
 _LITERALS = {True: b"true", False: b"false", None: b"null"}
 _PLAIN = re.compile(r"[A-Za-z0-9_.@/-]*")
 
@@ -123,21 +136,83 @@ def _json_bytes(part: Any) -> bytes:
     return json.dumps(part, allow_nan=False).encode()
 
 
-def sign(key: str | bytes, kind: str, robot_id: str, *parts: Any) -> str:
-    """HMAC-SHA256 (hex) of `kind`, the robot and `parts` (bytes as they are; anything else as its JSON text)."""
+def _message(parts: tuple) -> bytes:
+    """What is signed: each part (bytes as they are; anything else as its JSON text) after its length, 8 bytes
+    big-endian. ValueError for a part that is not strict JSON (NaN)."""
+    out = []
+    for part in parts:
+        data = part if isinstance(part, bytes) else _json_bytes(part)
+        out += (len(data).to_bytes(8, "big"), data)
+    return b"".join(out)
+
+
+try:  # OpenSSL's HMAC object, the one hmac.HMAC wraps: copy, update and hexdigest without a Python frame each
+    from _hashlib import hmac_new as _hmac_new
+except ImportError:  # an interpreter without OpenSSL's hashlib: hmac.HMAC, the same signatures a little slower
+    _hmac_new = None
+
+_KEYS: dict[str | bytes, Any] = {}  # key -> its keyed HMAC-SHA256 (a server signs with a few keys, often)
+_SIGNERS: dict[tuple, Signer] = {}  # (key, kind, robot, nonce) -> its Signer (bounded, as _KEYS)
+
+
+def _keyed(key: str | bytes):
+    """HMAC-SHA256 keyed once (hex or bytes), to copy: keying it per message would cost two more SHA-256 blocks."""
     keyed = _KEYS.get(key)
-    if keyed is None:  # keying once and copying the state is twice as fast as hmac.digest, which keys each time
+    if keyed is None:
+        raw = bytes.fromhex(key) if isinstance(key, str) else bytes(key)
         if len(_KEYS) >= 4096:  # bounded: keys of deleted robots do not pile up
             _KEYS.clear()
-        keyed = _KEYS[key] = hmac.new(bytes.fromhex(key) if isinstance(key, str) else key, digestmod=hashlib.sha256)
-    message = bytearray()
-    for part in (kind, robot_id, *parts):
-        data = part if isinstance(part, bytes) else _json_bytes(part)
-        message += len(data).to_bytes(8, "big")
-        message += data
-    mac = keyed.copy()
-    mac.update(message)
-    return mac.hexdigest()
+        keyed = _KEYS[key] = (
+            _hmac_new(raw, digestmod="sha256") if _hmac_new else hmac.new(raw, digestmod=hashlib.sha256)
+        )
+    return keyed
+
+
+class Signer:
+    """The signature of `kind`, the robot and the leading `parts` (a client's nonce), followed by what `mac`
+    is given: `Signer(key, kind, robot, nonce).mac(seq, payload) == sign(key, kind, robot, nonce, seq, payload)`.
+    What does not change between two messages of a client is encoded and hashed once, here: each query or reply
+    then hashes only its own parts, in one copy of the keyed state (HMAC's update is incremental: the same bytes,
+    the same signature). ValueError (from here or `mac`) for a part that is not strict JSON."""
+
+    __slots__ = ("_state",)
+
+    def __init__(self, key: str | bytes, kind: str, robot_id: str, *parts: Any) -> None:
+        self._state = _keyed(key).copy()
+        self._state.update(_message((kind, robot_id, *parts)))
+
+    def mac(self, *parts: Any) -> str:
+        state = self._state.copy()
+        state.update(_message(parts))
+        return state.hexdigest()
+
+    def verify(self, mac: Any, *parts: Any) -> bool:
+        """Whether `mac` (from an attachment: any JSON value) signs these parts, in constant time."""
+        try:
+            return isinstance(mac, str) and hmac.compare_digest(mac, self.mac(*parts))
+        except ValueError:  # a part that is not strict JSON (NaN) cannot have been signed
+            return False
+
+
+def signer(key: str | bytes, kind: str, robot_id: str, nonce: Any) -> Signer:
+    """The `Signer` of a client's messages of one kind (its nonce: any JSON value from an attachment), kept for the
+    next (a server answers a few clients many times a second). ValueError for a nonce that is not strict JSON."""
+    if type(nonce) is not str:  # a nonce of another type is an odd client's (or a forger's): not kept
+        return Signer(key, kind, robot_id, nonce)
+    at = (key, kind, robot_id, nonce)
+    found = _SIGNERS.get(at)
+    if found is None:
+        if len(_SIGNERS) >= 4096:  # bounded: a flood of nonces costs a rebuild, never memory
+            _SIGNERS.clear()
+        found = _SIGNERS[at] = Signer(key, kind, robot_id, nonce)
+    return found
+
+
+def sign(key: str | bytes, kind: str, robot_id: str, *parts: Any) -> str:
+    """HMAC-SHA256 (hex) of `kind`, the robot and `parts` (bytes as they are; anything else as its JSON text)."""
+    if parts:  # the first part is the client's nonce in every message of the protocol
+        return signer(key, kind, robot_id, parts[0]).mac(*parts[1:])
+    return Signer(key, kind, robot_id).mac()
 
 
 def verify(mac: Any, key: str | bytes, kind: str, robot_id: str, *parts: Any) -> bool:
