@@ -23,9 +23,19 @@ from fastapi.openapi.utils import get_openapi
 
 from dmil_deploy.protocol import zenoh_config
 from server.adaptation import AdaptationPool
-from server.bodies import AdaptBody, BodyDeadline, DrainUnreadBody, RegisterBody, RollbackBody
+from server.bodies import (
+    AdaptBody,
+    BodyDeadline,
+    DrainUnreadBody,
+    IndexBody,
+    LoadBody,
+    RegisterBody,
+    RollbackBody,
+    UnloadBody,
+)
 from server.metrics import Metrics
 from server.registry import Registry
+from server.repository import ModelRepository, clean_store, restore_models
 from server.routes import ROUTERS
 from server.routes.errors import add_error_handlers
 from server.service import RobotService, serve_restored
@@ -42,8 +52,9 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     """The registry restored, the Zenoh session open and the adaptation workers started for the app's life."""
     settings: ServerSettings = app.state.settings
     registry = Registry(settings.bundles, settings.state_dir, settings.keep_versions, settings.backend)
-    for warning in registry.restore():
+    for warning in [*restore_models(registry, settings.bundles), *registry.restore()]:
         log.warning(warning)
+    clean_store(registry, settings.bundles)
     cfg = zenoh_config(settings.zenoh_mode, settings.zenoh_listen, settings.zenoh_connect, settings.zenoh_config_file)
     routed = json.loads(cfg.get_json("mode")) == "client"  # read before open, which takes the config
     session = zenoh.open(cfg)
@@ -53,10 +64,14 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     pool = AdaptationPool(settings.adapt_workers, settings.adapt_threads)
     app.state.registry, app.state.zenoh, app.state.adaptations = registry, zs, pool
     app.state.service = RobotService(registry, zs, pool, metrics, settings.backend)
+    app.state.repository = ModelRepository(
+        registry, app.state.service.apply_stopped, settings.bundle_dir, settings.bundles, settings.rate_limit,
+        settings.max_body_bytes,
+    )  # fmt: skip
     failed = sum(r.failure is not None for r in registry.robots.values())
     log.info(
         "serving models %s, %d robots restored (%d set aside as failed), server id %s",
-        sorted(settings.bundles),
+        sorted(registry.models),
         len(registry.robots) - failed,
         failed,
         settings.server_id,
@@ -74,7 +89,7 @@ def openapi_document(app: FastAPI) -> dict[str, Any]:
     if app.openapi_schema is None:
         doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
         schemas = doc.setdefault("components", {}).setdefault("schemas", {})
-        for model in (AdaptBody, RegisterBody, RollbackBody):
+        for model in (AdaptBody, RegisterBody, RollbackBody, LoadBody, UnloadBody, IndexBody):
             schema = model.model_json_schema(ref_template="#/components/schemas/{model}")
             schemas.update(schema.pop("$defs", {}))
             schemas[model.__name__] = schema

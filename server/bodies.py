@@ -171,9 +171,37 @@ class Body(BaseModel):
 
 
 class RegisterBody(Body):
-    """PUT /robots/{id} (the body is optional when one model is loaded)."""
+    """PUT /robots/{id} (the body is optional when one model is loaded). `rebind`: a registered robot is served the
+    base of the bundle its model name serves now (docs/protocol.md, "Model repository")."""
 
     model: str | None = None
+    rebind: bool = False
+
+
+class LoadParameters(Body):
+    path: str | None = None  # under --bundle-dir; none given: the model's name
+
+
+class LoadBody(Body):
+    """POST /v2/repository/models/{name}/load as application/json (else the bundle as an application/x-tar body)."""
+
+    parameters: LoadParameters = LoadParameters()
+
+
+class UnloadParameters(Body):
+    force: bool = False  # stop (hold) the robots bound to it first, instead of refusing
+
+
+class UnloadBody(Body):
+    """POST /v2/repository/models/{name}/unload."""
+
+    parameters: UnloadParameters = UnloadParameters()
+
+
+class IndexBody(Body):
+    """POST /v2/repository/index: `ready`, only the models that serve."""
+
+    ready: bool = False
 
 
 class RollbackBody(Body):
@@ -214,12 +242,14 @@ class ErrorBody(BaseModel):
 
 
 ERROR_STATUSES = {
-    400: "truncated: the body is shorter than its Content-Length; bad_request: a Content-Length that is no byte count",
+    400: "truncated: the body is shorter than its Content-Length; bad_request: a Content-Length that is no byte count; "
+    "bad_bundle, bad_tar: a bundle that is refused (the detail names the file and what is wrong)",
     401: "unauthorized: missing or wrong bearer token",
-    404: "unknown_model, unknown_robot, unknown_version",
+    404: "unknown_model, unknown_robot, unknown_version, bundle_not_found",
     408: "body_timeout: the body stalled (no byte for --body-timeout-s); body_too_slow: the whole body took longer "
     "than --body-deadline-s",
-    409: "adapting, bound_to_other_model, robot_failed, version_unreadable, owned_elsewhere",
+    409: "adapting, bound_to_other_model, robot_failed, version_unreadable, owned_elsewhere, model_in_use, "
+    "model_unloaded, no_bundle_dir",
     413: "too_large: a body (declared or counted) or an upload's unpacked contents over --max-body-mb",
     415: "unsupported_media_type: neither JSON nor multipart, or an upload neither .npz, .hdf5 nor .parquet",
     422: "a body, field, robot id or demonstration that is not valid (the detail names it)",

@@ -30,6 +30,10 @@ class ServerOptions:
         "against its file's layout, as bundles of the built-in robots are (space-separated, or the flag repeated)",
         env="DMIL_EMBODIMENTS",
     )  # fmt: skip
+    bundle_dir: str | None = option(
+        None, "a directory of bundle directories that POST /v2/repository/models/NAME/load loads from (by name, or "
+        "the path given); the server then also starts with no --bundle", env="DMIL_BUNDLE_DIR",
+    )  # fmt: skip
     host: str = option("127.0.0.1", "HTTP host", env="DMIL_HOST")
     port: int = option(8000, "HTTP port", env="DMIL_PORT")
     state_dir: str = option("dmil-state", "where robots and their adapted versions persist", env="DMIL_STATE_DIR")
@@ -151,8 +155,12 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     log = logging.getLogger("dmil.server")
     token = read_token(args, log)
-    if not args.bundle:
-        raise SystemExit("dmil-server: no bundle to serve: pass --bundle PATH (or NAME=PATH), or set DMIL_BUNDLES")
+    if not args.bundle and not args.bundle_dir:
+        raise SystemExit(
+            "dmil-server: no bundle to serve: pass --bundle PATH (or NAME=PATH), or set DMIL_BUNDLES, or --bundle-dir"
+        )
+    if args.bundle_dir and not Path(args.bundle_dir).is_dir():
+        raise SystemExit(f"dmil-server: --bundle-dir {args.bundle_dir} is not a directory")
     import uvicorn
 
     from server.app import create_app
@@ -193,6 +201,7 @@ def main(argv: list[str] | None = None) -> int:
         reads=args.reads,
         server_id=args.server_id or random_server_id(),
         rate_limit=rate_limit,
+        bundle_dir=Path(args.bundle_dir) if args.bundle_dir else None,
     )
     uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level.lower())
     return 0

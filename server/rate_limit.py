@@ -42,7 +42,8 @@ class RateLimit:
 
     def __init__(self, deltas: tuple[float, ...]) -> None:
         self.deltas = deltas
-        self._per_model: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        # by spec (its id, the spec held so that the id is not reused): two bundles of one name may have two
+        self._per_spec: dict[int, tuple[dict, np.ndarray, np.ndarray, np.ndarray]] = {}
 
     def check(self, specs: dict[str, dict[str, Any]]) -> None:
         """Refuse (ValueError) a per-channel list whose length is not a loaded model's act_dim."""
@@ -65,11 +66,11 @@ class RateLimit:
         return deltas
 
     def _model(self, model: str, spec: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        cached = self._per_model.get(model)
+        cached = self._per_spec.get(id(spec))
         if cached is None:
             low, high = (np.asarray(spec["act_bounds"][k], np.float64) for k in ("low", "high"))
-            cached = self._per_model[model] = (self.channel_deltas(spec), low, high)
-        return cached
+            cached = self._per_spec[id(spec)] = (spec, self.channel_deltas(spec), low, high)
+        return cached[1:]
 
     def limit(
         self, model: str, spec: dict[str, Any], action: np.ndarray, reference: np.ndarray

@@ -3,6 +3,12 @@
     <state>/robots/<robot_id>/robot.json        model, current version, stopped, history, reply key (written
                                                 atomically, readable by the server's user only)
     <state>/robots/<robot_id>/v<N>.safetensors  the adapted hierarchy of version N (N >= 1; 0 is the base)
+    <state>/bundles/, <state>/models.json       the bundles served and which each name serves (bundle_store.py)
+
+A model is a name and a bundle (its content hash, `Bundle.digest`). `models` holds the bundle each name serves
+to new registrations and adaptations; `bundles` every bundle a robot is served by, so that a robot adapted from
+a bundle its name no longer serves keeps its policy (robot.json records the hash of its bundle, each history
+entry the hash of the bundle it was adapted from). Version 0 is the base of the bundle the robot serves.
 
 A version's weights are written and fsynced before robot.json names it, so a kill -9 at any moment leaves
 robot.json pointing at a version that is complete on disk. Only the last `keep_versions` versions are kept.
@@ -16,90 +22,32 @@ they never interleave; an operation on a robot that was deleted meanwhile is ref
 from __future__ import annotations
 
 import json
-import re
 import shutil
 import threading
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from safetensors import SafetensorError
 from safetensors.torch import load_file
 
-from dmil_deploy.deploy.bundle import Bundle, bundle_from_parts
+from dmil_deploy.deploy.bundle import Bundle, BundleError, bundle_from_parts
 from dmil_deploy.deploy.hierarchy_policy import HierarchyPolicy, meta_trained_policy
 from dmil_deploy.files import atomic_write
 from dmil_deploy.protocol import new_reply_key
 from dmil_deploy.settings import BACKENDS
+from server.bundle_store import BundleStore
 from server.errors import ServerError
-from server.live import RobotLive
+from server.robot import ROBOT_ID, Active, Robot, check_robot_id, usable
 from server.robot_json import StateError, read_json_quietly, read_robot_json
 
-ROBOT_ID = re.compile(r"[A-Za-z0-9_-]{1,64}")  # matched with fullmatch (`$` would let a final newline through)
+__all__ = ["ROBOT_ID", "Active", "Registry", "Robot", "check_robot_id", "usable"]
+
+Key = tuple[str, str]  # (model name, bundle digest): one bundle's files may be served under several names
 
 
-@dataclass
-class Active:
-    """What a robot is served by, swapped as one reference (atomic under the GIL)."""
-
-    version: int
-    policy: HierarchyPolicy
-
-
-@dataclass
-class Robot:
-    robot_id: str
-    model: str | None
-    active: Active | None  # None only for a failed robot
-    stopped: bool = False
-    adapting: bool = False
-    history: list[dict[str, Any]] = field(default_factory=list)
-    last_action: np.ndarray | None = None  # what the robot was last sent (its gripper and absolute values are held)
-    failure: str | None = None  # why a restored robot is set aside (it is then never served)
-    reply_key: str = field(default_factory=new_reply_key, repr=False)  # signs its replies (protocol.sign)
-    deleted: bool = False
-    lock: threading.Lock = field(default_factory=threading.Lock)  # the adapting claim
-    ops: threading.Lock = field(default_factory=threading.Lock)  # one lifecycle operation at a time
-    # last_action is read and replaced under it, by this robot's act replies and its stop: one robot's acts never
-    # wait on another's, and a stop's hold reference is never overwritten by a reply computed before the stop
-    act_lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
-    live: RobotLive = field(default_factory=RobotLive, repr=False)  # what the operator page shows (server/live.py)
-
-    @contextmanager
-    def adapting_claim(self) -> Iterator[None]:
-        """One adaptation of this robot at a time: a second one while the first runs is refused (409 adapting)."""
-        with self.lock:
-            if self.adapting:
-                raise ServerError(409, "adapting", f"robot {self.robot_id!r} is already adapting; one at a time")
-            self.adapting = True
-        try:
-            yield
-        finally:
-            self.adapting = False
-
-    @property
-    def state(self) -> str:
-        if self.failure is not None:
-            return "failed"
-        return "stopped" if self.stopped else ("adapting" if self.adapting else "serving")
-
-    def describe(self) -> dict[str, Any]:
-        out = {
-            "robot_id": self.robot_id,
-            "model": self.model,
-            "version": self.active.version if self.active else None,
-            "state": self.state,
-            "stopped": self.stopped,
-            "backend": self.active.policy.backend if self.active else None,
-            "history": self.history,
-        }
-        if self.failure is not None:
-            out["reason"] = self.failure
-        return out
+def key_of(bundle: Bundle) -> Key:
+    return bundle.name, bundle.digest
 
 
 class Registry:
@@ -108,9 +56,11 @@ class Registry:
     def __init__(
         self, models: dict[str, Bundle], state_dir: str | Path, keep_versions: int = 5, backend: str = "numpy"
     ) -> None:
-        self.models = models
-        self.base = {name: meta_trained_policy(b, backend) for name, b in models.items()}
-        self.state_dir = Path(state_dir)
+        self.state_dir, self.backend = Path(state_dir), backend
+        self.store = BundleStore(self.state_dir)
+        self.bundles: dict[Key, Bundle] = {}  # every bundle a robot may be served by
+        self.base: dict[Key, HierarchyPolicy] = {}  # each one's meta-trained policy (version 0)
+        self.models = {name: self.add(b) for name, b in models.items()}  # what each name serves to new robots
         self.keep_versions = max(1, keep_versions)
         self.robots: dict[str, Robot] = {}
         self.lock = threading.Lock()  # membership of `robots`
@@ -133,6 +83,11 @@ class Registry:
         """The model a request about this robot means: the one named, else the robot's own, else the only one. A
         registered robot stays bound to its model: naming another is refused (409 bound_to_other_model)."""
         robot = self.robots.get(robot_id)
+        if robot is not None and robot.model is not None and robot.model not in self.models:
+            raise ServerError(
+                409, "model_unloaded",
+                f"robot {robot_id!r} is bound to model {robot.model!r}, which was unloaded: load it again or delete it",
+            )  # fmt: skip
         if name is None and robot is not None and robot.model is not None:
             return robot.model
         resolved = self.model(name)
@@ -154,6 +109,43 @@ class Registry:
         """The robot, refusing one that was set aside at start-up."""
         return usable(self.robot(robot_id))
 
+    def add(self, bundle: Bundle) -> Bundle:
+        """Serve robots from this bundle (with its base policy); the one already held under its key, if any."""
+        key = key_of(bundle)
+        if key not in self.bundles:
+            self.base[key] = meta_trained_policy(bundle, self.backend)
+            self.bundles[key] = bundle
+        return self.bundles[key]
+
+    def bundle(self, name: str, digest: str) -> Bundle:
+        """The bundle of this name and hash, from those held or those kept in the state directory (StateError)."""
+        held = self.bundles.get((name, digest))
+        if held is not None:
+            return held
+        try:
+            return self.add(self.store.load(name, digest))
+        except BundleError as err:
+            raise StateError(f"its bundle {digest[:12]} of model {name!r} cannot be loaded: {err}") from err
+
+    def users(self, name: str) -> list[Robot]:
+        """The robots bound to this model name (any of its bundles), but those set aside."""
+        return [r for r in list(self.robots.values()) if r.model == name and r.failure is None]
+
+    def referenced(self) -> set[Key]:
+        """The bundles something serves or may serve again: a name, a robot, a version a robot keeps."""
+        keys = {key_of(b) for b in self.models.values()}
+        for r in list(self.robots.values()):
+            if r.active is not None:
+                keys.add(key_of(r.active.bundle))
+                keys |= {(r.active.bundle.name, h["bundle"]) for h in r.history if isinstance(h.get("bundle"), str)}
+        return keys
+
+    def forget_unused(self) -> None:
+        """Let go of the bundles nothing refers to any more (their files stay kept until the next start)."""
+        for key in set(self.bundles) - self.referenced():
+            self.bundles.pop(key, None)
+            self.base.pop(key, None)
+
     # -- changes
     def register(self, robot_id: str, model: str | None) -> tuple[Robot, bool]:
         """Bind a robot to a model (the binding persists). Returns (robot, created)."""
@@ -165,7 +157,7 @@ class Registry:
             name = self.model_for(robot_id, model)
             if robot is not None:
                 return robot, False
-            robot = Robot(robot_id, name, Active(0, self.base[name]))
+            robot = Robot(robot_id, name, Active(0, self.base_of(self.models[name])))
             self._dir(robot_id).mkdir(exist_ok=True)
             self._persist(robot)
             self.robots[robot_id] = robot
@@ -179,7 +171,8 @@ class Registry:
             version = max([h["version"] for h in robot.history], default=0) + 1
             atomic_write(self._dir(robot.robot_id) / f"v{version}.safetensors", lambda p: p.write_bytes(weights))
             # the backend is kept, so that a restart serves this version bit for bit as it was served
-            entry = {"version": version, "created": time.time(), "backend": policy.backend, "report": report}
+            entry = {"version": version, "created": time.time(), "backend": policy.backend, "report": report,
+                     "bundle": policy.bundle.digest}  # fmt: skip
             self._commit(robot, history=[*robot.history, entry], active=Active(version, policy))
             self._prune(robot)
         return version
@@ -195,10 +188,26 @@ class Registry:
                     f"robot {robot.robot_id!r} has no version {version} (kept: {[0, *sorted(kept)]})",
                 )
             try:
-                policy = self._policy(robot.robot_id, robot.model, version, robot.history)
+                policy = self._policy(robot.robot_id, robot.active.bundle, version, robot.history)
             except StateError as err:
                 raise ServerError(409, "version_unreadable", f"version {version} cannot be served: {err}") from err
             self._commit(robot, active=Active(version, policy))
+
+    def rebind(self, robot: Robot, name: str) -> bool:
+        """Serve the robot the base (version 0) of the bundle its model name serves now; its history is kept.
+        Returns whether that changed anything."""
+        with robot.ops:
+            self._alive(robot)
+            if robot.adapting:
+                raise ServerError(409, "adapting", f"robot {robot.robot_id!r} is adapting; try again when it is done")
+            bundle = self.models[self.model_for(robot.robot_id, name)]
+            if robot.active.bundle is bundle and robot.active.version == 0:
+                return False
+            self._commit(robot, active=Active(0, self.base_of(bundle)))
+            return True
+
+    def base_of(self, bundle: Bundle) -> HierarchyPolicy:
+        return self.base[key_of(self.add(bundle))]
 
     def set_stopped(self, robot: Robot, stopped: bool) -> None:
         with robot.ops:
@@ -245,6 +254,7 @@ class Registry:
             "robot_id": robot.robot_id,
             "model": robot.model,
             "version": robot.active.version,
+            "bundle": robot.active.bundle.digest,
             "stopped": robot.stopped,
             "history": robot.history,
             "reply_key": robot.reply_key,
@@ -267,17 +277,20 @@ class Registry:
         for v in drop:
             (self._dir(robot.robot_id) / f"v{v}.safetensors").unlink(missing_ok=True)
 
-    def _policy(self, robot_id: str, model: str, version: int, history: list[dict] | None = None) -> HierarchyPolicy:
+    def _policy(self, robot_id: str, bundle: Bundle, version: int, history: list[dict]) -> HierarchyPolicy:
         """The policy of a robot's version, checked (raises StateError saying why it cannot be served), on the
-        backend it was installed with when the history says which."""
+        backend it was installed with when the history says which: version 0 is the base of `bundle`, another
+        is adapted from the bundle its history entry names (written before hashes: `bundle`)."""
         if version == 0:
-            return self.base[model]
-        entry = next((h for h in history or [] if h.get("version") == version), {})
-        backend = entry.get("backend") if entry.get("backend") in BACKENDS else self.base[model].backend
+            return self.base_of(bundle)
+        entry = next((h for h in history if h.get("version") == version), {})
+        if isinstance(entry.get("bundle"), str):
+            bundle = self.bundle(bundle.name, entry["bundle"])
+        backend = entry.get("backend") if entry.get("backend") in BACKENDS else self.base_of(bundle).backend
         path = self._inside(self._dir(robot_id) / f"v{version}.safetensors")
         if not path.is_file():
             raise StateError(f"the weights of version {version} ({path.name}) are missing")
-        bundle = self.models[model]
+        model = bundle.name
         try:
             adapted = bundle_from_parts(bundle.spec, load_file(str(path)))
             return HierarchyPolicy(bundle, adapted.params, backend=backend)
@@ -316,9 +329,13 @@ class Registry:
         for tmp in robot_dir.glob(".*.tmp"):  # a write that a crash interrupted
             tmp.unlink()
         meta = read_robot_json(self._inside(robot_dir / "robot.json"), robot_id)
-        if meta["model"] not in self.models:
+        if "bundle" in meta:
+            bundle = self.bundle(meta["model"], meta["bundle"])
+        elif meta["model"] in self.models:  # written before bundles had hashes: what its model name serves
+            bundle = self.models[meta["model"]]
+        else:
             raise StateError(f"its model {meta['model']!r} is not loaded (loaded: {sorted(self.models)})")
-        policy = self._policy(robot_id, meta["model"], meta["version"], meta["history"])
+        policy = self._policy(robot_id, bundle, meta["version"], meta["history"])
         robot = Robot(
             robot_id,
             meta["model"],
@@ -330,18 +347,3 @@ class Registry:
         if "reply_key" not in meta:  # state written before reply keys: the robot gets one now
             self._persist(robot)
         return robot
-
-
-def usable(robot: Robot) -> Robot:
-    if robot.failure is not None:
-        raise ServerError(
-            409,
-            "robot_failed",
-            f"robot {robot.robot_id!r} was set aside at start-up ({robot.failure}); DELETE it to start over",
-        )
-    return robot
-
-
-def check_robot_id(robot_id: Any) -> None:
-    if not isinstance(robot_id, str) or not ROBOT_ID.fullmatch(robot_id):
-        raise ServerError(422, "bad_robot_id", f"robot id {robot_id!r:.80} must match [A-Za-z0-9_-]{{1,64}}")

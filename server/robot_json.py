@@ -37,6 +37,8 @@ def read_robot_json(path: Path, robot_id: str) -> dict[str, Any]:
         raise StateError("robot.json: history must be a list of {version >= 1, ...}")
     if version != 0 and version not in {h["version"] for h in history}:
         raise StateError(f"robot.json: version {version} is not in its history")
+    if "bundle" in meta and not (isinstance(meta["bundle"], str) and re.fullmatch(r"[0-9a-f]{64}", meta["bundle"])):
+        raise StateError("robot.json: bundle must be the 64 hex digits of its bundle's hash")
     key = meta.get("reply_key")
     if key is not None and not (isinstance(key, str) and re.fullmatch(r"[0-9a-f]{64}", key)):
         raise StateError("robot.json: reply_key must be 64 lowercase hex digits")

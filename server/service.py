@@ -15,6 +15,7 @@ from typing import Any
 
 from dmil_deploy.data.demos import Demo
 from dmil_deploy.deploy.adaptation import clips_actions, validate_demos
+from dmil_deploy.deploy.bundle import Bundle
 from dmil_deploy.protocol import hold_action
 from dmil_deploy.settings import AdaptSettings, InputError
 from server.adaptation import AdaptationPool
@@ -76,14 +77,15 @@ class RobotService:
         robot, _ = await self.register(robot_id, name)
         with robot.adapting_claim():
             start = time.perf_counter()
-            version, report = await self._adapt_and_install(robot, checked, settings, clipped)
+            version, report = await self._adapt_and_install(robot, bundle, checked, settings, clipped)
         self.metrics.adaptation("ok", time.perf_counter() - start)
         return {"robot_id": robot_id, "model": name, "version": version, "report": report, "reply_key": robot.reply_key}
 
     async def _adapt_and_install(
-        self, robot: Robot, demos: list[Demo], settings: AdaptSettings, clipped: int
+        self, robot: Robot, bundle: Bundle, demos: list[Demo], settings: AdaptSettings, clipped: int
     ) -> tuple[int, dict[str, Any]]:
-        bundle = self.registry.models[robot.model]
+        """Adapt from `bundle` (what the robot's model name served when the request came): installed, the robot
+        serves a policy of that bundle, whichever it served before."""
         try:
             policy, weights = await self.pool.adapt(bundle, demos, settings, clipped, self.backend)
             report = policy.report.to_dict()  # install persists it as strict JSON (no NaN), or installs nothing
@@ -110,11 +112,23 @@ class RobotService:
     async def set_stopped(self, robot_id: str, stopped: bool) -> Robot:
         """Stopped: the robot gets its hold action (with "stopped": true) until resumed."""
         robot = self.registry.serving(robot_id)
-        await in_thread(self.registry.set_stopped, robot, stopped)
+        if not stopped:  # a robot whose model was unloaded (with force) holds until it is loaded again
+            self.registry.model_for(robot_id, None)
+        await in_thread(self.apply_stopped, robot, stopped)
+        return robot
+
+    def apply_stopped(self, robot: Robot, stopped: bool = True) -> None:
+        """Stop or resume the robot (blocking: persisted first); stopped, it holds from its next act on."""
+        self.registry.set_stopped(robot, stopped)
         if stopped:  # what it is sent from now on; resumed, --max-action-delta ramps its motion up from rest
             with robot.act_lock:  # an act reply in flight re-reads `stopped` under it and sends the hold instead
                 if robot.last_action is not None:  # none yet: the next act holds at the robot's own readings
-                    robot.last_action = hold_action(self.registry.models[robot.model].spec, robot.last_action)
+                    robot.last_action = hold_action(robot.active.bundle.spec, robot.last_action)
+
+    async def rebind(self, robot_id: str, model: str | None) -> Robot:
+        """Serve a registered robot the base of the bundle its model name serves now (PUT with "rebind": true)."""
+        robot = self.registry.serving(robot_id)
+        await in_thread(self.registry.rebind, robot, model)
         return robot
 
     async def delete(self, robot_id: str) -> None:

@@ -34,3 +34,4 @@ class ServerSettings:
     backend: str = "numpy"  # how policies compute actions: one of BACKENDS (the same after a restart), or auto
     reads: str = "open"  # who may query act / spec: anyone ("open") or only clients holding the reply key ("robots")
     rate_limit: RateLimit | None = None  # --max-action-delta: None serves the actions as the policies compute them
+    bundle_dir: Path | None = None  # --bundle-dir: where POST /v2/repository/models/{name}/load finds bundles

@@ -14,7 +14,7 @@ from server.registry import Registry, Robot
 def robot_spec(registry: Registry, robot: Robot) -> dict:
     """What a robot needs to talk to the server: dims, bounds, observation range and limits, hold action,
     control rate, version."""
-    bundle = registry.models[robot.model]
+    bundle = robot.active.bundle  # its own, which its model name may no longer serve
     spec = bundle.spec
     keys = (
         "name",
@@ -51,7 +51,7 @@ def model_metadata(bundle: Bundle) -> dict[str, Any]:
     spec = bundle.spec
     return {
         "name": spec["name"],
-        "versions": ["1"],
+        "versions": [bundle.digest],  # the content hash of the bundle the name serves
         "platform": "dmil-hierarchy",
         "inputs": [{"name": "observation", "datatype": "FP32", "shape": [-1, spec["obs_dim"]]}],
         "outputs": [

@@ -197,7 +197,7 @@ class ZenohServer:
                     robot.live.drop()
                     return
             seq = meta.get("seq")
-            spec = self.registry.models[robot.model].spec
+            spec = robot.active.bundle.spec  # its own bundle's, which its model name may no longer serve
             obs_dim = spec["obs_dim"]
             obs = decode_floats(raw, obs_dim)
             if obs is None:

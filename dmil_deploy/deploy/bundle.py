@@ -16,6 +16,7 @@ disagree between spec and weights, NaN weights, anything that would need pickle.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -62,6 +63,7 @@ class Bundle:
     act_low: np.ndarray
     act_high: np.ndarray
     limits: Limits  # what acting clamps observations and actions to (`spec_limits`)
+    digest: str = ""  # the sha256 of its files as loaded (`bundle_digest`): with the name, what identifies it
 
     @property
     def name(self) -> str:
@@ -278,6 +280,16 @@ def reexport_bundle(
     return write_bundle(out, spec, bundle.model, bundle.params)
 
 
+def bundle_digest(path: str | Path) -> str:
+    """The content hash of a bundle directory: sha256 over each file's name, length and bytes, in FILES' order."""
+    h = hashlib.sha256()
+    for name in FILES:
+        data = (Path(path) / name).read_bytes()
+        h.update(b"%s\0%d\0" % (name.encode(), len(data)))
+        h.update(data)
+    return h.hexdigest()
+
+
 def load_bundle(path: str | Path) -> Bundle:
     path = Path(path)
     if not path.is_dir():
@@ -298,7 +310,9 @@ def load_bundle(path: str | Path) -> Bundle:
         tensors = load_file(str(path / "weights.safetensors"))
     except (SafetensorError, OSError, ValueError) as err:
         raise BundleError(f"{path / 'weights.safetensors'}: not a safetensors file ({err})") from err
-    return bundle_from_parts(spec, tensors, path)
+    bundle = bundle_from_parts(spec, tensors, path)
+    bundle.digest = bundle_digest(path)
+    return bundle
 
 
 def bundle_from_parts(spec: dict[str, Any], tensors: dict[str, torch.Tensor], path: Path | None = None) -> Bundle:

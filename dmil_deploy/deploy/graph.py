@@ -178,3 +178,28 @@ def export_onnx(params: LevelParams, norm: Normalizer, limits: Limits, path: str
     import onnx
 
     onnx.save(onnx_model(params, norm, limits), str(path))
+
+
+def onnx_disagreement(path: str | Path, params: LevelParams, norm: Normalizer, limits: Limits) -> str | None:
+    """Why the ONNX file does not compute what these weights do (None: it does): it is run by onnxruntime on
+    observations spread over the observation limits and compared with `InferenceHierarchy`. A bundle's graph is
+    a second copy of its weights, so a graph exported from other weights would serve another policy."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = opts.inter_op_num_threads = 1
+    try:
+        session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        rng = np.random.default_rng(0)
+        obs = rng.uniform(limits.obs_low, limits.obs_high, (32, len(limits.obs_low))).astype(np.float32)
+        action, _, probs = session.run(["action", "skill", "skill_probs"], {"observation": obs})
+    except Exception as err:  # onnxruntime raises its own types for a graph it cannot load or run
+        return f"onnxruntime cannot run it ({type(err).__name__}: {str(err)[:200]})"
+    with torch.no_grad():
+        want_action, _, want_probs = InferenceHierarchy(params, norm, limits)(torch.from_numpy(obs))
+    scale = 1e-4 * (1.0 + np.abs(limits.act_high - limits.act_low).max())
+    if np.shape(action) != tuple(want_action.shape) or not np.allclose(action, want_action.numpy(), atol=scale):
+        return "its actions differ from the weights' (it was exported from other weights or limits)"
+    if not np.allclose(probs, want_probs.numpy(), atol=1e-4):
+        return "its skill probabilities differ from the weights' (it was exported from other weights)"
+    return None

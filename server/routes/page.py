@@ -43,14 +43,13 @@ def live_view(registry: Registry, server: dict[str, Any]) -> dict[str, Any]:
     figures (server/live.py), and what the page needs of the server."""
     robots = []
     for robot in sorted(list(registry.robots.values()), key=lambda r: r.robot_id):
-        bundle = registry.models.get(robot.model) if robot.model else None
-        spec = bundle.spec if bundle is not None else {}
+        spec = robot.active.bundle.spec if robot.active is not None else {}
         robots.append({
             **robot.describe(), "embodiment": spec.get("embodiment"), "num_skills": spec.get("num_skills"),
             "live": robot.live.figures(),
         })  # fmt: skip
-    models = [{"name": n, "embodiment": b.spec.get("embodiment"), "num_skills": b.spec.get("num_skills")}
-              for n, b in sorted(registry.models.items())]  # fmt: skip
+    models = [{"name": n, "embodiment": b.spec.get("embodiment"), "num_skills": b.spec.get("num_skills"),
+               "bundle": b.digest} for n, b in sorted(registry.models.items())]  # fmt: skip
     return {"server": {**server, "models": models, "now": time.time()}, "robots": robots}
 
 

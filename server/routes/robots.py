@@ -36,7 +36,10 @@ async def get_robot(robot_id: str, request: Request):
 async def put_robot(robot_id: str, request: Request):
     authorize(request)
     body = await json_body(request, RegisterBody, required=False)
-    robot, created = await service(request).register(robot_id, body.model)
+    if body.rebind and robot_id in registry(request).robots:
+        robot, created = await service(request).rebind(robot_id, body.model), False
+    else:
+        robot, created = await service(request).register(robot_id, body.model)
     # the reply key is given only here and by /adapt, to the authenticated caller: never by a GET or over Zenoh
     return JSONResponse({**robot.describe(), "reply_key": robot.reply_key}, status_code=201 if created else 200)
 
