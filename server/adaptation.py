@@ -16,7 +16,6 @@ from __future__ import annotations
 import asyncio
 import multiprocessing as mp
 import os
-import threading
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 
@@ -33,7 +32,7 @@ _BUNDLES: dict[tuple[str, str], Bundle] = {}  # a worker's loaded bundles, by (p
 
 
 def _init_worker(server_pid: int, threads: int) -> None:
-    threading.Thread(target=exit_with_parent, args=(server_pid,), daemon=True).start()
+    exit_with_parent(server_pid)
     os.environ["OMP_NUM_THREADS"] = str(threads)
     import torch
 

@@ -8,9 +8,11 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import ctypes
 import logging
 import multiprocessing as mp
 import os
+import signal
 import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -22,12 +24,21 @@ from server.errors import ServerError
 
 log = logging.getLogger("dmil.server")
 WORKER_NICENESS = 10  # below the server's serving threads
+PR_SET_PDEATHSIG = 1  # linux/prctl.h: the signal a process gets when its parent dies
 DEADLINE_S, DEADLINE_S_PER_MB = 10.0, 1.0  # then the reader is killed (generous: reads go at >= 40 MB/s here)
 
 
 def exit_with_parent(parent: int) -> None:
-    """A worker outlives no server: killed (kill -9) or gone, its worker exits within a second."""
-    while os.getppid() == parent:
+    """A worker outlives no server: killed (kill -9) or gone, its worker ends. On Linux the kernel kills it (a
+    worker stuck in native code that holds the interpreter lock, as a parser in an endless loop does, runs no
+    Python thread); elsewhere, and as well, a thread sees the parent gone within a second."""
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    threading.Thread(target=_watch_parent, args=(parent,), daemon=True).start()
+
+
+def _watch_parent(parent: int) -> None:
+    while os.getppid() == parent:  # also catches a parent gone before prctl was called
         time.sleep(1.0)
     os._exit(0)
 
@@ -38,7 +49,7 @@ def lower_priority() -> None:
 
 
 def _init_reader(server_pid: int) -> None:
-    threading.Thread(target=exit_with_parent, args=(server_pid,), daemon=True).start()
+    exit_with_parent(server_pid)
     lower_priority()
 
 
