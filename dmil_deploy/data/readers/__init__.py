@@ -1,9 +1,9 @@
 """One reader per demonstration file format, shared by every caller: `npz` (the training format and POST /adapt's
 `observations`/`actions` pairs; `data/format.py` reads task files with it), `hdf5` (robomimic; `dmil import
 robomimic`), `parquet` (LeRobot; `dmil import lerobot`). POST /adapt picks one by the file's extension
-(`read_upload`), in the adaptation worker process: libhdf5 and pyarrow parse untrusted bytes there, not in the
-process that serves the robots. Each reader reads within a byte budget and raises only InputError(code, detail),
-the detail naming the file. Importing this package loads neither h5py nor pyarrow."""
+(`read_upload`), in a process of its own (server/reader_pool.py): libhdf5 and pyarrow parse untrusted bytes
+there, not in the process that serves the robots. Each reader reads within a byte budget and raises only
+InputError(code, detail), the detail naming the file. Importing this package loads neither h5py nor pyarrow."""
 
 from __future__ import annotations
 

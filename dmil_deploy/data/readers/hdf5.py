@@ -83,10 +83,11 @@ def _demo_names(cx: _Context, f, data, filter_key: str | None) -> list[str]:
         raise InputError(CODE, f"{cx.where}: data/ holds no demo groups ({LAYOUT})")
     if filter_key is None:
         return names
-    masks = sorted(f["mask"]) if "mask" in f else []
+    group = _member(cx, f, "mask", cx.h5py.Group) if "mask" in f else None
+    masks = sorted(group) if group is not None else []
     if filter_key not in masks:
         raise InputError(CODE, f"{cx.where}: no mask/{filter_key}; the file's filters are {masks}")
-    listed = _member(cx, f["mask"], filter_key, cx.h5py.Dataset, f"mask/{filter_key}")[()]
+    listed = _member(cx, group, filter_key, cx.h5py.Dataset, f"mask/{filter_key}")[()]
     wanted = {n.decode() if isinstance(n, bytes) else str(n) for n in np.atleast_1d(listed)}
     unknown = sorted(wanted - set(names), key=natural_key)
     if unknown:
