@@ -309,7 +309,7 @@
     c.state.textContent = state === "failed" ? "set aside (failed)" : state;
     c.reason.textContent = robot.reason ? `why: ${robot.reason}` : "";
     c.reason.hidden = !robot.reason;
-    c.model.textContent = text(robot.model);
+    c.model.textContent = robot.bundle ? `${text(robot.model)} (bundle ${shortHash(robot.bundle)})` : text(robot.model);
     c.embodiment.textContent = text(robot.embodiment);
     c.version.textContent = robot.version === null || robot.version === undefined ? "—"
       : `v${robot.version}${robot.version === 0 ? " (base)" : ""}`;
@@ -330,10 +330,17 @@
   }
 
   // ------------------------------------------------------------------ the whole page
+  // a bundle's content hash as the repository index gives it, cut to 12 digits (the full one is in the title)
+  function shortHash(hash) {
+    return typeof hash === "string" ? hash.slice(0, 12) : "?";
+  }
+
   function drawServer(info) {
     const models = Array.isArray(info.models) ? info.models : [];
     $("server-facts").textContent = `server ${text(info.server_id)} · reads ${text(info.reads)} · `
-      + `models: ${models.map((m) => `${text(m.name)} (${text(m.embodiment)})`).join(", ") || "none"}`;
+      + `models: ${models.map((m) => `${text(m.name)} (${text(m.embodiment)}, bundle ${shortHash(m.bundle)})`)
+        .join(", ") || "none"}`;
+    $("server-facts").title = models.map((m) => `${text(m.name)}: bundle ${text(m.bundle)}`).join("\n");
     const key = JSON.stringify(models.map((m) => m.name));
     if (key !== modelsKey) {
       modelsKey = key;
