@@ -16,6 +16,8 @@
 #                              still improving; SCHEDULE_RUN=dmil-inner1: on the --inner-demos 1 runs)
 #   analyse                    analyse.py on each split's reference run
 #   floor03                    the object joint positions' std floored at 0.3, on Kitchen-Val-HingeCabinet
+#   playback                   the demonstration with no learning (dmil evaluate --playback replay / lookup) on each
+#                              validation split and Kitchen-Val-Orders, as `validate` evaluates: choosing nothing
 #   freeze                     the reference with the dimensions its training never moved fed as constants
 #                              (freeze_unmoved.py), 500 steps at lr 0.05; and the retrained reference's draw 0 again
 set -euo pipefail
@@ -73,6 +75,11 @@ validate() {
     split=$(echo "$name" | sed -E 's/^(Kitchen-Val-[A-Za-z]+)-.*/\1/')  # Kitchen-Val-Orders-dmil -> Kitchen-Val-Orders
     finished "$run" || { echo "skip $run: still training"; continue; }
     evaluate "$(policy_of "$run" "$split")" "$split" "$name"
+  done
+}
+playback() {  # the bundle given only names the result: a playback uses the demonstrations, not weights
+  for split in "${SPLITS[@]}" Kitchen-Val-Orders; do
+    for method in replay lookup; do evaluate bundles/kitchen "$split" "playback/$split-$method" --playback "$method"; done
   done
 }
 schedule() {  # STEPS:LR pairs around the shipped 50 steps at lr 0.05 (SCHEDULES overrides) on each split's run

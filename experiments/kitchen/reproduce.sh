@@ -28,6 +28,7 @@ export OMP_NUM_THREADS=1 MUJOCO_GL=egl
 DMIL=.venv/bin/dmil
 PY=.venv/bin/python
 source experiments/common.sh  # finished
+#   playback   the demonstration with no learning (replayed; nearest-state lookup) on each test split, both draws
 # SPLITS="Kitchen-Kettle" limits the per-split sections to some splits (two such jobs side by side fill the 2 cores).
 read -r -a SPLITS <<< "${SPLITS:-Kitchen-TopBurner Kitchen-Microwave Kitchen-Kettle Kitchen-SlideCabinet}"
 COMMON=(--data data/Kitchen --tasks-per-step 4 --steps 3000)
@@ -147,6 +148,22 @@ sim() {
   mkdir -p docs/results/kitchen/bundle/sim
   for log in sim-out/kitchen/*,*.log; do sed "s/; skill sequences.*//" "$log" \
     > "docs/results/kitchen/bundle/sim/$(basename "$log")"; done
+}
+
+# The demonstration with no learning (dmil evaluate --playback): replayed open loop, and the nearest-state lookup, on
+# each test split's unseen order, both draws, 1 and 3 shots: the rows every method must beat (they choose nothing;
+# the bundle given only names the result, its weights are not used)
+playback() {
+  mkdir -p docs/results/kitchen/playback
+  for split in "${SPLITS[@]}"; do
+    for method in replay lookup; do
+      for draw in 0 1; do
+        local out=docs/results/kitchen/playback/$split-$method-draw$draw.json
+        [ -f "$out" ] || $DMIL evaluate bundles/kitchen --data data/Kitchen --split-of "$split" --splits test \
+          --draw "$draw" --playback "$method" --workers "${WORKERS:-1}" --out "$out"
+      done
+    done
+  done
 }
 
 for section in "${@:-data dmil baselines evaluate bundle}"; do
