@@ -197,7 +197,10 @@ class ZenohServer:
                     robot.live.drop()
                     return
             seq = meta.get("seq")
-            spec = robot.active.bundle.spec  # its own bundle's, which its model name may no longer serve
+            # one read: an adaptation, rollback or rebind swaps this reference; the policy and the spec (its own
+            # bundle's, which its model name may no longer serve) come from the same one
+            active = robot.active
+            spec = active.bundle.spec
             obs_dim = spec["obs_dim"]
             obs = decode_floats(raw, obs_dim)
             if obs is None:
@@ -205,7 +208,6 @@ class ZenohServer:
                     "bad_size",
                     f"observation must be {obs_dim} little-endian float32 ({4 * obs_dim} bytes); got {len(raw)} bytes",
                 )
-            active = robot.active  # one read: an adaptation installing a new version swaps this reference
             action, skill = (None, -1) if robot.stopped else active.policy.act(obs)
             action, stopped = self._served(robot, spec, action, obs)
             payload, skill = encode_floats(action), int(skill)
