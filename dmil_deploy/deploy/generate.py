@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from dmil_deploy.deploy.generate_phases import Phases, PhaseSettings, find_phases, hand_offsets
+from dmil_deploy.deploy.generate_phases import Phases, PhaseSettings, find_phases, hand_offsets, rest_index
 from dmil_deploy.embodiments.frames import frame_parts
 
 DEFAULT = PhaseSettings()
@@ -98,9 +98,10 @@ class Target:
     positions: dict[str, np.ndarray]
 
 
-def target_of(obs0: np.ndarray, layout: Layout) -> Target:
-    """The positions in an initial observation (the demonstration's own: generation then gives it back)."""
-    return Target({k: np.asarray(obs0[d], np.float64) for k, d in layout.positions.items()})
+def target_of(obs: np.ndarray, layout: Layout) -> Target:
+    """The resting positions of a scene's frames (`rest_positions`), from its observations [T, obs_dim] or its first
+    one: a demonstration's own (generation then gives it back), or another scene's."""
+    return Target(rest_positions(np.atleast_2d(obs), layout))
 
 
 @dataclass
@@ -126,30 +127,33 @@ def present(obs: np.ndarray, layout: Layout) -> dict[str, np.ndarray]:
     return {k: obs[:, d].astype(np.float64) for k, d in layout.positions.items() if np.abs(obs[:, d]).max() > 0}
 
 
+def rest_positions(obs: np.ndarray, layout: Layout) -> dict[str, np.ndarray]:
+    """Each present frame's position where it first rests (generate_phases.rest_index): what a target moves."""
+    return {k: v[rest_index(v)] for k, v in present(obs, layout).items()}
+
+
 def phases_of(obs: np.ndarray, layout: Layout, settings: PhaseSettings = DEFAULT) -> Phases:
     """The demonstration's phases (generate_phases.find_phases) from its hand, object and goal slots."""
     paths = present(obs, layout)
     objects = {int(k.split(":")[1]): v for k, v in paths.items() if k.startswith("object:")}
-    ends = {k: v[0] for k, v in paths.items()}
+    ends = rest_positions(obs, layout)
     return find_phases(obs[:, layout.hand].astype(np.float64), objects, ends, settings)
 
 
 def frame_offsets(obs: np.ndarray, layout: Layout, target: Target, phases: Phases, hand: np.ndarray) -> dict:
     """[T, 3] per frame: the hand by `hand`; the moved object by its displacement until it moves, then with the hand;
     every other present frame by its displacement; an absent one stays."""
-    paths, steps = present(obs, layout), len(obs)
     out = {"hand": hand}
-    for key, path in paths.items():
-        move = np.asarray(target.positions.get(key, path[0]), np.float64) - path[0]
-        out[key] = np.tile(move, (steps, 1))
+    for key, move in displacements(obs, layout, target).items():
+        out[key] = np.tile(move, (len(obs), 1))
         if key == f"object:{phases.moved}":
             out[key][phases.contact :] = hand[phases.contact :]
     return out
 
 
 def displacements(obs: np.ndarray, layout: Layout, target: Target) -> dict[str, np.ndarray]:
-    paths = present(obs, layout)
-    return {k: np.asarray(target.positions.get(k, v[0]), np.float64) - v[0] for k, v in paths.items()}
+    rest = rest_positions(obs, layout)
+    return {k: np.asarray(target.positions.get(k, v), np.float64) - v for k, v in rest.items()}
 
 
 def recompute_actions(actions: np.ndarray, offsets: np.ndarray, layout: Layout) -> tuple[np.ndarray, np.ndarray, int]:
@@ -229,7 +233,7 @@ def generate_many(
 
 
 def sample_targets(
-    obs0: np.ndarray,
+    obs: np.ndarray,
     layout: Layout,
     low: np.ndarray,
     high: np.ndarray,
@@ -238,11 +242,12 @@ def sample_targets(
     radius: float = 0.1,
     goal_with_object: bool = False,
 ) -> list[Target]:
-    """`count` targets from `seed`: each present object moved within +-radius in x and y (it stays on its surface),
+    """`count` targets from `seed` around a demonstration's resting positions (`obs`: its observations): each
+    present object moved within +-radius in x and y (it stays on its surface),
     the goal within +-radius in x, y and z (or by object 1's move: `goal_with_object`, for tasks whose goal is fixed
     to the object), each clipped to the training range of its slot ([low, high]: a bundle's obs_bounds)."""
     rng = np.random.default_rng(seed)
-    start = {k: v[0] for k, v in present(obs0[None], layout).items()}
+    start = rest_positions(np.atleast_2d(obs), layout)
     low, high = np.asarray(low, np.float64), np.asarray(high, np.float64)
     out = []
     for _ in range(count):

@@ -50,11 +50,26 @@ class Phases:
         return {n: [a, b] for n, a, b in zip(names, bounds, bounds[1:], strict=False) if b > a}
 
 
+STILL, STILL_STEPS = 1e-3, 3  # an object is at rest once it moves less than 1 mm a step for 3 steps
+
+
+def rest_index(path: np.ndarray) -> int:
+    """The first step at which an object is at rest: Meta-world's first observation can hold a stale position
+    (dial-turn, lever-pull: the next one is elsewhere) and some objects settle onto the table for a few steps
+    (sweep's cube), so an object's start is read where it first stays still (0 if it never does)."""
+    still = np.linalg.norm(np.diff(path, axis=0), axis=1) < STILL
+    runs = np.convolve(still, np.ones(STILL_STEPS), "valid") if len(still) >= STILL_STEPS else np.zeros(0)
+    ready = np.flatnonzero(runs == STILL_STEPS)
+    return int(ready[0]) if ready.size else 0
+
+
 def first_moved(objects: dict[int, np.ndarray], threshold: float) -> tuple[int | None, int]:
-    """(the object that first leaves its start by more than `threshold`, that step); (None, T) if none does."""
+    """(the object that first leaves its resting place by more than `threshold`, that step); (None, T) if none
+    does."""
     best, step = None, None
     for n, path in sorted(objects.items()):
-        far = np.flatnonzero(np.linalg.norm(path - path[0], axis=1) > threshold)
+        rest = rest_index(path)
+        far = rest + np.flatnonzero(np.linalg.norm(path[rest:] - path[rest], axis=1) > threshold)
         if far.size and (step is None or far[0] < step):
             best, step = n, int(far[0])
     steps = len(next(iter(objects.values()))) if objects else 0

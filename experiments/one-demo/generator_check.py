@@ -1,7 +1,8 @@
 """The demonstration generator (dmil_deploy/deploy/generate.py) against the truth on ML45 TRAINING tasks.
 
 For each task and seed pair (s, t) of a dedicated few-shot seed block: the scripted expert's noise-free demonstration
-at s is carried to t's object and goal positions (read from t's initial observation) and compared with the
+at s is carried to t's object and goal positions (t's scene before the hand touches it: where each object first
+rests, since Meta-world's first observation holds a stale object position in some tasks) and compared with the
 expert's real demonstration at t: (a) the action error (mean |d| over the xyz channels, aligned by DTW on the hand
 path; and aligned by time over the shorter length), (b) open-loop success of the generated actions from t's initial
 state (MimicGen's filter), beside the naive transform of DESIGN 4.14, the untransformed demonstration and the real
@@ -44,6 +45,7 @@ VARIANTS = {
     "generated": PhaseSettings(),
     "generated_time_ramp": PhaseSettings(ramp="time"),
     "generated_near0": PhaseSettings(near=0.0),
+    "generated_near0.05": PhaseSettings(near=0.05),
     "generated_near0.2": PhaseSettings(near=0.2),
 }
 MOVED = 0.01
@@ -134,12 +136,11 @@ def check_pair(adapter, layout, source, target) -> dict:
         "goal": float(np.linalg.norm(real_obs[0, 36:39] - obs[0, 36:39])),
     }
     for name, settings in VARIANTS.items():
-        g_obs, g_actions, info = generate(obs, actions, target_of(real_obs[0], layout), layout, settings)
+        g_obs, g_actions, info = generate(obs, actions, target_of(real_obs, layout), layout, settings)
         row[name] = {"success": replay(adapter, t, g_actions), "clipped_steps": info["clipped_steps"]}
         row[name] |= errors(g_obs[:, :3].astype(np.float64), g_actions, real_hand, real_actions)
         if name == "generated":
             row["phases"] = info["phases"].spans()
-            row["start_error_m"] = float(np.abs(g_obs[0] - real_obs[0]).max())
     n_hand, n_actions = naive(obs, actions, real_obs[0])
     row["naive"] = {"success": replay(adapter, t, n_actions), **errors(n_hand, n_actions, real_hand, real_actions)}
     untransformed = errors(obs[:, :3], actions, real_hand, real_actions)
