@@ -174,7 +174,8 @@ def test_a_bundle_for_another_layout_of_its_embodiment_is_refused(tmp_path) -> N
     """A bundle with the old Panda layout (unversioned, as bundles were written before) is refused by the loader and
     by the server, naming both versions; one naming the current version with other obs_keys names the slot."""
     first = (("robot0_proprio-state", 50), ("object_a_pose", 7), ("object_b_pose", 7), ("articulation", 2))
-    old = replace(PANDA_ROBOSUITE, version=1, obs_keys=first, obs_kinds=())  # the first Panda bundles: 66-d
+    old = replace(PANDA_ROBOSUITE, version=1, obs_keys=first, obs_kinds=(), obs_frames=(), obs_previous=(),
+                  action_model=None)  # the first Panda bundles: 66-d, before slots had frames
     path = initialised_bundle(tmp_path / "panda-v1", make_config("cpu", hidden=16, depth=1), old)
     spec = json.loads((path / "spec.json").read_text())
     (path / "spec.json").write_text(json.dumps({**spec, "embodiment": "panda-robosuite"}))

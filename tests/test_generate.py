@@ -209,6 +209,9 @@ def test_a_wrong_action_model_is_refused_and_a_right_one_round_trips(tmp_path) -
     assert embodiment_from_dict(json.loads(json.dumps(emb.to_file_dict()))) == emb
 
 
+SIM_PAIR = (1_200_000, 1_200_001)  # few-shot seed block 200 (generator_check.py's): a pair where it succeeds
+
+
 @pytest.mark.sim
 def test_a_generated_reach_demonstration_succeeds_open_loop_from_the_targets_initial_state() -> None:
     from dmil_deploy.envs.metaworld.adapter import MetaworldAdapter
@@ -219,7 +222,7 @@ def test_a_generated_reach_demonstration_succeeds_open_loop_from_the_targets_ini
     source, target = (run_episode(adapter, ExpertPolicy(adapter), s, trim=10) for s in SIM_PAIR)  # noise-free
     assert source.success and target.success
     obs, actions = np.array(source.observations), np.array(source.actions)
-    _, new_actions, _ = generate(obs, actions, target_of(target.observations[0], layout), layout)
+    _, new_actions, _ = generate(obs, actions, target_of(np.array(target.observations), layout), layout)
 
     def replay(acts) -> bool:
         adapter.reset(SIM_PAIR[1])
@@ -231,4 +234,11 @@ def test_a_generated_reach_demonstration_succeeds_open_loop_from_the_targets_ini
         adapter.close()
 
 
-SIM_PAIR = (1_200_000, 1_200_001)  # few-shot seed block 200 (generator_check.py's): a pair where it succeeds
+def test_an_object_is_read_where_it_first_rests() -> None:
+    obs, actions = pick_place_demo()
+    stale = obs.copy()
+    stale[0, OBJ] = obs[0, OBJ] + [0.03, -0.04, 0.0]  # Meta-world's first observation of dial-turn: elsewhere
+    assert np.allclose(target_of(stale, SAWYER).positions["object:1"], obs[1, OBJ])
+    assert phases_of(stale, SAWYER) == phases_of(obs, SAWYER)
+    new_obs, new_actions, _ = generate(stale, actions, target_of(stale, SAWYER), SAWYER)
+    assert np.array_equal(new_obs, stale) and np.array_equal(new_actions, actions)
