@@ -59,8 +59,10 @@ RUN set -eu; \
         "${pa}/libarrow_python.so" "${pa}"/libarrow_python.so.*.*.* \
         "${pa}/libarrow_python_parquet_encryption.so" "${pa}"/libarrow_python_parquet_encryption.so.*.*.*; \
     python3 -m pip uninstall --yes pip; \
-    python3 -I -c "import server.app, server.cli, torch, torch.func, onnx, onnxruntime, h5py, pyarrow.parquet, \
-pyarrow.compute; print('the server imports')"; \
+    python3 -I -c "import io, server.app, server.cli, torch, torch.func, onnx, onnxruntime, h5py; \
+import pyarrow as pa, pyarrow.compute as pc, pyarrow.parquet as pq; f = io.BytesIO(); \
+pq.write_table(pa.table({'x': [1.0, 2.0]}), f); t = pq.read_table(io.BytesIO(f.getvalue())); \
+assert pc.sum(t['x']).as_py() == 3.0; print('the server imports; a .parquet round trip')"; \
     rm -rf /opt/dmil/src
 
 # ------------------------------------------------------------------------------------------------ the image
