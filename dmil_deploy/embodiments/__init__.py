@@ -15,7 +15,12 @@ no fresh action arrives (server late, stopped or gone): zero on a velocity or de
 gripper (a zero there could open the hand), and on an absolute channel the last target applied, or before any the
 robot's own reading of that joint (zero would send the arm across its workspace). `protocol.hold_action` computes it.
 
-The package: `embodiment.py` (the record), `files.py` (reading a file), `registry.py` (the known ones and checks).
+A slot may also say what its position is (`frame`: the hand, object n, the goal; `previous` for the frame before),
+and the file what an action does to the hand (`action_model`): what demonstration generation (deploy/generate.py)
+needs; a robot without them gets none.
+
+The package: `embodiment.py` (the record), `files.py` (reading a file), `frames.py` (the frames and the action
+model), `registry.py` (the known ones and checks).
 """
 
 from dmil_deploy.embodiments.embodiment import (
@@ -36,6 +41,7 @@ from dmil_deploy.embodiments.files import (
     embodiment_from_dict,
     load_embodiment,
 )
+from dmil_deploy.embodiments.frames import ActionModel
 from dmil_deploy.embodiments.registry import (
     BUILTIN,
     EMBODIMENTS,
@@ -54,7 +60,7 @@ from dmil_deploy.embodiments.registry import (
 
 __all__ = [
     "ACTION_KINDS", "BUILTIN", "EMBODIMENTS", "FILE_FIELDS", "FILE_FORMAT", "FRANKA_KITCHEN", "HELD_AT", "MIN_STD",
-    "NAME", "PANDA_ROBOSUITE", "POINT_MASS", "SAWYER_METAWORLD", "SLOT_FIELDS", "SLOT_KINDS", "Embodiment",
-    "EmbodimentFileError", "EmbodimentMismatch", "SlotKind", "check_robot", "check_spec", "embodiment_from_dict",
+    "NAME", "PANDA_ROBOSUITE", "POINT_MASS", "SAWYER_METAWORLD", "SLOT_FIELDS", "SLOT_KINDS", "ActionModel",
+    "Embodiment", "EmbodimentFileError", "EmbodimentMismatch", "SlotKind", "check_robot", "check_spec", "embodiment_from_dict",
     "generic", "load_embodiment", "parse_key", "recorded_embodiment", "register", "resolve_embodiment",
 ]  # fmt: skip
