@@ -61,6 +61,7 @@ from dmil_deploy.embodiments.registry import (
 __all__ = [
     "ACTION_KINDS", "BUILTIN", "EMBODIMENTS", "FILE_FIELDS", "FILE_FORMAT", "FRANKA_KITCHEN", "HELD_AT", "MIN_STD",
     "NAME", "PANDA_ROBOSUITE", "POINT_MASS", "SAWYER_METAWORLD", "SLOT_FIELDS", "SLOT_KINDS", "ActionModel",
-    "Embodiment", "EmbodimentFileError", "EmbodimentMismatch", "SlotKind", "check_robot", "check_spec", "embodiment_from_dict",
-    "generic", "load_embodiment", "parse_key", "recorded_embodiment", "register", "resolve_embodiment",
+    "Embodiment", "EmbodimentFileError", "EmbodimentMismatch", "SlotKind", "check_robot", "check_spec",
+    "embodiment_from_dict", "generic", "load_embodiment", "parse_key", "recorded_embodiment", "register",
+    "resolve_embodiment",
 ]  # fmt: skip
