@@ -6,10 +6,15 @@ the reply. A reply later than 10 ms, or none, is a deadline miss. Runs 1 and 8 r
 at the `cpu` preset's network size (the default bundle's) and at the paper's size. Bundles are exported through
 the real code path with initialised weights (latency does not depend on their values).
 
-Two more measurements at the cpu size, each right after the plain one it is compared with: 1 robot whose client
-signs its queries and checks the signature of every reply with the robot's reply key (`signed_1`: the cost of
-the reply check), and 8 robots while another robot adapts (50 HI+LI steps on one 150-step demonstration) every
-10 s through `POST /adapt` (`cpu_8_adapting`).
+The headline, measured first at the cpu size: the client a robot really runs, an `ActClient` holding the robot's
+reply key (it signs every query and checks the signature of every reply; `signed_1`), beside an `ActClient` of
+the same robot with `unsigned=True` (`unsigned_1`), the two alternating query by query at 100 Hz in one Zenoh
+session (so that the machine's load falls on both alike), and their ratio. `benchmarks/act_signing.py` profiles
+where the difference goes, piece by piece. The other rows use a bare Zenoh querier (no `ActClient`), as the echo
+does, to compare the server with the echo.
+
+One more at the cpu size, right after the plain one it is compared with: 8 robots while another robot adapts
+(50 HI+LI steps on one 150-step demonstration) every 10 s through `POST /adapt` (`cpu_8_adapting`).
 
 With `--poll-page HZ`, two more at the cpu size, each after the plain one it is compared with: 1 and 8
 robots while a thread of this process polls the operator page's live feed (`GET /ui/live`, every robot's figures
@@ -19,7 +24,8 @@ and skill strip) at HZ, as an open page does (it polls at 2 Hz): `cpu_1_page`, `
 
 Last line: one JSON object with the figures; "ratio_p50" / "ratio_p99" are ours over the echo's (cpu size),
 "miss_rate_8" our deadline-miss rate with 8 robots, "miss_rate_8_adapting" the same while adapting,
-"ratio_p50_signed" the signed client's p50 over the echo's, "ratio_p50_over_forward" ours over the echo that also
+"signed_over_unsigned_p50" / "_p99" the headline's ratios, "ratio_p50_signed" the signed ActClient's p50 over the
+echo's, "ratio_p50_over_forward" ours over the echo that also
 runs the model's forward pass (`echo_forward_1`, right after the plain echo: what is left once the model's own
 compute is paid, i.e. what serving adds: validation, signing, metrics). With `--poll-page`: "miss_rate_8_page" and
 "ratio_p50_page" (cpu_1_page's p50 over the echo's), "page_over_plain_p50" (cpu_1_page over cpu_1), and each page
@@ -36,12 +42,14 @@ import sys
 import tempfile
 import threading
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
+from act_signing import round_trip  # this directory's: the signed and unsigned ActClient, interleaved
 
-from dmil_deploy.client import open_session
-from dmil_deploy.protocol import act_key, query_mac, verify
+from dmil_deploy.client import ActClient, open_session
+from dmil_deploy.protocol import act_key
 from server.launch import ServerProcess, free_port
 
 OBS_DIM, ACT_DIM, PERIOD, DEADLINE = 39, 4, 0.010, 0.010
@@ -82,9 +90,9 @@ def echo_server(endpoint: str, bundle: str) -> None:
     session.close()
 
 
-def drive(session, keys: list[str], seconds: float, states: np.ndarray, reply_keys: list[str] | None = None) -> dict:
-    """One thread per robot, paced at 100 Hz; returns latency percentiles and misses over all robots. With
-    `reply_keys`, each query is signed and each reply's signature checked, as `ActClient` does."""
+def drive(session, keys: list[str], seconds: float, states: np.ndarray) -> dict:
+    """One thread per robot, a bare Zenoh querier each (every reply received, as in `ActClient`), paced at 100 Hz;
+    returns latency percentiles and misses over all robots."""
     results: list[list[float]] = [[] for _ in keys]
     misses, sent = [0] * len(keys), [0] * len(keys)
 
@@ -92,7 +100,6 @@ def drive(session, keys: list[str], seconds: float, states: np.ndarray, reply_ke
         import zenoh
 
         querier = session.declare_querier(keys[i], timeout=DEADLINE, consolidation=zenoh.ConsolidationMode.NONE)
-        robot_id, key, nonce = keys[i].split("/")[-2], reply_keys[i] if reply_keys else None, "bench-nonce"
         next_t, seq, end = time.perf_counter(), 0, time.perf_counter() + seconds
         while next_t < end:
             seq += 1
@@ -100,15 +107,10 @@ def drive(session, keys: list[str], seconds: float, states: np.ndarray, reply_ke
             payload = states[seq % len(states)].astype("<f4").tobytes()
             t = time.perf_counter()
             ok = False
-            att = {"seq": seq}
-            if key:
-                att = {"seq": seq, "nonce": nonce, "mac": query_mac(key, "act-query", robot_id, nonce, seq, payload)}
-            for r in querier.get(payload=payload, attachment=json.dumps(att).encode()):
+            for r in querier.get(payload=payload, attachment=json.dumps({"seq": seq}).encode()):
                 meta = json.loads(r.ok.attachment.to_bytes()) if r.ok is not None else {}
                 if meta.get("seq") == seq:
-                    action = r.ok.payload.to_bytes()
-                    signed = (robot_id, nonce, seq, meta["version"], meta["skill"], meta["stopped"], action)
-                    ok = len(action) == 4 * ACT_DIM and (not key or verify(meta["mac"], key, "act-reply", *signed))
+                    ok = len(r.ok.payload.to_bytes()) == 4 * ACT_DIM
                     break
             dt = time.perf_counter() - t
             if ok:
@@ -206,6 +208,36 @@ class Adapting:
         self.thread.join()
 
 
+def headline(session, reply_key: str, seconds: float) -> dict:
+    """1 robot (cpu0, cpu size) through the client a robot runs, `ActClient` with the reply key, and the same client
+    unsigned, alternating query by query at 100 Hz for `seconds` (`act_signing.round_trip`); printed at once."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # neither may warn: the unsigned one says that it is meant
+        clients = {
+            "signed": ActClient(session, "cpu0", reply_key=reply_key, spec_timeout=10.0),
+            "unsigned": ActClient(session, "cpu0", unsigned=True, spec_timeout=10.0),
+        }
+    try:
+        e2e = round_trip(clients, seconds)
+    finally:
+        for client in clients.values():
+            client.close()
+    s, u = e2e["signed"], e2e["unsigned"]
+    print(
+        f"1 robot ActClient, reply key (what a robot runs): p50 {s['p50_us']:7.0f} us  p99 {s['p99_us']:7.0f} us  "
+        f"misses {s['misses']}/{s['queries']}  |  unsigned, interleaved: p50 {u['p50_us']:7.0f} us  "
+        f"p99 {u['p99_us']:7.0f} us  misses {u['misses']}/{u['queries']}  |  signed/unsigned p50 "
+        f"{s['p50_us'] / u['p50_us']:.3f}x  p99 {s['p99_us'] / u['p99_us']:.3f}x",
+        flush=True,
+    )
+    for r in (s, u):
+        r["miss_rate"] = r["misses"] / max(r["queries"], 1)
+    return {
+        "signed_1": s, "unsigned_1": u, "paired_1": e2e["paired"],
+        "signed_over_unsigned_p50": s["p50_us"] / u["p50_us"], "signed_over_unsigned_p99": s["p99_us"] / u["p99_us"],
+    }  # fmt: skip
+
+
 def make_bundles(root: Path) -> list[str]:
     from dmil_deploy.algo.config import make_config
     from dmil_deploy.deploy.bundle import initialised_bundle
@@ -255,6 +287,7 @@ def main() -> None:
                     reply_keys[f"{preset}{i}"] = server.client.register(f"{preset}{i}", preset)["reply_key"]
             session = open_session([server.zenoh_endpoint, echo_endpoint], mode="peer")
             time.sleep(1.0)
+            out |= headline(session, reply_keys["cpu0"], args.seconds)
             for n in (1, 8):
                 echo_r = drive(session, [f"bench/echo/robots/r{i}/act" for i in range(n)], args.seconds, states)
                 out[f"echo_{n}"] = echo_r
@@ -263,8 +296,6 @@ def main() -> None:
                 for preset in ("cpu", "paper"):
                     ours = drive(session, [act_key(f"{preset}{i}") for i in range(n)], args.seconds, states)
                     out[f"{preset}_{n}"] = ours
-                    if preset == "cpu" and n == 1:  # right after the unsigned run it is compared with
-                        out["signed_1"] = drive(session, [act_key("cpu0")], args.seconds, states, [reply_keys["cpu0"]])
                     if preset == "cpu" and page is not None:  # after the plain run it is compared with
                         with PagePoller(server, page) as poller:
                             out[f"cpu_{n}_page"] = drive(session, [act_key(f"cpu{i}") for i in range(n)], args.seconds,
@@ -276,9 +307,7 @@ def main() -> None:
                             out["cpu_8_adapting"] = drive(session, robots, args.seconds, states)
                         out["adaptations_during_cpu_8"] = adapting.count
                 names = (
-                    ("echo", "echo_forward", "cpu", "signed", "paper")
-                    if n == 1
-                    else ("echo", "cpu", "cpu_8_adapting", "paper")
+                    ("echo", "echo_forward", "cpu", "paper") if n == 1 else ("echo", "cpu", "cpu_8_adapting", "paper")
                 )
                 if page is not None:
                     names = (*names, f"cpu_{n}_page")
@@ -307,7 +336,6 @@ def main() -> None:
     out["miss_rate_8_paper"] = out["paper_8"]["miss_rate"]
     out["miss_rate_8_adapting"] = out["cpu_8_adapting"]["miss_rate"]
     out["ratio_p50_signed"] = out["signed_1"]["p50_us"] / out["echo_1"]["p50_us"]
-    out["signed_over_unsigned_p50"] = out["signed_1"]["p50_us"] / out["cpu_1"]["p50_us"]
     out["ratio_p50_over_forward"] = out["cpu_1"]["p50_us"] / out["echo_forward_1"]["p50_us"]
     if page is not None:
         out["miss_rate_8_page"] = out["cpu_8_page"]["miss_rate"]

@@ -24,7 +24,8 @@ Three measurements, each alternating signed and unsigned so that the machine's l
     python benchmarks/act_signing.py --same unsigned      # two equal clients: how far apart the method measures them
 
 Last line: one JSON object with every figure; "e2e_ratio_p50" / "e2e_ratio_p99" are the signed client's round
-trip over the unsigned one's.
+trip over the unsigned one's, and e2e "paired" the median (and mean) of signed minus unsigned over each pair of
+consecutive queries where both were answered in time.
 """
 
 from __future__ import annotations
@@ -146,6 +147,7 @@ def round_trip(clients: dict, seconds: float) -> dict:
         client.stats.forged = 0
     compute: dict[str, list] = {name: [] for name in clients}
     misses, sent = dict.fromkeys(clients, 0), dict.fromkeys(clients, 0)
+    pairs, last = [], None  # (signed, unsigned) latencies of each tick pair where both were fresh
     next_t, end, tick = time.perf_counter(), time.perf_counter() + seconds, 0
     while next_t < end:
         name = "signed" if tick % 2 == 0 else "unsigned"
@@ -155,6 +157,10 @@ def round_trip(clients: dict, seconds: float) -> dict:
             compute[name].append(result.compute_us)
         else:
             misses[name] += 1
+        if name == "signed":
+            last = result.latency_us if result.fresh else None
+        elif result.fresh and last is not None:
+            pairs.append(last - result.latency_us)
         tick += 1
         next_t += PERIOD
         time.sleep(max(0.0, next_t - time.perf_counter()))
@@ -167,6 +173,9 @@ def round_trip(clients: dict, seconds: float) -> dict:
             "server_compute_p50_us": float(np.percentile(compute[name] or [np.nan], 50)),
             "server_compute_p99_us": float(np.percentile(compute[name] or [np.nan], 99)),
         }  # fmt: skip
+    diffs = np.array(pairs or [np.nan])
+    out["paired"] = {"pairs": len(pairs), "median_diff_us": float(np.median(diffs)),
+                     "mean_diff_us": float(np.mean(diffs))}  # fmt: skip
     return out
 
 
@@ -197,7 +206,8 @@ def main() -> None:
         a, b = e2e["signed"], e2e["unsigned"]
         ratio = a["p50_us"] / b["p50_us"]
         print(f"two {args.same} clients: p50 {a['p50_us']:.0f} / {b['p50_us']:.0f} us ({ratio:.3f}x), "
-              f"p99 {a['p99_us']:.0f} / {b['p99_us']:.0f} us")  # fmt: skip
+              f"p99 {a['p99_us']:.0f} / {b['p99_us']:.0f} us, first minus second, query by query: median "
+              f"{e2e['paired']['median_diff_us']:+.0f} us")  # fmt: skip
         print(json.dumps({"same": args.same, "e2e": e2e}))
         return
     out: dict = {"seconds": args.seconds, "rounds": args.rounds, "paced_seconds": args.paced_seconds}
@@ -218,7 +228,9 @@ def main() -> None:
         )
     out["e2e_ratio_p50"] = e2e["signed"]["p50_us"] / e2e["unsigned"]["p50_us"]
     out["e2e_ratio_p99"] = e2e["signed"]["p99_us"] / e2e["unsigned"]["p99_us"]
-    print(f"  signed / unsigned: p50 {out['e2e_ratio_p50']:.3f}x  p99 {out['e2e_ratio_p99']:.3f}x", flush=True)
+    print(f"  signed / unsigned: p50 {out['e2e_ratio_p50']:.3f}x  p99 {out['e2e_ratio_p99']:.3f}x; signed minus "
+          f"unsigned, query by query: median {e2e['paired']['median_diff_us']:+.0f} us over "
+          f"{e2e['paired']['pairs']} pairs", flush=True)  # fmt: skip
     print(json.dumps(out))
 
 
