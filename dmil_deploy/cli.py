@@ -183,6 +183,11 @@ def build_parser() -> argparse.ArgumentParser:
     list_argument(
         plot, "--tasks", commas=False, help="--skills: the tasks, separated by spaces (default: the test split)"
     )
+    plot.add_argument(
+        "--episode", default=None, metavar="FILE", help="a recorded episode (.mcap, from dmil-server's recorder): "
+        "its sub-skill strip, observation and action traces, outcome",
+    )  # fmt: skip
+    plot.add_argument("--task", default=None, help="--episode: the task, to mark its stages where the simulator can")
     plot.add_argument("--out", required=True, help="PNG to write")
 
     info = sub.add_parser("info", help="print a checkpoint's configuration and provenance")
@@ -355,10 +360,12 @@ def cmd_plot(args: argparse.Namespace) -> int:
         if not tasks:
             raise ValueError(f"--skills: {args.data}'s manifest lists no test tasks; name the tasks with --tasks")
         path = plots.plot_skill_probabilities(args.skills, args.data, tasks, args.out)
+    elif args.episode:
+        path = plots.plot_episode(args.episode, args.out, args.task)
     elif args.curves:
         path = plots.plot_training_curves(args.curves, args.out)
     else:
-        raise ValueError("give --curves RUN [RUN ...] or --skills CHECKPOINT --data DIR")
+        raise ValueError("give --curves RUN [RUN ...], --skills CHECKPOINT --data DIR or --episode FILE")
     print(f"wrote {path}")
     return 0
 

@@ -164,6 +164,9 @@ class ActClient:
         wait_for_match(self.querier, deadline)
         self.last_action: np.ndarray | None = None  # what the robot last applied: fresh, or a hold
         self.seq = 0
+        # an optional episode mark sent with each act query (docs/protocol.md): a recording server closes its open
+        # episode where the mark changes (e.g. set it to the episode's number at each reset); None sends none
+        self.episode: str | int | None = None
 
     def _signer(self, kind: str) -> Signer:
         """The `Signer` of this client's messages of `kind` (the robot and the nonce absorbed once), made on first use
@@ -176,9 +179,8 @@ class ActClient:
         return found
 
     def _attachment(self, kind: str, seq: int, payload: bytes, budget_us: float | None = None) -> bytes:
-        if self.reply_key is None:
-            return query_attachment(seq, self.nonce, budget_us=budget_us)
-        return query_attachment(seq, self.nonce, self._signer(kind).mac(seq, payload), budget_us)
+        mac = None if self.reply_key is None else self._signer(kind).mac(seq, payload)
+        return query_attachment(seq, self.nonce, mac, budget_us, self.episode if kind == "act-query" else None)
 
     def _signed(self, meta: dict, kind: str, *parts) -> bool:
         """Whether a reply is the server's (always, without a reply key); counts one that is not."""

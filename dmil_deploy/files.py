@@ -16,6 +16,11 @@ def atomic_write(path: str | Path, write: Callable[[Path], object], suffix: str 
     write(tmp)
     with open(tmp, "rb") as f:
         os.fsync(f.fileno())
+    commit(tmp, path)
+
+
+def commit(tmp: Path, path: Path) -> None:
+    """Rename a complete, fsynced temporary file over `path`, then fsync the directory (the rename's own record)."""
     os.replace(tmp, path)
     fd = os.open(path.parent, os.O_RDONLY)
     try:

@@ -70,11 +70,13 @@ def decode_floats(raw: bytes, count: int) -> np.ndarray | None:
 
 
 def query_attachment(
-    seq: int, nonce: str | None = None, mac: str | None = None, budget_us: float | None = None
-) -> bytes:
+    seq: int, nonce: str | None = None, mac: str | None = None, budget_us: float | None = None,
+    episode: str | int | None = None,
+) -> bytes:  # fmt: skip
     """{"seq"}; from a client that holds the robot's reply key, its session `nonce` and the query's `mac`; with a
     `budget_us` (how long the client waits for this reply), also `sent_us` (its clock, now) so that the server can
-    drop the query unanswered once it has waited past the budget (`server.zenoh_io.Staleness`). The JSON that
+    drop the query unanswered once it has waited past the budget (`server.zenoh_io.Staleness`); with an `episode`
+    mark, that (optional, not signed: a server's recorder closes an episode where the mark changes). The JSON that
     `json.dumps` writes, built directly because it is on every act query's path."""
     text = b'{"seq": ' + _dumps(seq)
     if nonce is not None:
@@ -83,6 +85,8 @@ def query_attachment(
         text += b', "mac": ' + _dumps(mac)
     if budget_us is not None:
         text += b', "budget_us": ' + _dumps(round(budget_us, 1)) + b', "sent_us": %d' % round(time.time() * 1e6)
+    if episode is not None:
+        text += b', "episode": ' + _dumps(episode)
     return text + b"}"
 
 

@@ -29,11 +29,13 @@ from server.bodies import (
     DrainUnreadBody,
     IndexBody,
     LoadBody,
+    RecordBody,
     RegisterBody,
     RollbackBody,
     UnloadBody,
 )
 from server.metrics import Metrics
+from server.recorder import Recorder
 from server.registry import Registry
 from server.repository import ModelRepository, clean_store, restore_models
 from server.routes import ROUTERS
@@ -59,10 +61,13 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     routed = json.loads(cfg.get_json("mode")) == "client"  # read before open, which takes the config
     session = zenoh.open(cfg)
     metrics = app.state.metrics
-    zs = ZenohServer(session, registry, metrics, settings.server_id, settings.reads, routed, settings.rate_limit)
+    recorder = Recorder(settings.record, metrics)
+    zs = ZenohServer(
+        session, registry, metrics, settings.server_id, settings.reads, routed, settings.rate_limit, recorder
+    )
     serve_restored(registry, zs)
     pool = AdaptationPool(settings.adapt_workers, settings.adapt_threads)
-    app.state.registry, app.state.zenoh, app.state.adaptations = registry, zs, pool
+    app.state.registry, app.state.zenoh, app.state.adaptations, app.state.recorder = registry, zs, pool, recorder
     app.state.service = RobotService(registry, zs, pool, metrics, settings.backend)
     app.state.repository = ModelRepository(
         registry, app.state.service.apply_stopped, settings.bundle_dir, settings.bundles, settings.rate_limit,
@@ -81,6 +86,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     finally:
         zs.close()
         session.close()
+        recorder.close()  # after the last act: the open episodes are finished
         app.state.adaptations.close()
 
 
@@ -89,7 +95,7 @@ def openapi_document(app: FastAPI) -> dict[str, Any]:
     if app.openapi_schema is None:
         doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
         schemas = doc.setdefault("components", {}).setdefault("schemas", {})
-        for model in (AdaptBody, RegisterBody, RollbackBody, LoadBody, UnloadBody, IndexBody):
+        for model in (AdaptBody, RegisterBody, RollbackBody, LoadBody, UnloadBody, IndexBody, RecordBody):
             schema = model.model_json_schema(ref_template="#/components/schemas/{model}")
             schemas.update(schema.pop("$defs", {}))
             schemas[model.__name__] = schema

@@ -210,6 +210,12 @@ class RollbackBody(Body):
     version: int
 
 
+class RecordBody(Body):
+    """POST /robots/{id}/record: record the robot's acts or not (on: also arms a recorder that stopped)."""
+
+    on: bool
+
+
 class SettingsBody(Body):
     """Adaptation settings, all optional (the bundle's defaults otherwise); bounds as in AdaptSettings."""
 

@@ -88,6 +88,24 @@ class ServerOptions:
         "limited), or X1,X2,... one per action channel (inf: not limited); none given: no limit (docs/deployment.md, "
         "Safety)", env="DMIL_MAX_ACTION_DELTA",
     )  # fmt: skip
+    record: bool = option(
+        False, "record every robot's acts (the flight recorder: docs/deployment.md, Recording); without it, POST "
+        "/robots/ID/record turns a robot's recording on", env="DMIL_RECORD",
+    )  # fmt: skip
+    record_dir: str | None = option(
+        None, "where recorded episodes go, one directory per robot (default: STATE_DIR/recordings)",
+        env="DMIL_RECORD_DIR",
+    )  # fmt: skip
+    record_max_gb: float = option(
+        10.0, "disk budget of the recordings in GiB: the oldest episodes are deleted first; an episode alone over "
+        "it stops recording", env="DMIL_RECORD_MAX_GB",
+    )  # fmt: skip
+    record_max_episodes: int = option(
+        500, "recorded episodes kept per robot (the oldest deleted first)", env="DMIL_RECORD_MAX_EPISODES"
+    )
+    record_idle_s: float = option(
+        5.0, "a recorded episode closes after this many seconds without an act", env="DMIL_RECORD_IDLE_S"
+    )
     log_level: str = option("info", "log level", env="DMIL_LOG_LEVEL", choices=["debug", "info", "warning", "error"])
 
 
@@ -166,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
     from server.app import create_app
     from server.rate_limit import RateLimit, parse_max_action_delta
     from server.registry import ROBOT_ID  # a server id is a key chunk like a robot id
-    from server.settings import ServerSettings, random_server_id
+    from server.settings import RecordSettings, ServerSettings, random_server_id
 
     if args.adapt_threads < 1:
         raise SystemExit(f"dmil-server: --adapt-threads must be at least 1 (got {args.adapt_threads})")
@@ -184,6 +202,13 @@ def main(argv: list[str] | None = None) -> int:
             log.info("served actions are rate-limited: --max-action-delta %s", args.max_action_delta)
     except ValueError as err:
         raise SystemExit(f"dmil-server: --max-action-delta: {err}") from err
+    if not args.record_max_gb > 0 or args.record_max_episodes < 1 or not args.record_idle_s > 0:
+        raise SystemExit("dmil-server: --record-max-gb, --record-idle-s and --record-max-episodes must be positive")
+    record = RecordSettings(
+        root=Path(args.record_dir) if args.record_dir else Path(args.state_dir) / "recordings",
+        record_all=args.record, max_bytes=int(args.record_max_gb * 1024**3), max_episodes=args.record_max_episodes,
+        idle_s=args.record_idle_s,
+    )  # fmt: skip
     settings = ServerSettings(
         bundles=bundles,
         state_dir=Path(args.state_dir),
@@ -202,6 +227,7 @@ def main(argv: list[str] | None = None) -> int:
         server_id=args.server_id or random_server_id(),
         rate_limit=rate_limit,
         bundle_dir=Path(args.bundle_dir) if args.bundle_dir else None,
+        record=record,
     )
     uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level.lower())
     return 0

@@ -35,6 +35,20 @@ class Metrics:
         self.adapt_seconds = Histogram(
             "dmil_adaptation_seconds", "wall time of successful adaptations", buckets=ADAPT_BUCKETS_S, registry=r
         )
+        self.record_episodes = Counter(
+            "dmil_record_episodes_total", "episodes the flight recorder finished and kept", registry=r
+        )
+        self.record_dropped_frames = Counter(
+            "dmil_record_dropped_total", "acts not recorded: the recorder's queue was full", registry=r
+        )
+        self.record_errors = Counter(
+            "dmil_record_errors_total", "times recording stopped, by reason (budget, disk, internal)", ["reason"],
+            registry=r,
+        )  # fmt: skip
+        self.record_deletions = Counter(
+            "dmil_record_deleted_total", "recorded episodes deleted to make room (budget, robot_cap)", ["why"],
+            registry=r,
+        )  # fmt: skip
         self._acted: dict[str, object] = {}  # robot id -> its dmil_act_total child: one dict read on the act path
 
     def act(self, robot_id: str, compute_us: float) -> None:
@@ -57,6 +71,19 @@ class Metrics:
         self.adaptations.labels(outcome=outcome).inc()
         if seconds is not None:
             self.adapt_seconds.observe(seconds)
+
+    def record_episode(self) -> None:
+        self.record_episodes.inc()
+
+    def record_dropped(self) -> None:
+        self.record_dropped_frames.inc()
+
+    def record_error(self, reason: str) -> None:
+        self.record_errors.labels(reason=reason).inc()
+
+    def record_deleted(self, count: int, why: str) -> None:
+        if count:
+            self.record_deletions.labels(why=why).inc(count)
 
     def render(self, accept: str | None = None) -> tuple[bytes, str]:
         """The exposition and its content type, as the client's Accept header asks (Prometheus' text format

@@ -46,6 +46,7 @@ class Robot:
     failure: str | None = None  # why a restored robot is set aside (it is then never served)
     reply_key: str = field(default_factory=new_reply_key, repr=False)  # signs its replies (protocol.sign)
     deleted: bool = False
+    recording: bool | None = None  # the flight recorder (server/recorder.py): None follows the server's --record
     lock: threading.Lock = field(default_factory=threading.Lock)  # the adapting claim
     ops: threading.Lock = field(default_factory=threading.Lock)  # one lifecycle operation at a time
     # last_action is read and replaced under it, by this robot's act replies and its stop: one robot's acts never

@@ -90,6 +90,7 @@ class RobotService:
             policy, weights = await self.pool.adapt(bundle, demos, settings, clipped, self.backend)
             report = policy.report.to_dict()  # install persists it as strict JSON (no NaN), or installs nothing
             version = await in_thread(self.registry.install, robot, policy, weights, report)
+            self.zenoh.recorder.changed(robot, "adapted")  # a recorded episode holds one policy's acts
         except InputError as err:
             self.metrics.adaptation("refused" if err.code == "diverged" else "rejected")
             raise refused(err) from err
@@ -107,6 +108,7 @@ class RobotService:
     async def rollback(self, robot_id: str, version: int) -> Robot:
         robot = self.registry.serving(robot_id)
         await in_thread(self.registry.rollback, robot, version)
+        self.zenoh.recorder.changed(robot, "rollback")
         return robot
 
     async def set_stopped(self, robot_id: str, stopped: bool) -> Robot:
@@ -120,6 +122,7 @@ class RobotService:
     def apply_stopped(self, robot: Robot, stopped: bool = True) -> None:
         """Stop or resume the robot (blocking: persisted first); stopped, it holds from its next act on."""
         self.registry.set_stopped(robot, stopped)
+        self.zenoh.recorder.changed(robot, "stopped" if stopped else "resumed")
         if stopped:  # what it is sent from now on; resumed, --max-action-delta ramps its motion up from rest
             with robot.act_lock:  # an act reply in flight re-reads `stopped` under it and sends the hold instead
                 if robot.last_action is not None:  # none yet: the next act holds at the robot's own readings
@@ -129,11 +132,13 @@ class RobotService:
         """Serve a registered robot the base of the bundle its model name serves now (PUT with "rebind": true)."""
         robot = self.registry.serving(robot_id)
         await in_thread(self.registry.rebind, robot, model)
+        self.zenoh.recorder.changed(robot, "rebind")
         return robot
 
     async def delete(self, robot_id: str) -> None:
         robot = self.registry.robot(robot_id)
         await in_thread(self.registry.delete, robot)
+        self.zenoh.recorder.changed(robot, "deleted")
         await in_thread(self.zenoh.unserve, robot)  # waits for the network to see the robot go
 
 

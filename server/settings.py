@@ -15,6 +15,17 @@ def random_server_id() -> str:
     return uuid.uuid4().hex[:12]
 
 
+@dataclass(frozen=True)
+class RecordSettings:
+    root: Path
+    record_all: bool = False  # --record: every robot records unless turned off
+    max_bytes: int = 10 * 1024**3  # --record-max-gb
+    max_episodes: int = 500  # per robot, --record-max-episodes
+    idle_s: float = 5.0  # --record-idle-s
+    max_frames: int = 60_000  # an episode closes at this many frames (10 minutes at 100 Hz)
+    queue: int = 20_000  # frames waiting for the writer before new ones are dropped
+
+
 @dataclass
 class ServerSettings:
     bundles: dict[str, Bundle]
@@ -35,3 +46,4 @@ class ServerSettings:
     reads: str = "open"  # who may query act / spec: anyone ("open") or only clients holding the reply key ("robots")
     rate_limit: RateLimit | None = None  # --max-action-delta: None serves the actions as the policies compute them
     bundle_dir: Path | None = None  # --bundle-dir: where POST /v2/repository/models/{name}/load finds bundles
+    record: RecordSettings | None = None  # the flight recorder (--record, --record-dir, ...); None: records nothing

@@ -35,6 +35,7 @@ from dmil_deploy.protocol import (
     verify,
 )
 from dmil_deploy.settings import InputError
+from server.recorder import Recorder
 from server.spec import robot_spec
 
 if TYPE_CHECKING:
@@ -73,7 +74,7 @@ READS = ("open", "robots")  # who may query act / spec: anyone, or only a client
 class ZenohServer:
     def __init__(
         self, session: zenoh.Session, registry: Registry, metrics: Metrics, server_id: str, reads: str = "open",
-        routed: bool = False, rate_limit: RateLimit | None = None,
+        routed: bool = False, rate_limit: RateLimit | None = None, recorder: Recorder | None = None,
     ) -> None:  # fmt: skip
         if reads not in READS:
             raise ValueError(f"reads must be one of {READS}, not {reads!r}")
@@ -81,6 +82,7 @@ class ZenohServer:
         self.reads, self.routed = reads, routed  # routed: a Zenoh client, which reaches the others through a router
         self.rate_limit = rate_limit  # --max-action-delta (server/rate_limit.py); None: actions served as computed
         self.staleness = Staleness()
+        self.recorder = recorder if recorder is not None else Recorder(None, metrics)  # none: records nothing
         self.queryables: dict[str, tuple[Robot, list]] = {}
         self.owned: dict[str, zenoh.LivelinessToken] = {}  # robot id -> this server's owner token
         self.lock = threading.Lock()  # queryables and owned
@@ -218,6 +220,7 @@ class ZenohServer:
             query.reply(query.key_expr, payload, attachment=attachment)
             self.metrics.act(robot.robot_id, compute_us)
             robot.live.act(start, compute_us, skill, active.version)  # one deque append (server/live.py)
+            self.recorder.act(robot, active, meta, raw, payload, skill, stopped, compute_us)  # a queue put, or nothing
         except InputError as err:
             self._error(query, err.code, err.detail, robot, "act")
         except (ValueError, AttributeError) as err:  # e.g. an attachment that is not JSON
@@ -247,6 +250,7 @@ class ZenohServer:
     def _error(self, query: zenoh.Query, code: str, detail: str, robot: Robot, where: str) -> None:
         self.metrics.error(code)
         robot.live.error(code, detail, where)
+        self.recorder.refused(robot, code, where)
         with contextlib.suppress(Exception):  # the querier may be gone
             query.reply_err(error_payload(code, detail))
 

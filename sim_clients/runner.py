@@ -17,7 +17,7 @@ import numpy as np
 from dmil_deploy.client import ActClient, RemotePolicy, ServerClient, open_session
 from dmil_deploy.embodiments import EMBODIMENTS
 from dmil_deploy.envs.registry import SIMULATORS
-from dmil_deploy.envs.rollout import eval_seed, fewshot_demos, run_episode
+from dmil_deploy.envs.rollout import Episode, eval_seed, fewshot_demos, run_episode
 from dmil_deploy.options import option
 
 
@@ -38,7 +38,7 @@ class SimConfig:
     token: str | None = None  # the API token (the command reads it from --token-file or DMIL_TOKEN)
     paced: bool = option(True, "pace the steps at the control rate (--no-paced: as fast as the server answers)")
     max_steps: int = option(500, "episode limit")
-    out: str = option("sim-out", "where skill sequences (JSON, PNG) and reports go")
+    out: str = option("sim-out", "where skill sequences (JSON), episode pictures (PNG) and reports go")
     seed: int = option(0, "which block of demo and episode seeds to draw")
 
 
@@ -96,11 +96,14 @@ def run(cfg: SimConfig, make_adapter, progress=print) -> SimReport:
     successes, steps, files, scores = 0, [], [], []
     for ep in range(cfg.episodes):
         pacing = period if cfg.paced else None
+        client.episode = ep  # the mark: a recording server closes an episode file where it changes
         episode = run_episode(adapter, policy, eval_seed(ep, block=cfg.seed), cfg.max_steps, period_s=pacing)
         successes += int(episode.success)
         steps.append(episode.steps)
         scores.append(episode.score)
-        files.append(str(write_skills(out / f"{cfg.task}-{cfg.robot_id}-ep{ep}", episode.skills)))
+        facts = f"robot {cfg.robot_id} · model {result['model']} v{result['version']} · {cfg.env} · episode {ep}"
+        stem = out / f"{cfg.task}-{cfg.robot_id}-ep{ep}"
+        files.append(str(write_episode(stem, cfg, episode, facts, client.spec)))
         verdict = "success" if episode.success else "failure"
         measures = "".join(f", {name} {value:g}" for name, value in episode.score.items())
         progress(f"  episode {ep + 1}/{cfg.episodes}: {verdict} in {episode.steps} steps{measures}")
@@ -128,19 +131,17 @@ def run(cfg: SimConfig, make_adapter, progress=print) -> SimReport:
     return report
 
 
-def write_skills(stem: Path, skills: list[int]) -> Path:
-    """The per-step skill sequence as JSON and as a PNG strip."""
-    stem.with_suffix(".json").write_text(json.dumps(skills))
-    import matplotlib
+def write_episode(stem: Path, cfg: SimConfig, episode: Episode, facts: str, spec: dict) -> Path:
+    """The per-step skill sequence as JSON, and the episode's figure as a PNG (the one `dmil plot --episode` draws
+    of a recorded episode: skill strip, observation and action traces, stage marks, outcome)."""
+    from dmil_deploy.eval.plots import EpisodeTrace, draw_episode
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(8, 1.2))
-    ax.imshow(np.array(skills)[None, :], aspect="auto", cmap="tab10", vmin=-1, vmax=9, interpolation="nearest")
-    ax.set_yticks([])
-    ax.set_xlabel("step (colour = sub-skill)")
-    fig.tight_layout()
-    fig.savefig(stem.with_suffix(".png"), dpi=100)
-    plt.close(fig)
-    return stem.with_suffix(".png")
+    stem.with_suffix(".json").write_text(json.dumps(episode.skills))
+    obs = np.asarray(episode.observations, np.float32).reshape(episode.steps, -1)
+    outcome = f"success at step {episode.first_success}" if episode.success else f"failure ({episode.steps} steps)"
+    trace = EpisodeTrace(
+        cfg.task, facts, outcome, np.arange(episode.steps), np.asarray(episode.skills), obs,
+        np.asarray(episode.actions, np.float32).reshape(episode.steps, -1), spec.get("obs_names"),
+        spec.get("act_names"), SIMULATORS[cfg.env].stages(cfg.task, obs), x_label="step",
+    )  # fmt: skip
+    return draw_episode(trace, stem.with_suffix(".png"))
