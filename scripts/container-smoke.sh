@@ -26,6 +26,7 @@ TOKEN=smoke-$(od -An -N8 -tx1 /dev/urandom | tr -d ' \n')
 SIM=${SIM:-.venv/bin/dmil-sim}
 OUT=$(mktemp -d)
 built=0
+dangling_before=
 
 log() { printf '[container-smoke %4ds] %s\n' "$(($(date +%s) - start_s))" "$*"; }
 free_port() { python3 -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])'; }
@@ -53,7 +54,12 @@ cleanup() {
   [ "$rc" = 0 ] || $ENGINE logs "$NAME" 2>/dev/null | tail -20 || true
   $ENGINE rm -f "$NAME" "$NAME-notoken" >/dev/null 2>&1 || true
   $ENGINE volume rm -f "$VOLUME" >/dev/null 2>&1 || true
-  if [ "$built" = 1 ] && [ -z "${KEEP_IMAGE:-}" ]; then $ENGINE rmi -f "$IMAGE" >/dev/null 2>&1 || true; fi
+  if [ "$built" = 1 ] && [ -z "${KEEP_IMAGE:-}" ]; then
+    $ENGINE rmi -f "$IMAGE" >/dev/null 2>&1 || true
+    # and the build stage's images this run left untagged (only those: the list taken before the build)
+    comm -13 <(printf '%s\n' "$dangling_before") <($ENGINE images -q --filter dangling=true | sort -u) \
+      | xargs -r $ENGINE rmi -f >/dev/null 2>&1 || true
+  fi
   rm -rf "$OUT"
   [ "$rc" = 0 ] && log "PASSED in $(($(date +%s) - start_s)) s" || log "FAILED (exit $rc)"
   exit "$rc"
@@ -77,6 +83,7 @@ if [ "$ENGINE" = podman ] && ! podman image exists python:3.11-slim && ! podman 
   base_args=(--pull=never --build-arg BASE_IMAGE=localhost/python:3.11-slim)  # both stages of the Dockerfile
 fi
 log "building $IMAGE with $ENGINE"
+dangling_before=$($ENGINE images -q --filter dangling=true | sort -u)
 "${BUILD[@]}" "${base_args[@]}" -t "$IMAGE" . >"$OUT/build.log" 2>&1 || { tail -40 "$OUT/build.log"; exit 1; }
 built=1
 size_mb=$($ENGINE image inspect "$IMAGE" --format '{{.Size}}' | awk '{printf "%d", $1 / 1e6}')
