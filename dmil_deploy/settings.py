@@ -41,12 +41,17 @@ class AdaptSettings:
     MAX_STEPS: ClassVar[int] = 2000
     MAX_LR: ClassVar[float] = 1.0
     SEED_LIMIT: ClassVar[int] = 2**31
+    MAX_GENERATE: ClassVar[int] = 32
 
     steps: int | None = _f("HI+LI repetitions on the demonstrations")
     lr: float | None = _f("SGD learning rate of test-time adaptation")
     seed: int | None = _f("seed of test-time adaptation")
     levels: str | None = _f("which levels adaptation changes (default: the variant's)", choices=list(ADAPT_LEVELS))
     clip_actions: bool | None = _f("clip demonstration actions outside the bounds, with a warning (default: refuse)")
+    generate: int | None = _f(
+        "demonstrations generated from each one given, at new object and goal positions, added to the adaptation "
+        "batch (deploy/generate.py; an embodiment that declares its frames; default 0: none)"
+    )
 
     def check(self) -> AdaptSettings:
         """Raise InputError("bad_settings") on a value outside its bounds; returns self."""
@@ -61,6 +66,10 @@ class AdaptSettings:
             raise InputError("bad_settings", f"seed must be an integer in [0, 2^31) (got {self.seed!r})")
         if self.levels is not None and self.levels not in ADAPT_LEVELS:
             raise InputError("bad_settings", f"levels must be 'both', 'high' or 'low' (got {self.levels!r})")
+        if self.generate is not None and not (is_int(self.generate) and 0 <= self.generate <= self.MAX_GENERATE):
+            raise InputError(
+                "bad_settings", f"generate must be an integer in [0, {self.MAX_GENERATE}] (got {self.generate!r})"
+            )
         if self.clip_actions is not None and not isinstance(self.clip_actions, bool):
             raise InputError("bad_settings", f"clip_actions must be true or false (got {self.clip_actions!r})")
         return self

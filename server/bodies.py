@@ -224,6 +224,7 @@ class SettingsBody(Body):
     seed: int | None = None
     levels: Literal["both", "high", "low"] | None = None
     clip_actions: bool | None = None
+    generate: int | None = None  # demonstrations generated from each one posted (embodiments declaring frames)
 
 
 class DemoBody(Body):
@@ -332,7 +333,8 @@ def adapt_settings(raw: Any) -> AdaptSettings:
     if isinstance(raw, str):
         raw = parse_json(raw.encode())
     if not isinstance(raw, dict | SettingsBody):
-        raise bad("bad_settings", "settings must be an object with optional steps, lr, seed, levels, clip_actions")
+        fields = "steps, lr, seed, levels, clip_actions, generate"
+        raise bad("bad_settings", f"settings must be an object with optional {fields}")
     body = raw if isinstance(raw, SettingsBody) else validated(SettingsBody, raw, "bad_settings")
     try:
         return AdaptSettings(**body.model_dump()).check()

@@ -242,3 +242,35 @@ def test_an_object_is_read_where_it_first_rests() -> None:
     assert phases_of(stale, SAWYER) == phases_of(obs, SAWYER)
     new_obs, new_actions, _ = generate(stale, actions, target_of(stale, SAWYER), SAWYER)
     assert np.array_equal(new_obs, stale) and np.array_equal(new_actions, actions)
+
+
+def test_adaptation_adds_the_generated_demonstrations_and_reports_them(tmp_path) -> None:
+    """`generate` in the adaptation settings: the batch holds the posted demonstration and N generated from it (the
+    shipped ML45 bundle, a made-up pick-and-place); the report says what was made; a robot without frames is refused
+    before any work."""
+    from dmil_deploy.algo.config import make_config
+    from dmil_deploy.data.demos import Demo
+    from dmil_deploy.deploy.adaptation import adapt
+    from dmil_deploy.deploy.bundle import initialised_bundle, load_bundle
+    from dmil_deploy.settings import AdaptSettings, InputError
+
+    bundle = load_bundle(ROOT / "bundles" / "metaworld-ml45")
+    obs, actions = pick_place_demo()
+    demo = Demo(obs, np.clip(actions, bundle.act_low, bundle.act_high), {})
+    plain = adapt(bundle, [demo], AdaptSettings(steps=2, seed=3), backend="numpy")
+    more = adapt(bundle, [demo], AdaptSettings(steps=2, seed=3, generate=3), backend="numpy")
+    assert plain.report.generated == [] and (more.report.demos, more.report.demo_steps) == (1, len(obs))
+    (record,) = more.report.generated
+    assert record["generated"] == 3 and record["moved_object"] == 1 and record["mean_displacement_m"] > 0
+    assert more.report.demo_digest == plain.report.demo_digest  # the digest is of what was posted
+    assert more.report.low_loss_before != plain.report.low_loss_before  # the batch is not the same
+    again = adapt(bundle, [demo], AdaptSettings(steps=2, seed=3, generate=3), backend="numpy")
+    assert again.report.low_loss_after == more.report.low_loss_after  # the targets come from the seed
+    with pytest.raises(InputError, match="generate must be an integer in"):
+        AdaptSettings(generate=33).check()
+    frameless = load_bundle(initialised_bundle(tmp_path / "b", make_config("synthetic", hidden=8, depth=1),
+                                               generic(3, 2), obs_bound=1.0))  # fmt: skip
+    flat = Demo(np.zeros((10, 3), np.float32), np.zeros((10, 2), np.float32), {})
+    with pytest.raises(InputError) as refused:
+        adapt(frameless, [flat], AdaptSettings(steps=1, generate=2), backend="numpy")
+    assert refused.value.code == "generation_unavailable"

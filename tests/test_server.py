@@ -190,6 +190,18 @@ def test_act_nan_and_inf(server, session, robot) -> None:
             "bad_settings",
             "steps must be",
         ),
+        (  # generation needs an embodiment that declares its frames: the tiny generic robot has none
+            lambda r, d: json.dumps(
+                {
+                    "robot_id": r,
+                    "settings": {"generate": 2},
+                    "demonstrations": [{"observations": d.observations.tolist(), "actions": d.actions.tolist()}],
+                }
+            ).encode(),
+            422,
+            "generation_unavailable",
+            "does not declare",
+        ),
     ],
 )
 def test_adapt_json_refusals(server, session, robot, body, status, code, text) -> None:

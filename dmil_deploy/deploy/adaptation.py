@@ -21,6 +21,7 @@ from dmil_deploy.algo import dmil
 from dmil_deploy.algo.config import LossConfig
 from dmil_deploy.algo.dmil import LevelParams
 from dmil_deploy.data.demos import Demo, demos_to_batch
+from dmil_deploy.deploy import generate as gen
 from dmil_deploy.deploy.adaptation_report import AdaptationReport
 from dmil_deploy.deploy.bundle import OBS_MARGIN_STD, Bundle
 from dmil_deploy.deploy.hierarchy_policy import HierarchyPolicy
@@ -229,7 +230,8 @@ def adapt_validated(
     losses = LossConfig(defaults["em"], temperature, defaults["continuity"])
     start = time.perf_counter()
     torch.manual_seed(seed)
-    batch = demos_to_batch(demos, bundle.normalizer)
+    generated, records = generated_demos(bundle, demos, settings.generate or 0, seed)
+    batch = demos_to_batch(demos + generated, bundle.normalizer)
     before = _losses(bundle, bundle.params, batch, losses)
     lam = dmil.adapt_params(bundle.model, batch, losses, steps, lr, adapt_high, adapt_low, max_norm)
     check_finite_params(lam, "the adapted weights")
@@ -252,9 +254,30 @@ def adapt_validated(
         clipped_actions=clipped,
         levels=settings.levels or "variant",
         outside_training_range=outside_training_range(bundle, demos),
+        generated=records,
     )
     check_converged(before, after, (report.switch_rate, *report.skill_usage))
     return lam, report
+
+
+def generated_demos(bundle: Bundle, demos: list[Demo], count: int, seed: int) -> tuple[list[Demo], list[dict]]:
+    """`count` demonstrations generated from each given one at new object and goal positions (targets drawn from
+    `seed` within the training range of those slots), from the bundle and the demonstrations alone; and what was
+    made of each. InputError("generation_unavailable") for a robot whose embodiment declares no frames."""
+    if count == 0:
+        return [], []
+    try:
+        layout = gen.layout_from_spec(bundle.spec)
+    except gen.GenerationUnavailable as err:
+        raise InputError("generation_unavailable", f"settings.generate: {err}") from None
+    low, high = (np.asarray(bundle.spec["obs_bounds"][k], np.float64) for k in ("low", "high"))
+    made, records = [], []
+    for i, demo in enumerate(demos):
+        targets = gen.sample_targets(demo.observations, layout, low, high, count, seed=seed * 1000 + i)
+        pairs, record = gen.generate_many(demo.observations, demo.actions, targets, layout)
+        made += [Demo(obs, act, {"generated_from": i}) for obs, act in pairs]
+        records.append(record.to_dict())
+    return made, records
 
 
 def checked_policy(

@@ -27,6 +27,8 @@ class AdaptationReport:
     levels: str = "variant"  # which levels were adapted: the variant's choice, or "both" / "high" / "low"
     # observation dimensions (names) where the demonstrations left the training range (within the limits)
     outside_training_range: list[str] = field(default_factory=list)
+    # what `generate` added to the batch: per demonstration given, deploy/generate.py's record (count, phases, ...)
+    generated: list[dict[str, Any]] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
