@@ -91,7 +91,7 @@ log "image $IMAGE: ${size_mb} MB; largest layers:"
 $ENGINE history --format '{{.Size}}\t{{.CreatedBy}}' "$IMAGE" | awk -F'\t' '{  # "749 MB", "507kB": in MB
   n = $1 + 0; u = toupper($1); m = u ~ /GB/ ? n * 1e3 : u ~ /MB/ ? n : u ~ /KB/ ? n / 1e3 : n / 1e6
   printf "%10.1f MB  %s\n", m, substr($2, 1, 110) }' | sort -n -r | head -4
-LIMIT_MB=${LIMIT_MB:-1400}  # 1319 MB on the local debootstrap base (python:3.11-slim is smaller)
+LIMIT_MB=${LIMIT_MB:-1400}  # 1350 MB on the local debootstrap base (python:3.11-slim is smaller)
 [ "$size_mb" -le "$LIMIT_MB" ] || { log "the image is over $LIMIT_MB MB: what grew? (Dockerfile, the server extra)"; exit 1; }
 
 # ---------------------------------------------------------------------------------------------- 1. no token
