@@ -89,3 +89,13 @@ def tiny_server(tiny_bundle, tmp_path_factory):
     srv.client.adapt("bystander", [tiny_demo(9)])
     yield srv
     srv.stop()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    """A real headless Chromium (tests/page_browser.py), one per module; skipped (failed in CI) without one."""
+    from page_browser import browser_or_skip
+
+    driver = browser_or_skip()
+    yield driver
+    driver.quit()

@@ -39,6 +39,14 @@ def browser_or_skip():
     return driver
 
 
+def fresh_page(browser, url: str):
+    """The page at `url`, freshly opened in a tab without a token."""
+    browser.get(url + "/")
+    browser.execute_script("sessionStorage.clear()")
+    browser.get(url + "/")
+    return browser
+
+
 def q(driver, css: str):
     return driver.find_elements("css selector", css)
 

@@ -17,7 +17,7 @@ import urllib.request
 
 import numpy as np
 import pytest
-from page_browser import browser_or_skip, card_text, click, enter_token, q, until
+from page_browser import card_text, click, enter_token, fresh_page, q, until
 from server_harness import TOKEN, ServerProcess, http, npz_bytes
 from serving import tiny_demo
 
@@ -45,20 +45,10 @@ def server(tiny_bundle, markup_bundle, tmp_path_factory):
     srv.stop()
 
 
-@pytest.fixture(scope="module")
-def browser():
-    driver = browser_or_skip()
-    yield driver
-    driver.quit()
-
-
 @pytest.fixture
 def page(browser, server):
     """The page, freshly opened in a tab without a token."""
-    browser.get(server.url + "/")
-    browser.execute_script("sessionStorage.clear()")
-    browser.get(server.url + "/")
-    return browser
+    return fresh_page(browser, server.url)
 
 
 # ---------------------------------------------------------------------------------------------------- what it shows

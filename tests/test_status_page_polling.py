@@ -14,7 +14,7 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from importlib.resources import files
 
 import pytest
-from page_browser import browser_or_skip, card_text, click, enter_token, q, until
+from page_browser import card_text, click, enter_token, fresh_page, q, until
 from server_harness import ServerProcess
 
 pytestmark = pytest.mark.server
@@ -111,20 +111,10 @@ def proxy(server):
     fronted.close()
 
 
-@pytest.fixture(scope="module")
-def browser():
-    driver = browser_or_skip()
-    yield driver
-    driver.quit()
-
-
 @pytest.fixture
 def page(browser, proxy):
     """The page through the proxy, freshly opened in a tab without a token."""
-    browser.get(proxy.url + "/")
-    browser.execute_script("sessionStorage.clear()")
-    browser.get(proxy.url + "/")
-    return browser
+    return fresh_page(browser, proxy.url)
 
 
 def banner(driver) -> str:

@@ -86,12 +86,16 @@ def _embodiment(name, version, about, obs_keys, extras, actions, previous, model
     )
 
 
+def _known_fields(entry: dict, known: set[str], where: str, whose: str, fail) -> None:
+    unknown = sorted(set(entry) - known)
+    if unknown:
+        raise fail(f"{where}: unknown field(s) {unknown}; {whose} fields are {sorted(known)}")
+
+
 def _slot(slot: Any, i: int, fail) -> tuple[str, int]:
     if not isinstance(slot, dict):
         raise fail(f'observation slot {i} must be an object {{"key": ..., "dim": ...}}')
-    unknown = sorted(set(slot) - SLOT_FIELDS)
-    if unknown:
-        raise fail(f"observation slot {i}: unknown field(s) {unknown}; a slot's fields are {sorted(SLOT_FIELDS)}")
+    _known_fields(slot, SLOT_FIELDS, f"observation slot {i}", "a slot's", fail)
     key, dim = slot.get("key"), slot.get("dim")
     if not isinstance(key, str) or not key or not key.isprintable():
         raise fail(f"observation slot {i}: 'key' must be a non-empty name")
@@ -182,9 +186,7 @@ def _channel(entry: Any, c: int, listed_gripper: bool, dims: dict[str, int], fai
         return entry, "gripper" if listed_gripper else "velocity", None, None
     if not isinstance(entry, dict):
         raise fail(f"action channel {c} must be a name or an object {{\"name\": ..., \"kind\": ...}}")
-    unknown = sorted(set(entry) - ACTION_FIELDS)
-    if unknown:
-        raise fail(f"action channel {c}: unknown field(s) {unknown}; a channel's fields are {sorted(ACTION_FIELDS)}")
+    _known_fields(entry, ACTION_FIELDS, f"action channel {c}", "a channel's", fail)
     name, kind = entry.get("name"), entry.get("kind")
     if not isinstance(name, str) or not name:
         raise fail(f"action channel {c}: 'name' must be a non-empty name")
