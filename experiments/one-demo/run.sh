@@ -7,7 +7,7 @@
 #   ml10_differences ml10_differences_seed1 validate_ml10 validate_ml10_reference validate_ml10_differences
 #   differences differences_seed1 validate_differences validate_differences_seed1
 #   ml10_steps6000 ml10_steps6000_seed1 validate_ml10_steps6000 validate_ml10_steps6000_seed1
-#   baseline_schedules near_far
+#   baseline_schedules near_far generate8
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1
@@ -114,15 +114,26 @@ baseline_schedules() {
 # "One demonstration, every position": the reference (retrained) on the validation tasks again, now that each episode
 # records its distance from the demonstration; then success near and far from it (near_far.py), per task and pooled.
 near_far() {
-  local out=experiments/one-demo/results/near-far
+  near_far_eval ml45-dev-reference
+  .venv/bin/python experiments/one-demo/near_far.py experiments/one-demo/results/near-far/ml45-dev-reference-draw*.json
+}
+# near_far_eval NAME [evaluate options...]: the reference run on the validation tasks, both draws, into near-far/
+near_far_eval() {
+  local out=experiments/one-demo/results/near-far name=$1
+  shift
   mkdir -p "$out"
   # shellcheck disable=SC2086
   for draw in 0 1; do
-    [ -f "$out/ml45-dev-reference-draw$draw.json" ] || $DMIL evaluate runs/one-demo/ml45-dev-reference \
-      --data data/ML45 --out "$out/ml45-dev-reference-draw$draw.json" --splits train --tasks ${VALIDATION[ML45]} \
-      --eval-block 1 --draw "$draw" --workers 1
+    [ -f "$out/$name-draw$draw.json" ] || $DMIL evaluate runs/one-demo/ml45-dev-reference --data data/ML45 \
+      --out "$out/$name-draw$draw.json" --splits train --tasks ${VALIDATION[ML45]} --eval-block 1 --draw "$draw" \
+      --workers 1 "$@"
   done
-  .venv/bin/python experiments/one-demo/near_far.py "$out"/ml45-dev-reference-draw*.json --k 1
+}
+# The same reference adapted on each demonstration plus 8 generated from it (deploy/generate.py: new object and goal
+# positions within the training range), no retraining: what generation alone buys, near and far
+generate8() {
+  near_far_eval ml45-dev-reference-generate8 --adapt-generate 8
+  .venv/bin/python experiments/one-demo/near_far.py experiments/one-demo/results/near-far/ml45-dev-reference-generate8-draw*.json
 }
 
 for section in "$@"; do "$section"; done
