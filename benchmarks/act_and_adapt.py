@@ -9,7 +9,9 @@ exists (`dmil collect metaworld --suite ML10 --out data/ML10`), else Gaussian. R
   onnxruntime and torch: the whole graph), and `act()` p50/p99 (validation, the chosen backend, the output
   check) called in turn with the chosen backend's raw forward on each state: the goal is act within 10% of
   it; adaptation wall time (HI+LI at the bundle's default settings) for a 150-step and a
-  500-step demonstration: the goal is under 1 s for 150 steps.
+  500-step demonstration: the goal is under 1 s for 150 steps; and for the 150-step one with 8 demonstrations
+  generated from it at new object and goal positions (settings.generate; the goal: under 2 s), in turn with the plain
+  one.
 
     python benchmarks/act_and_adapt.py [--calls 5000]
 
@@ -35,6 +37,7 @@ from dmil_deploy.deploy.adaptation import adapt
 from dmil_deploy.deploy.bundle import initialised_bundle, load_bundle
 from dmil_deploy.deploy.hierarchy_policy import meta_trained_policy
 from dmil_deploy.embodiments import SAWYER_METAWORLD
+from dmil_deploy.settings import AdaptSettings
 
 DATA = Path("data/ML10")
 
@@ -102,12 +105,19 @@ def measure(preset: str, norm: Normalizer, demos, states, calls: int, root: Path
     for length in (150, 500):
         demo = demo_of_length(demos, length, rng)
         adapt(bundle, [demo])  # warm-up
-        walls = [adapt(bundle, [demo]).report.wall_time_s for _ in range(3)]
-        out[f"adapt_{length}_s"] = statistics.median(walls)
-        print(
-            f"  adapt {length}-step demo: {out[f'adapt_{length}_s']:.3f} s  "
-            f"({defaults['steps']} HI+LI steps, lr {defaults['lr']}, median of 3)"
-        )
+        settings = {"": AdaptSettings(), "_generate8": AdaptSettings(generate=8)} if length == 150 else {"": None}
+        walls: dict[str, list[float]] = {name: [] for name in settings}
+        for _ in range(3):  # in turn: drift hits both alike
+            for name, chosen in settings.items():
+                start = time.perf_counter()  # the whole call: generation happens inside it
+                adapt(bundle, [demo], chosen)
+                walls[name].append(time.perf_counter() - start)
+        for name, times in walls.items():
+            out[f"adapt_{length}{name}_s"] = statistics.median(times)
+            print(
+                f"  adapt {length}-step demo{' + 8 generated' if name else ''}: {out[f'adapt_{length}{name}_s']:.3f} s"
+                f"  ({defaults['steps']} HI+LI steps, lr {defaults['lr']}, median of 3)"
+            )
     return out
 
 
@@ -138,6 +148,7 @@ def main() -> None:
         "backend": cpu["backend"],
         "adapt_150_s": cpu["adapt_150_s"],
         "adapt_500_s": cpu["adapt_500_s"],
+        "adapt_150_generate8_s": cpu["adapt_150_generate8_s"],
         "act_over_fastest": cpu["act_p50_us"] / cpu["fastest_backend_p50_us"],
         "act_over_raw": cpu["act_over_raw"],
         "paper": {
