@@ -16,11 +16,16 @@ does, to compare the server with the echo.
 One more at the cpu size, right after the plain one it is compared with: 8 robots while another robot adapts
 (50 HI+LI steps on one 150-step demonstration) every 10 s through `POST /adapt` (`cpu_8_adapting`).
 
+With `--record`, one more at the cpu size, right after cpu_8: 8 robots through one run of `--seconds` while their
+recording (the flight recorder, POST /robots/{id}/record) is turned on and off for all of them every 2 s; each
+query counts in the phase it was sent in (`cpu_8_record_on`, `cpu_8_record_off`; "record_on_over_off_p50" /
+"_p99" their ratios, "record_episodes" the episodes written, "record_dropped" the frames the recorder dropped).
+
 With `--poll-page HZ`, two more at the cpu size, each after the plain one it is compared with: 1 and 8
 robots while a thread of this process polls the operator page's live feed (`GET /ui/live`, every robot's figures
 and skill strip) at HZ, as an open page does (it polls at 2 Hz): `cpu_1_page`, `cpu_8_page`.
 
-    python benchmarks/act_latency.py [--seconds 60] [--poll-page 2]
+    python benchmarks/act_latency.py [--seconds 60] [--poll-page 2] [--record]
 
 Last line: one JSON object with the figures; "ratio_p50" / "ratio_p99" are ours over the echo's (cpu size),
 "miss_rate_8" our deadline-miss rate with 8 robots, "miss_rate_8_adapting" the same while adapting,
@@ -37,11 +42,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import subprocess
 import sys
 import tempfile
 import threading
 import time
+import urllib.request
 import warnings
 from pathlib import Path
 
@@ -53,6 +60,7 @@ from dmil_deploy.protocol import act_key
 from server.launch import ServerProcess, free_port
 
 OBS_DIM, ACT_DIM, PERIOD, DEADLINE = 39, 4, 0.010, 0.010
+RECORD_PHASE_S = 2.0  # --record: recording on, then off, for this long each, all through one run
 
 
 def echo_server(endpoint: str, bundle: str) -> None:
@@ -90,9 +98,10 @@ def echo_server(endpoint: str, bundle: str) -> None:
     session.close()
 
 
-def drive(session, keys: list[str], seconds: float, states: np.ndarray) -> dict:
+def drive(session, keys: list[str], seconds: float, states: np.ndarray, log: list | None = None) -> dict:
     """One thread per robot, a bare Zenoh querier each (every reply received, as in `ActClient`), paced at 100 Hz;
-    returns latency percentiles and misses over all robots."""
+    returns latency percentiles and misses over all robots. `log`: also each query's (sent at, latency in us or
+    None for a miss), appended from every robot's thread."""
     results: list[list[float]] = [[] for _ in keys]
     misses, sent = [0] * len(keys), [0] * len(keys)
 
@@ -117,6 +126,8 @@ def drive(session, keys: list[str], seconds: float, states: np.ndarray) -> dict:
                 results[i].append(dt * 1e6)
             if not ok or dt > DEADLINE:
                 misses[i] += 1
+            if log is not None:
+                log.append((t, dt * 1e6 if ok and dt <= DEADLINE else None))
             next_t += PERIOD
             time.sleep(max(0.0, next_t - time.perf_counter()))
         querier.undeclare()
@@ -238,6 +249,55 @@ def headline(session, reply_key: str, seconds: float) -> dict:
     }  # fmt: skip
 
 
+def figures(latencies: list[float | None]) -> dict:
+    """Percentiles and misses of a list of latencies (None: a miss)."""
+    lat = np.array([x for x in latencies if x is not None] or [np.nan])
+    misses = sum(x is None for x in latencies)
+    return {"p50_us": float(np.percentile(lat, 50)), "p99_us": float(np.percentile(lat, 99)),
+            "max_us": float(np.max(lat)), "misses": misses, "queries": len(latencies),
+            "miss_rate": misses / max(len(latencies), 1)}  # fmt: skip
+
+
+def recording_interleaved(server: ServerProcess, session, n: int, seconds: float, states: np.ndarray) -> dict:
+    """n robots (cpu size) for `seconds`, their recording (POST /robots/{id}/record) turned on and off for all of
+    them together every RECORD_PHASE_S, so that the machine's load falls on both alike; each query counts in the
+    phase it was sent in. Returns the "on" and "off" figures, and what the recorder wrote and dropped."""
+    robots = [f"cpu{i}" for i in range(n)]
+    phases: list[tuple[float, bool]] = []
+    stop = threading.Event()
+
+    def switch() -> None:
+        on = True
+        while not stop.is_set():
+            for robot in robots:
+                server.client.record(robot, on)
+            phases.append((time.perf_counter(), on))
+            on = not on
+            stop.wait(RECORD_PHASE_S)
+
+    switcher = threading.Thread(target=switch)
+    switcher.start()
+    while not phases:
+        time.sleep(0.01)
+    log: list = []
+    drive(session, [act_key(r) for r in robots], seconds, states, log)
+    stop.set()
+    switcher.join()
+    for robot in robots:
+        server.client.record(robot, False)
+    split: dict[bool, list] = {True: [], False: []}
+    starts = [t for t, _ in phases]
+    for t, latency in log:
+        k = int(np.searchsorted(starts, t, side="right")) - 1
+        if k >= 0:
+            split[phases[k][1]].append(latency)
+    with urllib.request.urlopen(server.url + "/metrics") as r:
+        dropped = re.search(r"^dmil_record_dropped_total (\S+)$", r.read().decode(), re.MULTILINE)
+    return {f"cpu_{n}_record_on": figures(split[True]), f"cpu_{n}_record_off": figures(split[False]),
+            "record_phases": len(phases), "record_episodes": sum(len(server.client.episodes(r)) for r in robots),
+            "record_dropped": float(dropped[1]) if dropped else None}  # fmt: skip
+
+
 def make_bundles(root: Path) -> list[str]:
     from dmil_deploy.algo.config import make_config
     from dmil_deploy.deploy.bundle import initialised_bundle
@@ -255,6 +315,10 @@ def main() -> None:
     parser.add_argument(
         "--poll-page", type=float, default=None, metavar="HZ",
         help="also measure 1 and 8 robots while the operator page's live feed is polled at HZ (an open page: 2)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--record", action="store_true",
+        help="also measure 8 robots with the flight recorder turned on and off every 2 s through one run",
     )  # fmt: skip
     parser.add_argument("--echo-server", nargs=2, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -301,6 +365,8 @@ def main() -> None:
                             out[f"cpu_{n}_page"] = drive(session, [act_key(f"cpu{i}") for i in range(n)], args.seconds,
                                                          states)  # fmt: skip
                         out[f"cpu_{n}_page"]["page"] = poller.figures()
+                    if preset == "cpu" and n == 8 and args.record:  # after the plain run, beside it
+                        out |= recording_interleaved(server, session, 8, args.seconds, states)
                     if preset == "cpu" and n == 8:
                         with Adapting(server, states, period_s=10.0) as adapting:
                             robots = [act_key(f"cpu{i}") for i in range(8)]
@@ -311,8 +377,10 @@ def main() -> None:
                 )
                 if page is not None:
                     names = (*names, f"cpu_{n}_page")
+                if n == 8 and args.record:
+                    names = (*names, "cpu_8_record_on", "cpu_8_record_off")
                 for name in names:
-                    r = out[name if name.endswith(("adapting", "page")) else f"{name}_{n}"]
+                    r = out[name if name.endswith(("adapting", "page", "_on", "_off")) else f"{name}_{n}"]
                     polled = ""
                     if "page" in r:
                         p = r["page"]
@@ -337,6 +405,10 @@ def main() -> None:
     out["miss_rate_8_adapting"] = out["cpu_8_adapting"]["miss_rate"]
     out["ratio_p50_signed"] = out["signed_1"]["p50_us"] / out["echo_1"]["p50_us"]
     out["ratio_p50_over_forward"] = out["cpu_1"]["p50_us"] / out["echo_forward_1"]["p50_us"]
+    if args.record:
+        on, off = out["cpu_8_record_on"], out["cpu_8_record_off"]
+        out["record_on_over_off_p50"], out["record_on_over_off_p99"] = (
+            on["p50_us"] / off["p50_us"], on["p99_us"] / off["p99_us"])  # fmt: skip
     if page is not None:
         out["miss_rate_8_page"] = out["cpu_8_page"]["miss_rate"]
         out["ratio_p50_page"] = out["cpu_1_page"]["p50_us"] / out["echo_1"]["p50_us"]

@@ -434,6 +434,14 @@ class ServerClient:
     def delete(self, robot_id: str) -> dict:
         return self._call("DELETE", self._robot(robot_id))
 
+    def record(self, robot_id: str, on: bool = True) -> dict:
+        """Turn the server's flight recorder on or off for the robot (docs/deployment.md, Recording)."""
+        return self._call("POST", self._robot(robot_id) + "/record", {"on": on})
+
+    def episodes(self, robot_id: str) -> list[dict]:
+        """The robot's recorded episodes, oldest first."""
+        return self._call("GET", self._robot(robot_id) + "/episodes")["episodes"]
+
     def ready(self) -> bool:
         try:
             return bool(self._call("GET", "/v2/health/ready").get("ready"))

@@ -11,6 +11,7 @@ validated against the schema the OpenAPI document shows.
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 from collections.abc import AsyncIterator
@@ -73,6 +74,10 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         registry, app.state.service.apply_stopped, settings.bundle_dir, settings.bundles, settings.rate_limit,
         settings.max_body_bytes,
     )  # fmt: skip
+    # What start-up made (torch, the bundles, the policies) lives as long as the server: frozen, a garbage
+    # collection never walks it again, so one that a thread triggers (the recorder's, say) takes well under a
+    # millisecond of the interpreter lock instead of tens, which every act reply would wait out
+    gc.freeze()
     failed = sum(r.failure is not None for r in registry.robots.values())
     log.info(
         "serving models %s, %d robots restored (%d set aside as failed), server id %s",

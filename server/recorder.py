@@ -35,6 +35,7 @@ from server.settings import RecordSettings
 
 log = logging.getLogger("dmil.server")
 MARK_CHARS = 64  # a client's episode mark as kept
+DRAIN_S, BATCH = 0.02, 64  # the writer thread takes what the act path queued every 20 ms, 64 at a time
 ENDS = ("deleted", "recording off")  # changes that close a robot's episode whatever its state
 
 
@@ -146,26 +147,42 @@ class Recorder:
 
     # -- the writer thread
     def _run(self) -> None:
-        next_idle = time.monotonic()
+        """Wake every DRAIN_S and write what has come: one wake-up per act would hand the interpreter lock back and
+        forth with the act path's threads hundreds of times a second (each hand-over a scheduling delay for them on
+        a busy machine)."""
+        next_idle, items = time.monotonic(), []
         while True:
-            try:
-                item = self.queue.get(timeout=0.25)
-            except queue.Empty:
-                item = None
-            if item is _STOP:
-                self._close_all("shutdown")
-                return
-            try:
-                if item is not None:
-                    self._handle(item)
-                if time.monotonic() >= next_idle:
-                    next_idle = time.monotonic() + min(0.25, self.settings.idle_s / 4)
-                    self._close_idle()
-            except OSError as err:  # a full disk, a directory that cannot be made: stop recording, keep serving
-                self._fail("disk", f"{type(err).__name__}: {err}")
-            except Exception as err:
-                log.exception("recorder: unexpected failure")
-                self._fail("internal", f"{type(err).__name__}: {err}")
+            time.sleep(DRAIN_S if len(items) < BATCH else 0)  # a backlog: only yield the lock, then go on
+            items = self._drain()
+            for item in items:
+                if item is _STOP:
+                    self._close_all("shutdown")
+                    return
+                self._guarded(self._handle, item)
+            if time.monotonic() >= next_idle:
+                next_idle = time.monotonic() + min(0.25, self.settings.idle_s / 4)
+                self._guarded(self._close_idle)
+            if self.open:
+                self._guarded(self._hold_budget)
+
+    def _drain(self) -> list:
+        """At most BATCH items: the interpreter lock is held for a few milliseconds at a time, never for a backlog."""
+        items: list = []
+        try:
+            while len(items) < BATCH:
+                items.append(self.queue.get_nowait())
+        except queue.Empty:
+            pass
+        return items
+
+    def _guarded(self, work: Any, *args: Any) -> None:
+        try:
+            work(*args)
+        except OSError as err:  # a full disk, a directory that cannot be made: stop recording, keep serving
+            self._fail("disk", f"{type(err).__name__}: {err}")
+        except Exception as err:
+            log.exception("recorder: unexpected failure")
+            self._fail("internal", f"{type(err).__name__}: {err}")
 
     def _handle(self, item: Any) -> None:
         if isinstance(item, Change):
@@ -197,7 +214,6 @@ class Recorder:
         ep.last = time.monotonic()
         if ep.writer.frames >= self.settings.max_frames:
             self._close(ep, "length")
-        self._hold_budget()
 
     @staticmethod
     def _same(ep: Open, robot: Robot, active: Active, stopped: bool, mark: str | None) -> bool:

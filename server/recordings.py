@@ -70,9 +70,6 @@ class Recordings:
         with self.lock:
             return [e.describe() for e in self.by_robot.get(robot_id, [])]
 
-    def has(self, robot_id: str) -> bool:
-        return bool(self.by_robot.get(robot_id))
-
     def path(self, robot_id: str, episode: str) -> Path:
         """The file of a listed episode (404 unknown_episode otherwise: no other path is ever read)."""
         with self.lock:

@@ -142,6 +142,7 @@ def write_episode(stem: Path, cfg: SimConfig, episode: Episode, facts: str, spec
     trace = EpisodeTrace(
         cfg.task, facts, outcome, np.arange(episode.steps), np.asarray(episode.skills), obs,
         np.asarray(episode.actions, np.float32).reshape(episode.steps, -1), spec.get("obs_names"),
-        spec.get("act_names"), SIMULATORS[cfg.env].stages(cfg.task, obs), x_label="step",
+        spec.get("act_names"), [*SIMULATORS[cfg.env].stages(cfg.task, obs),
+                                 *([(episode.first_success, "success")] if episode.success else [])], x_label="step",
     )  # fmt: skip
     return draw_episode(trace, stem.with_suffix(".png"))

@@ -157,6 +157,27 @@ def test_stop_resume_and_rollback_work_from_the_buttons_with_the_token_and_are_r
     assert "rollback to v1: done (state serving, version 1)" in q(page, message)[0].text
 
 
+def test_recording_from_its_button_lists_the_episodes_and_downloads_them_with_the_token(page, server) -> None:
+    key = server.client.register("arm-rec", "tiny")["reply_key"]
+    enter_token(page)
+    until(lambda: card_text(page, "arm-rec", ".record-state") == "not recording", what="the recording box")
+    click(page, "arm-rec", "button.record")
+    until(lambda: card_text(page, "arm-rec", ".record-state") == "recording", what="recording on")
+    session = open_session([server.zenoh_endpoint])
+    client = ActClient(session, "arm-rec", timeout=1.0, reply_key=key)
+    for mark in (0, 1):  # two episodes: the client's mark closes the first, the stop the second
+        client.episode = mark
+        for _ in range(10):
+            client.act(np.zeros(3))
+    client.close()
+    session.close()
+    server.client.stop("arm-rec")
+    until(lambda: len(q(page, 'article[data-robot="arm-rec"] li[data-episode]')) == 2, what="two episodes listed")
+    click(page, "arm-rec", "button.episode-lerobot")
+    until(lambda: "downloaded arm-rec-" in card_text(page, "arm-rec", ".message"), what="the download")
+    assert card_text(page, "arm-rec", ".message").endswith(".tar")
+
+
 def test_adapt_from_a_file_and_delete_from_the_page(page, server, tmp_path) -> None:
     c = server.client
     c.register("arm-file", "tiny")

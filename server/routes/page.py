@@ -15,6 +15,7 @@ from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, Response
 
 from server.bodies import error_responses
+from server.recorder import Recorder
 from server.registry import Registry
 from server.routes.request import authorize_read, settings
 
@@ -30,6 +31,7 @@ PAGE_HEADERS = {
     "Referrer-Policy": "no-referrer",
     "Cache-Control": "no-cache",
 }
+EPISODES_SHOWN = 5  # a robot's newest recorded episodes on its card (GET /robots/{id}/episodes lists them all)
 FEED_HEADERS = {"X-Content-Type-Options": "nosniff", "Cache-Control": "no-store"}
 ASSETS = {  # route -> (file in server/ui/, content type)
     "/": ("index.html", "text/html; charset=utf-8"),
@@ -38,15 +40,16 @@ ASSETS = {  # route -> (file in server/ui/, content type)
 }
 
 
-def live_view(registry: Registry, server: dict[str, Any]) -> dict[str, Any]:
-    """Every robot as `GET /robots/{id}` describes it, with its model's embodiment and skill count and its live
-    figures (server/live.py), and what the page needs of the server."""
+def live_view(registry: Registry, server: dict[str, Any], recorder: Recorder) -> dict[str, Any]:
+    """Every robot as `GET /robots/{id}` describes it, with its model's embodiment and skill count, its live
+    figures (server/live.py) and its last recorded episodes, and what the page needs of the server."""
     robots = []
     for robot in sorted(list(registry.robots.values()), key=lambda r: r.robot_id):
         spec = robot.active.bundle.spec if robot.active is not None else {}
+        episodes = recorder.store.listing(robot.robot_id)[-EPISODES_SHOWN:] if recorder.settings is not None else []
         robots.append({
             **robot.describe(), "embodiment": spec.get("embodiment"), "num_skills": spec.get("num_skills"),
-            "live": robot.live.figures(),
+            "live": robot.live.figures(), "recording": {**recorder.describe(robot), "episodes": episodes},
         })  # fmt: skip
     models = [{"name": n, "embodiment": b.spec.get("embodiment"), "num_skills": b.spec.get("num_skills"),
                "bundle": b.digest} for n, b in sorted(registry.models.items())]  # fmt: skip
@@ -77,4 +80,5 @@ async def ui_live(request: Request):
     """The operator page's live feed: every robot (as GET /robots/{id}) with its act rate, compute-time
     percentiles, skill strip, drops and errors. With --reads robots it needs the bearer token."""
     authorize_read(request)
-    return JSONResponse(live_view(request.app.state.registry, shown(request)), headers=FEED_HEADERS)
+    state = request.app.state
+    return JSONResponse(live_view(state.registry, shown(request), state.recorder), headers=FEED_HEADERS)

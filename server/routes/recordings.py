@@ -58,7 +58,12 @@ async def episodes(robot_id: str, request: Request):
     return {"robot_id": robot_id, **rec.describe(robot), "episodes": listed}
 
 
-@router.get("/robots/{robot_id}/episodes/{episode}", responses=error_responses(401, 404, 409, 422))
+DOWNLOAD = {200: {"description": "the MCAP file, or the LeRobot dataset as a tar", "content": {
+    "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
+    "application/x-tar": {"schema": {"type": "string", "format": "binary"}}}}}  # fmt: skip
+
+
+@router.get("/robots/{robot_id}/episodes/{episode}", responses=DOWNLOAD | error_responses(401, 404, 409, 422))
 async def episode(robot_id: str, episode: str, request: Request, format: str = "mcap"):
     """One episode: `?format=mcap` (the file, for Foxglove or `dmil plot --episode`) or `?format=lerobot` (a tar
     of a LeRobotDataset v3.0 directory, for `dmil import lerobot`)."""

@@ -119,6 +119,27 @@
     }
   }
 
+  // A recorded episode, fetched with the operator's token (a plain link cannot send it) and saved from a blob.
+  async function download(card, path, filename) {
+    show(card.message, `downloading ${filename}…`, true);
+    let response;
+    try {
+      response = await fetch(path, { cache: "no-store", headers: headers() });
+    } catch (err) {
+      return show(card.message, `download refused: the server did not answer (${err})`, false);
+    }
+    if (!response.ok) {
+      let data = {};
+      try { data = await response.json(); } catch (err) { data = {}; }
+      return show(card.message, refusal("download", { status: response.status, error: data.error || "", detail: data.detail || "" }), false);
+    }
+    const link = el("a", { href: URL.createObjectURL(await response.blob()), download: filename });
+    document.body.append(link);
+    link.click();
+    link.remove();
+    show(card.message, `downloaded ${filename}`, true);
+  }
+
   // ------------------------------------------------------------------ the token box
   function showTokenState() {
     const state = $("token-state");
@@ -170,6 +191,11 @@
     c.caption = el("p", { class: "caption" });
     c.history = el("tbody");
     c.message = el("p", { class: "message", role: "status" });
+    c.recordState = el("span", { class: "record-state" });
+    c.record = el("button", { type: "button", class: "record" });
+    c.record.addEventListener("click", () => action(c, c.recordOn ? "stop recording" : "record", "POST",
+      `${robotPath(id)}/record`, { on: !c.recordOn }));
+    c.episodes = el("ul", { class: "episodes" });
 
     c.stop = el("button", { type: "button", text: "Stop", class: "stop" });
     c.resume = el("button", { type: "button", text: "Resume", class: "resume" });
@@ -199,6 +225,7 @@
       figures,
       el("div", { class: "strip-box" }, el("h3", { text: "Sub-skills, act by act" }), c.canvas, c.legend, c.caption),
       c.errorsBox,
+      el("div", { class: "recording" }, el("h3", { text: "Recorded episodes" }), c.recordState, c.record, c.episodes),
       el("div", { class: "actions" }, c.stop, c.resume, c.adapt, c.del, c.confirmBox),
       c.message,
       el("details", { class: "history", open: true }, el("summary", { text: "Versions and their adaptation reports" }),
@@ -302,6 +329,30 @@
     if (!errors.length) c.errors.replaceChildren(el("tr", {}, el("td", { colSpan: 5, class: "none", text: "none" })));
   }
 
+  function drawRecording(c, robot) {
+    const rec = robot.recording || {};
+    c.recordOn = rec.recording === true;
+    c.record.textContent = c.recordOn ? "Stop recording" : "Record";
+    c.record.disabled = robot.state === "failed";
+    c.recordState.textContent = rec.fault ? `recording stopped: ${rec.fault}` : (c.recordOn ? "recording" : "not recording");
+    c.recordState.dataset.fault = rec.fault ? "yes" : "no";
+    const episodes = Array.isArray(rec.episodes) ? [...rec.episodes].reverse() : [];
+    const key = JSON.stringify(episodes.map((e) => e.episode));
+    if (key === c.episodesKey) return;
+    c.episodesKey = key;
+    c.episodes.replaceChildren(...episodes.map((e) => {
+      const path = `${robotPath(c.id)}/episodes/${encodeURIComponent(e.episode)}`;
+      const mcap = el("button", { type: "button", class: "episode-mcap", text: "MCAP", title: "for Foxglove, dmil plot --episode" });
+      const lerobot = el("button", { type: "button", class: "episode-lerobot", text: "LeRobot", title: "a dataset for dmil import lerobot" });
+      mcap.addEventListener("click", () => download(c, `${path}?format=mcap`, `${c.id}-${e.episode}.mcap`));
+      lerobot.addEventListener("click", () => download(c, `${path}?format=lerobot`, `${c.id}-${e.episode}.tar`));
+      return el("li", { "data-episode": e.episode },
+        el("span", { text: `${when(e.started)} · ${text(e.frames)} acts · v${text(e.version)} · closed by ${text(e.closed_by)}` }),
+        mcap, lerobot);
+    }));
+    if (!episodes.length) c.episodes.replaceChildren(el("li", { class: "none", text: "none" }));
+  }
+
   function updateCard(c, robot) {
     const live = robot.live || {};
     const state = text(robot.state, "unknown");
@@ -326,6 +377,7 @@
     c.adapt.disabled = failed;
     drawStrip(c, live, robot.num_skills);
     drawErrors(c, live);
+    drawRecording(c, robot);
     drawHistory(c, robot);
   }
 
