@@ -1,8 +1,8 @@
 """The flight recorder (server/recorder.py), end to end on real servers and real Zenoh clients: a recorded run of a
 synthetic arm (episodes split by the client's mark and by a stop, a refused query among them) reads back with the
-`mcap` reader, downloads as a LeRobot dataset that `dmil import lerobot` imports with the served actions bit for
-bit and that /adapt takes; a budget hit and a failing disk stop recording with a counted error while serving goes
-on; kill -9 mid-episode leaves only whole episode files."""
+`mcap` reader and downloads as a LeRobot dataset that `dmil import lerobot` imports with the served actions bit for
+bit and that /adapt takes, and so does one of the simulated Sawyer arm; a budget hit and a failing disk stop
+recording with a counted error while serving goes on; kill -9 mid-episode leaves only whole episode files."""
 
 from __future__ import annotations
 
@@ -109,16 +109,11 @@ def test_recorded_run_reads_back_and_imports_bit_for_bit(arm, tmp_path) -> None:
     # the LeRobot dataset: `dmil import lerobot` gives back what was sent and served, bit for bit
     status, data = http(srv, f"/robots/arm/episodes/{episodes[0]['episode']}?format=lerobot")
     assert status == 200
-    with tarfile.open(fileobj=io.BytesIO(data)) as tar:
-        tar.extractall(tmp_path / "ds", filter="data")
-    (root,) = (tmp_path / "ds").iterdir()
-    cmd = [sys.executable, "-m", "dmil_deploy.cli", "import", "lerobot", str(root), "--out", str(tmp_path / "imp"),
-           "--action-kinds", "delta"]  # fmt: skip
-    subprocess.run(cmd, check=True, env=repo_env(), capture_output=True, timeout=60)
-    (demo,) = next(iter(load_split(tmp_path / "imp").values()))
+    (demo,) = import_lerobot_tar(data, tmp_path, "--action-kinds", "delta")
     assert np.array_equal(demo.observations, np.array([o for o, _ in first]))
     assert np.array_equal(demo.actions, np.array([a for _, a in first]))
-    assert srv.client.adapt_file("arm-2", str(root / "data/chunk-000/file-000.parquet"))["version"] == 1  # /adapt too
+    (upload,) = (tmp_path / "ds").glob("*/data/chunk-000/file-000.parquet")
+    assert srv.client.adapt_file("arm-2", str(upload))["version"] == 1  # and /adapt takes the recording
 
     # under the token; nothing but a listed episode is read
     assert http(srv, "/robots/arm/episodes", token=None)[0] == 401
@@ -127,6 +122,48 @@ def test_recorded_run_reads_back_and_imports_bit_for_bit(arm, tmp_path) -> None:
     assert http(srv, f"/robots/arm/episodes/{name}?format=rosbag")[0] == 422
     assert post(srv, "/robots/arm/record", b'{"on": true}', JSON, token=None)[0] == 401
     client.close()
+
+
+def import_lerobot_tar(data: bytes, out, *options: str) -> list:
+    """Untar a LeRobot download and import it with `dmil import lerobot` (the command): its demonstrations."""
+    with tarfile.open(fileobj=io.BytesIO(data)) as tar:
+        tar.extractall(out / "ds", filter="data")
+    (root,) = (out / "ds").iterdir()
+    cmd = [sys.executable, "-m", "dmil_deploy.cli", "import", "lerobot", str(root), "--out", str(out / "imp"), *options]
+    subprocess.run(cmd, check=True, env=repo_env(), capture_output=True, timeout=60)
+    return [d for demos in load_split(out / "imp").values() for d in demos]
+
+
+@pytest.mark.sim
+def test_a_recorded_run_of_the_simulated_arm_imports_bit_for_bit(tmp_path) -> None:
+    """The Sawyer arm (Meta-world, box-close-v3) adapted from one demonstration, one closed-loop episode through
+    the real client: what the recorder wrote imports as the episode's observations and served actions, to the bit."""
+    from serving import ML45
+
+    from dmil_deploy.client import RemotePolicy
+    from dmil_deploy.envs.registry import simulator
+    from dmil_deploy.envs.rollout import eval_seed, fewshot_demos, run_episode
+
+    srv = ServerProcess([ML45], tmp_path / "s", extra=["--record", "--record-idle-s", "1"]).wait_ready()
+    adapter = simulator("metaworld").make_adapter("box-close-v3")
+    session = open_session([srv.zenoh_endpoint])
+    try:
+        result = srv.client.adapt("arm", fewshot_demos(adapter, 1))
+        client = ActClient(session, "arm", timeout=1.0, reply_key=result["reply_key"])
+        client.episode = 0
+        episode = run_episode(adapter, RemotePolicy(client), eval_seed(0), 120)
+        assert not client.stats.misses, client.stats.misses  # every action the arm took was served
+        client.close()
+        assert wait_until(lambda: any(e["frames"] for e in srv.client.episodes("arm")), 15)
+        (name,) = [e["episode"] for e in srv.client.episodes("arm") if e["frames"]]
+        data = http(srv, f"/robots/arm/episodes/{name}?format=lerobot")[1]
+        (demo,) = import_lerobot_tar(data, tmp_path, "--embodiment", "sawyer-metaworld")
+        assert np.array_equal(demo.observations, np.asarray(episode.observations, np.float32))
+        assert np.array_equal(demo.actions, np.asarray(episode.actions, np.float32))
+    finally:
+        session.close()
+        adapter.close()
+        srv.stop()
 
 
 def test_budget_hit_stops_recording_and_serving_goes_on(tiny_bundle, tmp_path) -> None:
