@@ -47,9 +47,17 @@ class Recordings:
         self.total = 0  # bytes of every indexed file
 
     def scan(self) -> None:
-        """Index what an earlier run left, removing the temporaries of episodes a crash interrupted (never whole)."""
+        """Index what an earlier run left, removing the temporaries of episodes a crash interrupted (never whole).
+        A directory that cannot be read is left for the first episode's write to fail on, counted: never a reason
+        not to serve."""
+        try:
+            self._scan()
+        except OSError as err:
+            log.warning("recordings: %s cannot be read (%s); recording will stop at the first episode", self.root, err)
+
+    def _scan(self) -> None:
         if not self.root.is_dir():
-            return  # made when the first episode is written: a bad path fails then, counted, not at start-up
+            return  # made when the first episode is written
         for robot_dir in sorted(p for p in self.root.iterdir() if p.is_dir() and ROBOT_ID.fullmatch(p.name)):
             for tmp in robot_dir.glob(".*.tmp"):
                 tmp.unlink(missing_ok=True)

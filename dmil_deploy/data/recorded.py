@@ -2,7 +2,7 @@
 written with the `mcap` package, one channel per stream, each message JSON under a JSON Schema (the encodings
 Foxglove opens):
 
-    /observation  {"seq", "values": [obs_dim floats]}       what the robot sent
+    /observation  {"seq", "values": [obs_dim floats]}       what the robot sent (seq: as the query had it, if any)
     /action       {"seq", "values": [act_dim floats], "stopped"}  what it was served (a hold action when stopped)
     /skill        {"seq", "skill", "version"}                the sub-skill and the version that served it
     /latency      {"seq", "compute_us"}                      the server's compute time of the reply
@@ -32,8 +32,7 @@ from dmil_deploy.files import commit
 FORMAT = "dmil-episode/1"
 META = "dmil.episode"
 FRAME_TOPICS = ("/observation", "/action", "/skill", "/latency")
-_SEQ = {"description": "the query's seq, as the client sent it (null: none or not an integer)",
-        "type": ["integer", "null"]}  # fmt: skip
+_SEQ = {"description": "the query's seq, as the client sent it (absent: none, or not an integer)", "type": "integer"}
 _VALUES = {"type": "array", "items": {"type": "number"}}
 SCHEMAS: dict[str, dict[str, Any]] = {
     "/observation": {"seq": _SEQ, "values": _VALUES},
@@ -55,7 +54,8 @@ def _schema(topic: str, names: list[str] | None) -> bytes:
     props = dict(SCHEMAS[topic])
     if names is not None and "values" in props:  # the slot's names, where a viewer can show them
         props["values"] = {**_VALUES, "description": "in order: " + ", ".join(names)}
-    schema = {"title": TITLES[topic], "type": "object", "properties": props, "required": list(props)}
+    required = [k for k in props if k != "seq"]  # one plain type per field: what viewers read best
+    schema = {"title": TITLES[topic], "type": "object", "properties": props, "required": required}
     return json.dumps(schema).encode()
 
 
@@ -93,15 +93,15 @@ class EpisodeWriter:
 
     def frame(self, t_ns: int, seq: int | None, obs: list, action: list, skill: int, version: int, stopped: bool,
               compute_us: float) -> None:  # fmt: skip
-        n = self.frames
-        self._add("/observation", t_ns, {"seq": seq, "values": obs}, n)
-        self._add("/action", t_ns, {"seq": seq, "values": action, "stopped": stopped}, n)
-        self._add("/skill", t_ns, {"seq": seq, "skill": skill, "version": version}, n)
-        self._add("/latency", t_ns, {"seq": seq, "compute_us": compute_us}, n)
+        n, head = self.frames, {} if seq is None else {"seq": seq}
+        self._add("/observation", t_ns, {**head, "values": obs}, n)
+        self._add("/action", t_ns, {**head, "values": action, "stopped": stopped}, n)
+        self._add("/skill", t_ns, {**head, "skill": skill, "version": version}, n)
+        self._add("/latency", t_ns, {**head, "compute_us": compute_us}, n)
         self.frames += 1
 
     def error(self, t_ns: int, seq: int | None, code: str) -> None:
-        self._add("/error", t_ns, {"seq": seq, "code": code}, self.errors)
+        self._add("/error", t_ns, {**({} if seq is None else {"seq": seq}), "code": code}, self.errors)
         self.errors += 1
 
     def finish(self, meta: dict[str, Any]) -> int:
