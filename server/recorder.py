@@ -3,11 +3,12 @@ served, skill, version, compute time) and the code of every act query refused, o
 (dmil_deploy/data/recorded.py) under the record directory (server/recordings.py).
 
 Off the act path: a reply, once sent, puts one tuple on a bounded queue (`act`, `refused`); a writer thread of its
-own drains it, encodes and writes. A full queue drops the frame and counts it (dmil_record_dropped_total): the act
-path never waits on the disk. An episode is one robot's acts under one policy (the same `Active`) and one stopped
-state; it closes when that changes (a stop or resume, an adaptation, a rollback or rebind, a delete), when
-recording is turned off, after `idle_s` without an act, after `max_frames`, at shutdown, or on a client's mark (an
-act whose attachment's `episode` differs from the open episode's: advisory, it only ever closes one).
+own takes what has come every 20 ms, encodes and writes it. A full queue drops the frame and counts it
+(dmil_record_dropped_total): the act path never waits on the disk. An episode is one robot's acts under one policy
+(the same `Active`) and one stopped state; it closes when that changes (a stop or resume, an adaptation, a rollback
+or rebind, a delete), when recording is turned off, after `idle_s` without an act, after `max_frames`, at shutdown,
+or on a client's mark (an act whose attachment's `episode` differs from the open episode's: advisory, it only ever
+closes one).
 
 Each episode is written to a hidden temporary and renamed into place when finished (a kill -9 leaves only whole
 files). The files are held to `max_bytes` (the oldest of any robot deleted first) and `max_episodes` per robot. An
