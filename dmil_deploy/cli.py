@@ -204,68 +204,18 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def embodiment_record(given: str | None, manifest: dict, data: str) -> dict:
-    """What a checkpoint records of the robot its data was recorded on: the embodiment's key and its definition
-    (so that exporting needs no file), else the action kinds the import recorded. `given` (--embodiment) is a path
-    relative to where the command runs, the manifest's own `embodiment` one relative to the data."""
-    from dmil_deploy.embodiments import resolve_embodiment
-
-    ref, base = (given, None) if given else (manifest.get("embodiment"), data)
-    kinds = {"action_kinds": manifest.get("action_kinds"), "action_readings": manifest.get("action_readings")}
-    if not ref:
-        return {"embodiment": None, **(kinds if kinds["action_kinds"] else {})}
-    emb = resolve_embodiment(ref, base=base)
-    if kinds["action_kinds"] and list(emb.action_kinds) != list(kinds["action_kinds"]):
-        raise SystemExit(
-            f"dmil train: the data's action kinds {kinds['action_kinds']} (its manifest, as imported) disagree with "
-            f"{emb.key}'s {list(emb.action_kinds)}: declare the kinds in the embodiment file (docs/embodiments.md)"
-        )
-    return {"embodiment": emb.key, "embodiment_definition": emb.to_file_dict()}
-
-
-def training_bounds(manifest: dict, record: dict) -> tuple[list[float], list[float]] | None:
-    """The action bounds: the manifest's (the import chose them), with the embodiment's declared physical limits
-    where it has them; None: the data's range (data collected by `dmil collect` records its own)."""
-    from dmil_deploy.embodiments import embodiment_from_dict
-
-    if "act_low" not in manifest:
-        return None
-    low, high = list(manifest["act_low"]), list(manifest["act_high"])
-    if record.get("embodiment_definition"):
-        emb = embodiment_from_dict(record["embodiment_definition"])
-        for c, limit in enumerate(emb.action_limits):
-            if limit is not None:
-                low[c], high[c] = limit
-    return low, high
-
-
 def cmd_train(args: argparse.Namespace) -> int:
     """One process, or each rank of a torchrun launch (the trainer reads torchrun's environment)."""
     from dmil_deploy.train.distributed import leave
     from dmil_deploy.train.trainer import Trainer
 
     if args.data:
-        from dmil_deploy.data.format import load_split, read_manifest
-        from dmil_deploy.envs.registry import task_split
+        from dmil_deploy.train.from_data import trainer_from_data
 
         cfg = config_from_args(args, args.preset or "cpu")
-        manifest = read_manifest(args.data)
         if args.tasks and args.split_of:
             raise SystemExit("dmil train: give --tasks or --split-of, not both")
-        names = args.tasks or task_split(manifest, args.split_of).get("train")
-        tasks = load_split(args.data, "train", names)
-        suite = args.split_of or manifest.get("suite", "custom")
-        extra = {"data": str(args.data), "suite": suite, "env": manifest.get("env")}
-        extra |= embodiment_record(args.embodiment, manifest, args.data)
-        act_bounds = training_bounds(manifest, extra)
-        trainer = Trainer(
-            cfg,
-            tasks,
-            out_dir=args.out,
-            act_bounds=act_bounds,
-            control_rate_hz=manifest.get("control_rate_hz", 10.0),
-            extra=extra,
-        )
+        trainer = trainer_from_data(cfg, args.data, args.out, args.tasks, args.split_of, args.embodiment)
     else:
         from dmil_deploy.envs import synthetic
 

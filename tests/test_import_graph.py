@@ -16,7 +16,8 @@ PACKAGES = ("dmil_deploy", "server", "sim_clients")
 STAGES: list[tuple[str, ...]] = [
     (  # shared definitions: the wire format and the robot-side client, settings and their errors, embodiments,
         # files, the policy interface, the CLI mechanism
-        "dmil_deploy.protocol", "dmil_deploy.client", "dmil_deploy.fleet", "dmil_deploy.settings",
+        "dmil_deploy.protocol", "dmil_deploy.client", "dmil_deploy.server_client", "dmil_deploy.fleet",
+        "dmil_deploy.settings",
         "dmil_deploy.embodiments", "dmil_deploy.files", "dmil_deploy.policy_interface", "dmil_deploy.cli_args",
         "dmil_deploy.options",
     ),
