@@ -119,20 +119,24 @@ near_far() {
 }
 # near_far_eval NAME [evaluate options...]: the reference run on the validation tasks, both draws, into near-far/
 near_far_eval() {
-  local out=experiments/one-demo/results/near-far name=$1
+  local out=experiments/one-demo/results/near-far name=$1 policy=${POLICY:-runs/one-demo/ml45-dev-reference}
   shift
   mkdir -p "$out"
   # shellcheck disable=SC2086
   for draw in 0 1; do
-    [ -f "$out/$name-draw$draw.json" ] || $DMIL evaluate runs/one-demo/ml45-dev-reference --data data/ML45 \
+    [ -f "$out/$name-draw$draw.json" ] || $DMIL evaluate "$policy" --data data/ML45 \
       --out "$out/$name-draw$draw.json" --splits train --tasks ${VALIDATION[ML45]} --eval-block 1 --draw "$draw" \
       --workers 1 "$@"
   done
 }
 # The same reference adapted on each demonstration plus 8 generated from it (deploy/generate.py: new object and goal
 # positions within the training range), no retraining: what generation alone buys, near and far
+# (the run trained before the Sawyer's embodiment declared its frames: its bundle is exported with the built-in file,
+# which has them; weights and adaptation defaults are the run's)
 generate8() {
-  near_far_eval ml45-dev-reference-generate8 --adapt-generate 8
+  local bundle=runs/one-demo/ml45-dev-reference-bundle
+  [ -f "$bundle/spec.json" ] || $DMIL export runs/one-demo/ml45-dev-reference --embodiment sawyer-metaworld --out "$bundle"
+  POLICY=$bundle near_far_eval ml45-dev-reference-generate8 --adapt-generate 8
   .venv/bin/python experiments/one-demo/near_far.py experiments/one-demo/results/near-far/ml45-dev-reference-generate8-draw*.json
 }
 
