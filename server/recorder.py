@@ -37,6 +37,9 @@ from server.settings import RecordSettings
 log = logging.getLogger("dmil.server")
 MARK_CHARS = 64  # a client's episode mark as kept
 DRAIN_S, BATCH = 0.02, 64  # the writer thread takes what the act path queued every 20 ms, 64 at a time
+# ... and blocks for YIELD_S after every YIELD_EVERY frames (about 40 us of Python each): a thread running Python
+# keeps the interpreter lock up to its switch interval (5 ms), so an act reply would otherwise wait out a batch
+YIELD_EVERY, YIELD_S = 4, 0.0001
 ENDS = ("deleted", "recording off")  # changes that close a robot's episode whatever its state
 
 
@@ -155,11 +158,13 @@ class Recorder:
         while True:
             time.sleep(DRAIN_S if len(items) < BATCH else 0)  # a backlog: only yield the lock, then go on
             items = self._drain()
-            for item in items:
+            for i, item in enumerate(items):
                 if item is _STOP:
                     self._close_all("shutdown")
                     return
                 self._guarded(self._handle, item)
+                if i % YIELD_EVERY == YIELD_EVERY - 1:  # block briefly: an act reply waiting for the lock takes it now
+                    time.sleep(YIELD_S)
             if time.monotonic() >= next_idle:
                 next_idle = time.monotonic() + min(0.25, self.settings.idle_s / 4)
                 self._guarded(self._close_idle)
