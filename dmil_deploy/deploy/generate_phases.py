@@ -14,8 +14,8 @@ class PhaseSettings:
     """moved: how far (m) an object must leave its start to count as moved (MimicGen's contact, here from state).
     near: the radius (m) around the contact point (the hand's there) and around the end (the moved object's final
     place) inside which the path is tied to the object or the goal as a rigid copy; outside it, the transit ramps
-    between frames. ramp: "path" ramps by the hand's progress along its path, "time" linearly in steps (DESIGN
-    4.14's naive transform)."""
+    between frames. ramp: "path" ramps by the hand's progress along its path, "time" linearly in steps (as a naive
+    transform of the whole path does)."""
 
     moved: float = 0.01
     near: float = 0.1

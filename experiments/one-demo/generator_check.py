@@ -5,7 +5,7 @@ at s is carried to t's object and goal positions (t's scene before the hand touc
 rests, since Meta-world's first observation holds a stale object position in some tasks) and compared with the
 expert's real demonstration at t: (a) the action error (mean |d| over the xyz channels, aligned by DTW on the hand
 path; and aligned by time over the shorter length), (b) open-loop success of the generated actions from t's initial
-state (MimicGen's filter), beside the naive transform of DESIGN 4.14, the untransformed demonstration and the real
+state (MimicGen's filter), beside a naive transform (`naive`), the untransformed demonstration and the real
 demonstration at t replayed the same way. One thread; nothing is trained.
 
 Usage: .venv/bin/python experiments/one-demo/generator_check.py [--tasks a,b] [--pairs 8] [--out DIR]
@@ -31,8 +31,8 @@ from dmil_deploy.deploy.generate_phases import PhaseSettings  # noqa: E402
 from dmil_deploy.embodiments import SAWYER_METAWORLD  # noqa: E402
 from dmil_deploy.envs.rollout import SEED_BASE, SEED_BLOCK, ExpertPolicy, run_episode  # noqa: E402
 
-# DESIGN 4.14's 16 training tasks (the naive transform's 0.66 is over them)
-DESIGN_TASKS = (
+# The 16 training tasks of an earlier check of the naive transform (0.66 open-loop success over them)
+FIRST_TASKS = (
     "reach-v3", "push-v3", "pick-place-v3", "door-open-v3", "drawer-close-v3", "button-press-topdown-v3",
     "window-open-v3", "sweep-v3", "basketball-v3", "peg-insert-side-v3", "assembly-v3", "dial-turn-v3",
     "handle-press-side-v3", "pick-place-wall-v3", "reach-wall-v3", "coffee-push-v3",
@@ -64,7 +64,7 @@ def replay(adapter, seed: int, actions: np.ndarray) -> bool:
 
 
 def naive(obs: np.ndarray, actions: np.ndarray, obs_t0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """DESIGN 4.14's naive transform: the hand path offset by the object's displacement ramped linearly from 0 at the
+    """The naive transform: the hand path offset by the object's displacement ramped linearly from 0 at the
     first step to full when the object first moves (> 1 cm), then ramped to the goal's by the last step (an object
     that never moves: ramped over the whole demonstration to the goal's or the object's displacement, whichever the
     hand ends nearer); xyz += the offset's change x 100; the gripper as it was. (new hand path, new actions)."""
@@ -193,12 +193,12 @@ def main() -> None:
     from dmil_deploy.envs.metaworld.adapter import suite_tasks
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--tasks", default="", help="comma list (default: every ML45 training task, DESIGN's first)")
+    parser.add_argument("--tasks", default="", help="comma list (default: every ML45 training task, FIRST_TASKS first)")
     parser.add_argument("--pairs", type=int, default=8, help="seed pairs per task")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "generator")
     args = parser.parse_args()
     train = suite_tasks("ML45")["train"]
-    tasks = args.tasks.split(",") if args.tasks else [*DESIGN_TASKS, *(t for t in train if t not in DESIGN_TASKS)]
+    tasks = args.tasks.split(",") if args.tasks else [*FIRST_TASKS, *(t for t in train if t not in FIRST_TASKS)]
     unknown = [t for t in tasks if t not in train]
     if unknown:
         raise SystemExit(f"not ML45 training tasks: {unknown} (the check never looks at meta-test tasks)")
@@ -214,10 +214,11 @@ def main() -> None:
 
 def write(out: Path, results: list[dict], pairs: int) -> None:
     rows = [r for res in results for r in res["rows"]]
-    design = [r for res in results if res["task"] in DESIGN_TASKS for r in res["rows"]]
+    first = [r for res in results if res["task"] in FIRST_TASKS for r in res["rows"]]
     protocol = {"block": BLOCK, "first_seed": SEED_BASE["fewshot"] + SEED_BLOCK * BLOCK, "pairs_per_task": pairs,
                 "variants": {k: vars(v) for k, v in VARIANTS.items()}}  # fmt: skip
-    data = {"protocol": protocol, "overall": summary(rows), "design_16": summary(design),
+    # "design_16": the first 16 tasks' figures, under the key the committed results have
+    data = {"protocol": protocol, "overall": summary(rows), "design_16": summary(first),
             "per_task": [{k: v for k, v in r.items() if k != "rows"} for r in results]}  # fmt: skip
     (out / "summary.json").write_text(json.dumps(data, indent=1))
     (out / "pairs.json").write_text(json.dumps({r["task"]: r["rows"] for r in results}, indent=1))
