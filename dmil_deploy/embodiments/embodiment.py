@@ -45,6 +45,11 @@ def dimension_names(obs_keys) -> list[str]:
     return [f"{key}[{i}]" if dim > 1 else key for key, dim in obs_keys for i in range(dim)]
 
 
+def plain_kinds(count: int, grippers) -> tuple[str, ...]:
+    """What channels named without kinds are: gripper where `grippers` lists them, velocity elsewhere."""
+    return tuple("gripper" if c in grippers else "velocity" for c in range(count))
+
+
 # What an action channel commands, and so what holding it means when no fresh action arrives (docs/embodiments.md):
 # a velocity or a displacement is held by zero; an absolute target by the last target the robot applied (before any,
 # the robot's own reading of that joint: zero would send the arm across its workspace); a gripper by its last
@@ -119,7 +124,7 @@ class Embodiment:
     def _check_actions(self) -> None:
         """Fill the per-channel defaults and refuse kinds that disagree with the gripper channels or lack a reading."""
         n = len(self.act_names)
-        kinds = self.action_kinds or tuple("gripper" if c in self.gripper_channels else "velocity" for c in range(n))
+        kinds = self.action_kinds or plain_kinds(n, self.gripper_channels)
         object.__setattr__(self, "action_kinds", kinds)
         object.__setattr__(self, "action_readings", self.action_readings or (None,) * n)
         object.__setattr__(self, "action_limits", self.action_limits or (None,) * n)
@@ -249,7 +254,7 @@ class Embodiment:
     @property
     def declares_action_kinds(self) -> bool:
         """Whether any channel is more than the plain-name default (velocity, or gripper where listed)."""
-        plain = tuple("gripper" if c in self.gripper_channels else "velocity" for c in range(len(self.act_names)))
+        plain = plain_kinds(len(self.act_names), self.gripper_channels)
         return self.action_kinds != plain or any(lim is not None for lim in self.action_limits)
 
     def action_entries(self) -> list[Any]:
