@@ -34,6 +34,7 @@ from dmil_deploy.protocol import (
     hold_action,
     parse_attachment,
     query_attachment,
+    signer,
     spec_key,
     zenoh_config,
 )
@@ -146,8 +147,6 @@ class ActClient:
 
         self.session, self.robot_id, self.reply_key = session, robot_id, reply_key
         self.nonce = secrets.token_hex(8)  # binds the server's signed replies to this client's queries
-        self._signing: tuple = (None, None)  # the (reply key, nonce) of self._signers
-        self._signers: dict[str, Signer] = {}
         self.stats = ActStats()
         deadline = time.monotonic() + spec_timeout
         self.spec = spec or self.fetch_spec(spec_timeout)
@@ -168,14 +167,9 @@ class ActClient:
         self.episode: str | int | None = None
 
     def _signer(self, kind: str) -> Signer:
-        """The `Signer` of this client's messages of `kind` (the robot and the nonce absorbed once), made on first use
-        and again whenever the reply key or the nonce has been changed."""
-        if self._signing != (self.reply_key, self.nonce):
-            self._signing, self._signers = (self.reply_key, self.nonce), {}
-        found = self._signers.get(kind)
-        if found is None:
-            found = self._signers[kind] = Signer(self.reply_key, kind, self.robot_id, self.nonce)
-        return found
+        """The `Signer` of this client's messages of `kind` (the robot and the nonce absorbed once; protocol.signer
+        keeps it, and a changed reply key or nonce finds another)."""
+        return signer(self.reply_key, kind, self.robot_id, self.nonce)
 
     def _attachment(self, kind: str, seq: int, payload: bytes, budget_us: float | None = None) -> bytes:
         mac = None if self.reply_key is None else self._signer(kind).mac(seq, payload)
