@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import sys
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import TypeVar
@@ -101,8 +102,16 @@ def join(device: str) -> World:
 
 
 def leave() -> None:
-    """Tear the process group down once every rank is done with it (a no-op in a single process): a rank that
-    tore down while another was still in a collective could abort it."""
-    if dist.is_initialized():
-        dist.barrier()
-        dist.destroy_process_group()
+    """Tear the process group down once every rank is done with it, then end this rank's process with status 0 at
+    once; in a single process, return. A rank that tore down while another was still in a collective could abort
+    it. And what runs after, the interpreter's and libtorch's own teardown at exit, can abort a rank whose work is
+    done and written ("terminate called without an active exception": a gloo thread still joinable when its owner
+    is destroyed; about one torchrun in a hundred on a loaded 2-core machine), which torchrun then reports as a
+    failed run: with nothing left to do, the rank skips it."""
+    if not dist.is_initialized():
+        return
+    dist.barrier()
+    dist.destroy_process_group()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
