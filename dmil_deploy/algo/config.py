@@ -96,6 +96,11 @@ class TrainConfig:
         "inside the model from the observation as the robot sends it; needs data that names its embodiment",
         commas=False,
     )  # fmt: skip
+    randomize_untouched: bool = _f(
+        False, "in every segment, the readings of each scene object its demonstration does not touch are drawn from "
+        "elsewhere in the data (or the object's declared range), the actions unchanged: the networks learn that "
+        "those readings do not bear on them; needs an embodiment that declares its objects",
+    )  # fmt: skip
     inner_steps: int | None = _f(
         None, "HI+LI repetitions in the inner loop (1; bc and em fix it at 0: no meta-learning)"
     )

@@ -12,7 +12,7 @@ from dmil_deploy.algo.batch import Batch, TaskBatches
 from dmil_deploy.settings import InputError
 
 if TYPE_CHECKING:
-    pass
+    from dmil_deploy.data.untouched import UntouchedObjects
 
 
 @dataclass
@@ -153,7 +153,11 @@ class TaskSampler:
     JSON-serialisable, so a resumed run draws exactly the batches the interrupted one would have drawn.
     """
 
-    def __init__(self, tasks: dict[str, list[Demo]], norm: Normalizer, seed: int = 0) -> None:
+    def __init__(
+        self, tasks: dict[str, list[Demo]], norm: Normalizer, seed: int = 0, untouched: UntouchedObjects | None = None
+    ) -> None:
+        """untouched: each segment's readings of the objects its demonstration does not move are randomised
+        (data/untouched.py); the demonstrations are then kept as they are and normalised segment by segment."""
         if not tasks:
             raise ValueError("no tasks to train on")
         empty = [name for name, demos in tasks.items() if not demos]
@@ -161,11 +165,13 @@ class TaskSampler:
             raise ValueError(f"tasks without demonstrations: {empty}")
         self.names = sorted(tasks)
         self.norm = norm
-        self._data = {
-            n: [(norm.norm_obs(d.observations), norm.norm_act(d.actions)) for d in tasks[n]] for n in self.names
-        }
+        self.untouched = untouched
+        keep = (lambda obs: obs) if untouched else norm.norm_obs
+        self._data = {n: [(keep(d.observations), norm.norm_act(d.actions)) for d in tasks[n]] for n in self.names}
+        still = untouched.untouched if untouched else lambda obs: None
+        self._still = {n: [still(d.observations) for d in tasks[n]] for n in self.names}  # objects it leaves at rest
         first = self._data[self.names[0]][0]
-        self.obs_dim, self.act_dim = first[0].shape[1], first[1].shape[1]
+        self.obs_dim, self.act_dim = norm.in_dim, first[1].shape[1]
         self.rng = np.random.default_rng(seed)
 
     def segments(self, task: str, count: int, window: int, among: np.ndarray | None = None) -> Batch:
@@ -175,11 +181,11 @@ class TaskSampler:
             picks = self.rng.integers(len(demos), size=count)
         else:
             picks = among[self.rng.integers(len(among), size=count)]
-        out = []
-        for j in picks:
-            obs, act = demos[j]
-            start = int(self.rng.integers(max(1, len(obs) - window + 1)))
-            out.append((obs[start : start + window], act[start : start + window]))
+        starts = [int(self.rng.integers(max(1, len(demos[j][0]) - window + 1))) for j in picks]
+        out = [(demos[j][0][s : s + window], demos[j][1][s : s + window]) for j, s in zip(picks, starts, strict=True)]
+        if self.untouched:  # drawn after the windows, which are then those a plain sampler would draw
+            still, rand = self._still[task], self.untouched.randomize
+            out = [(self.norm.norm_obs(rand(o, still[j], self.rng)), a) for (o, a), j in zip(out, picks, strict=True)]
         return _pad(out, window, self.obs_dim, self.act_dim)
 
     def meta_batch(self, num_tasks: int, trajs: int, window: int, inner_demos: int = 0) -> list[TaskBatches]:

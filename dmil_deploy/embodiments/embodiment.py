@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from dmil_deploy.embodiments.frames import ActionModel, check_frames
+from dmil_deploy.embodiments.objects import SceneObject
 
 FILE_FORMAT = "dmil-embodiment/1"
 MIN_STD = 1e-3  # the normaliser's least std (data/demos.py) where an embodiment sets no floor
@@ -99,12 +100,16 @@ class Embodiment:
     obs_frames: tuple[tuple[str, str], ...] = ()
     obs_previous: tuple[str, ...] = ()
     action_model: ActionModel | None = None
+    # The scene's objects the slots read (objects.py), each with its dimensions' physical range: what meta-training's
+    # randomisation of the objects a demonstration does not touch draws from (data/untouched.py). (): none declared.
+    scene_objects: tuple[SceneObject, ...] = ()
 
     def __post_init__(self) -> None:
         slots = {key for key, _ in self.obs_keys}
         named = (("obs_std_floor", self.obs_std_floor), ("obs_kinds", self.obs_kinds))
         others = (("obs_least_margin", self.obs_least_margin), ("source_key", self.obs_source_keys))
-        for what, pairs in (*named, *others):
+        objects = tuple((o.slot, o.name) for o in self.scene_objects)
+        for what, pairs in (*named, *others, ("objects", objects)):
             unknown = sorted({key for key, _ in pairs} - slots)
             if unknown:
                 raise ValueError(f"embodiment {self.name}: {what} names slots it does not have: {unknown}")
@@ -166,6 +171,10 @@ class Embodiment:
         """The observation dimensions of these slots, in the order given."""
         slices = self.slices
         return np.concatenate([np.arange(slices[k].start, slices[k].stop) for k in slots])
+
+    def object_dims(self, obj: SceneObject) -> np.ndarray:
+        """The observation dimensions that read a scene object."""
+        return self.slices[obj.slot].start + np.asarray(obj.dims, dtype=np.int64)
 
     def min_obs_std(self) -> np.ndarray:
         """The normaliser's least std per observation dimension (`obs_std_floor`, else MIN_STD)."""
@@ -283,6 +292,8 @@ class Embodiment:
             extras = (("kind", kinds), ("least_std", floor), ("least_margin", margins), ("source_key", sources))
             slot |= {field: values[key] for field, values in (*extras, ("frame", frames)) if key in values}
             slot |= {"previous": True} if key in self.obs_previous else {}
+            objects = [o.to_dict() for o in self.scene_objects if o.slot == key]
+            slot |= {"objects": objects} if objects else {}
             slots.append(slot)
         out = {"format": FILE_FORMAT, "name": self.name, "version": self.version, "about": self.about}
         return out | {

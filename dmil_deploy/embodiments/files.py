@@ -10,9 +10,12 @@ from typing import Any
 
 from dmil_deploy.embodiments.embodiment import ACTION_KINDS, FILE_FORMAT, SLOT_KINDS, Embodiment, dimension_names
 from dmil_deploy.embodiments.frames import action_model_from, frame_parts
+from dmil_deploy.embodiments.objects import objects_from
 
 NAME = re.compile(r"[a-z0-9][a-z0-9._-]{0,63}", re.ASCII)
-SLOT_FIELDS = {"key", "dim", "kind", "least_std", "least_margin", "source_key", "frame", "previous", "about"}
+SLOT_FIELDS = {
+    "key", "dim", "kind", "least_std", "least_margin", "source_key", "frame", "previous", "objects", "about",
+}  # fmt: skip
 ACTION_FIELDS = {"name", "kind", "reading", "low", "high", "about"}
 FILE_FIELDS = {
     "format", "name", "version", "about", "observation", "actions", "gripper_channels", "hold_action", "action_model",
@@ -45,7 +48,7 @@ def embodiment_from_dict(data: Any, where: str = "the embodiment") -> Embodiment
     if not isinstance(slots, list) or not slots:
         raise fail('\'observation\' must be a non-empty list of slots {"key": ..., "dim": ...} in order')
     obs_keys, extras = [], {"kind": [], "least_std": [], "least_margin": [], "source_key": [], "frame": []}
-    previous = []
+    previous, objects = [], []
     for i, slot in enumerate(slots):
         key, dim = _slot(slot, i, fail)
         if key in dict(obs_keys):
@@ -56,6 +59,8 @@ def embodiment_from_dict(data: Any, where: str = "the embodiment") -> Embodiment
                 extras[field].append((key, _slot_extra(slot[field], field, key, fail)))
         if _previous(slot, key, fail):
             previous.append(key)
+        if "objects" in slot:
+            objects.extend(objects_from(slot["objects"], key, dim, fail))
     actions = _actions(data, obs_keys, fail)
     model = data.get("action_model")
     if model is not None:
@@ -64,12 +69,12 @@ def embodiment_from_dict(data: Any, where: str = "the embodiment") -> Embodiment
     if not isinstance(about, str):
         raise fail("'about' must be text")
     try:
-        return _embodiment(name, version, about, obs_keys, extras, actions, previous, model)
+        return _embodiment(name, version, about, obs_keys, extras, actions, previous, model, objects)
     except ValueError as err:  # what the record itself checks (frames that generation could not use)
         raise fail(str(err).removeprefix(f"embodiment {name}: ")) from None
 
 
-def _embodiment(name, version, about, obs_keys, extras, actions, previous, model) -> Embodiment:
+def _embodiment(name, version, about, obs_keys, extras, actions, previous, model, objects) -> Embodiment:
     return Embodiment(
         name=name,
         obs_keys=tuple(obs_keys),
@@ -83,6 +88,7 @@ def _embodiment(name, version, about, obs_keys, extras, actions, previous, model
         obs_frames=tuple(extras["frame"]),
         obs_previous=tuple(previous),
         action_model=model,
+        scene_objects=tuple(objects),
     )
 
 

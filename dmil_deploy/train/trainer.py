@@ -17,6 +17,7 @@ from dmil_deploy.algo.config import TrainConfig
 from dmil_deploy.algo.dmil import meta_step, skill_assignment, switch_rate
 from dmil_deploy.algo.networks import Hierarchy
 from dmil_deploy.data.demos import Demo, Normalizer, TaskSampler
+from dmil_deploy.data.untouched import UntouchedObjects
 from dmil_deploy.embodiments import recorded_embodiment
 from dmil_deploy.train.checkpoint import (
     Checkpoint,
@@ -65,6 +66,7 @@ class Trainer:
         self.progress = progress and self.world.is_main
         self.device = self.world.device(cfg.device)
         all_demos = [d for demos in tasks.values() for d in demos]
+        untouched = untouched_objects(cfg, extra or {}, all_demos)
         resume = self.out_dir is not None and (self.out_dir / "checkpoint.json").is_file()
         seed_everything(cfg.seed)
         if resume:
@@ -79,13 +81,17 @@ class Trainer:
             obs_dim, act_dim = all_demos[0].observations.shape[1], all_demos[0].actions.shape[1]
             floor = least_obs_std(extra or {}, obs_dim, act_dim)
             features = obs_features(cfg, extra or {})
-            self.norm, self.step = Normalizer.fit(all_demos, min_obs_std=floor, features=features), 0
+            # the normaliser and the observation limits span what training shows: with randomised copies, if any
+            shown = all_demos + (untouched.randomized_copies(all_demos, cfg.seed) if untouched else [])
+            self.norm, self.step = Normalizer.fit(shown, min_obs_std=floor, features=features), 0
             self.model = make_model(cfg, self.norm.in_dim, act_dim)
-            self.obs_bounds = bounds_from_data([d.observations for d in all_demos])
+            self.obs_bounds = bounds_from_data([d.observations for d in shown])
+            self.obs_bounds = untouched.widen(*self.obs_bounds) if untouched else self.obs_bounds
             self.act_bounds = act_bounds or bounds_from_data([d.actions for d in all_demos])
             self.control_rate_hz, self.extra = control_rate_hz, dict(extra or {})
+            self.extra |= {"untouched_objects": untouched.describe()} if untouched else {}
         self.model.to(self.device)
-        self.sampler = TaskSampler(tasks, self.norm, seed=cfg.seed)
+        self.sampler = TaskSampler(tasks, self.norm, seed=cfg.seed, untouched=untouched)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.outer_lr)
         if resume:
             load_optimizer_state(self.out_dir, self.optimizer)
@@ -200,6 +206,17 @@ def least_obs_std(extra: dict, obs_dim: int, act_dim: int) -> np.ndarray | None:
             f"{len(emb.act_names)}-d: fix the embodiment file or the data"
         )
     return emb.min_obs_std()
+
+
+def untouched_objects(cfg: TrainConfig, extra: dict, demos: list[Demo]) -> UntouchedObjects | None:
+    """The randomisation of untouched objects `cfg.randomize_untouched` asks for (None: not asked for)."""
+    if not cfg.randomize_untouched:
+        return None
+    emb = recorded_embodiment(extra)
+    if emb is None:
+        raise ValueError("--randomize-untouched needs the scene's objects, but the data names no embodiment "
+                         "(--embodiment)")  # fmt: skip
+    return UntouchedObjects.fit(emb, demos)
 
 
 def obs_features(cfg: TrainConfig, extra: dict) -> np.ndarray | None:

@@ -20,6 +20,9 @@
 #                              validation split and Kitchen-Val-Orders, as `validate` evaluates: choosing nothing
 #   freeze                     the reference with the dimensions its training never moved fed as constants
 #                              (freeze_unmoved.py), 500 steps at lr 0.05; and the retrained reference's draw 0 again
+#   untouched                  the reference with --randomize-untouched (the readings of the objects a demonstration
+#                              does not move drawn from elsewhere in the data or their declared range), seeds 0 and 1
+#                              (untouched_seed1), then validate_untouched at the chosen schedule (500 steps, lr 0.05)
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1 MUJOCO_GL=egl
@@ -49,8 +52,20 @@ floor03() {  # the object joint positions' std floored at 0.3 (franka-kitchen-fl
   train Kitchen-Val-HingeCabinet dmil-floor03 --embodiment "$PWD/experiments/kitchen-validation/franka-kitchen-floor03.json"
 }
 inner1() { for split in "${SPLITS[@]}"; do train "$split" dmil-inner1 --inner-demos 1; done; }
+untouched() { for split in "${SPLITS[@]}"; do train "$split" dmil-untouched --randomize-untouched; done; }
+untouched_seed1() { for split in "${SPLITS[@]}"; do train "$split" dmil-untouched-seed1 --randomize-untouched --seed 1; done; }
+validate_untouched() {  # both seeds, each split, at the schedule chosen for the reference (500 steps at lr 0.05)
+  for name in dmil-untouched dmil-untouched-seed1; do
+    for split in "${SPLITS[@]}"; do
+      local run=runs/kitchen-validation/$split-$name
+      finished "$run" || { echo "skip $run: still training"; continue; }
+      evaluate "$run" "$split" "$split-$name-steps500-lr0.05" --adapt-steps 500 --adapt-lr 0.05
+    done
+  done
+}
 policy_of() {  # policy_of <run> <split>: what evaluation adapts (the run, or its wide-limits bundle)
-  if [ "$2" = Kitchen-Val-HingeCabinet ] && [[ "$1" != *floor* ]]; then  # a higher floor keeps it inside
+  # a higher floor keeps the opened hinge door inside the limits; randomised runs' limits span its declared range
+  if [ "$2" = Kitchen-Val-HingeCabinet ] && [[ "$1" != *floor* ]] && [[ "$1" != *untouched* ]]; then
     [ -f "${1%/}-wide/spec.json" ] || $DMIL export "$1" --embodiment "$WIDE" --out "${1%/}-wide" >&2
     echo "${1%/}-wide"
   else
