@@ -9,11 +9,11 @@ exists (`dmil collect metaworld --suite ML10 --out data/ML10`), else Gaussian. R
   onnxruntime and torch: the whole graph), and `act()` p50/p99 (validation, the chosen backend, the output
   check) called in turn with the chosen backend's raw forward on each state: the goal is act within 10% of
   it; adaptation wall time (HI+LI at the bundle's default settings) for a 150-step and a
-  500-step demonstration: the goal is under 1 s for 150 steps; and for the 150-step one with 8 demonstrations
-  generated from it at new object and goal positions (settings.generate; the goal: under 2 s), in turn with the plain
-  one.
+  500-step demonstration: the goal is under 1 s for 150 steps; and for the 150-step one with N demonstrations
+  generated from it at new object and goal positions (settings.generate, N from --generate, default 8; the goal:
+  under 2 s), in turn with the plain one.
 
-    python benchmarks/act_and_adapt.py [--calls 5000]
+    python benchmarks/act_and_adapt.py [--calls 5000] [--generate 4 6 8]
 
 Last line: one JSON object with the figures.
 """
@@ -81,7 +81,7 @@ def interleaved(fns: dict, states: np.ndarray, calls: int) -> dict[str, tuple[fl
     return {n: (float(np.percentile(t, 50) * 1e6), float(np.percentile(t, 99) * 1e6)) for n, t in times.items()}
 
 
-def measure(preset: str, norm: Normalizer, demos, states, calls: int, root: Path) -> dict:
+def measure(preset: str, norm: Normalizer, demos, states, calls: int, root: Path, counts=(8,)) -> dict:
     bundle = make_bundle(preset, norm, root)
     policy = meta_trained_policy(bundle)
     out: dict = {"backend": policy.backend}
@@ -105,7 +105,8 @@ def measure(preset: str, norm: Normalizer, demos, states, calls: int, root: Path
     for length in (150, 500):
         demo = demo_of_length(demos, length, rng)
         adapt(bundle, [demo])  # warm-up
-        settings = {"": AdaptSettings(), "_generate8": AdaptSettings(generate=8)} if length == 150 else {"": None}
+        generated = {f"_generate{n}": AdaptSettings(generate=n) for n in counts} if length == 150 else {}
+        settings = {"": AdaptSettings(), **generated}
         walls: dict[str, list[float]] = {name: [] for name in settings}
         for _ in range(3):  # in turn: drift hits both alike
             for name, chosen in settings.items():
@@ -115,7 +116,8 @@ def measure(preset: str, norm: Normalizer, demos, states, calls: int, root: Path
         for name, times in walls.items():
             out[f"adapt_{length}{name}_s"] = statistics.median(times)
             print(
-                f"  adapt {length}-step demo{' + 8 generated' if name else ''}: {out[f'adapt_{length}{name}_s']:.3f} s"
+                f"  adapt {length}-step demo{name.replace('_generate', ' + ') + ' generated' if name else ''}: "
+                f"{out[f'adapt_{length}{name}_s']:.3f} s"
                 f"  ({defaults['steps']} HI+LI steps, lr {defaults['lr']}, median of 3)"
             )
     return out
@@ -124,6 +126,8 @@ def measure(preset: str, norm: Normalizer, demos, states, calls: int, root: Path
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--calls", type=int, default=5000, help="act calls per measurement (default: 5000)")
+    parser.add_argument("--generate", type=int, nargs="+", default=[8], metavar="N",
+                        help="counts of generated demonstrations to time adaptation with (default: 8)")  # fmt: skip
     args = parser.parse_args()
     demos = real_demos()
     rng = np.random.default_rng(0)
@@ -139,7 +143,7 @@ def main() -> None:
         print(f"real Meta-world states from {DATA}/fewshot ({len(states)} states)")
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads for adaptation")
     with tempfile.TemporaryDirectory() as tmp:
-        cpu = measure("cpu", norm, demos, states, args.calls, Path(tmp))
+        cpu = measure("cpu", norm, demos, states, args.calls, Path(tmp), args.generate)
         paper = measure("paper", norm, demos, states, args.calls, Path(tmp))
     result = {
         "act_p50_us": cpu["act_p50_us"],
@@ -148,7 +152,7 @@ def main() -> None:
         "backend": cpu["backend"],
         "adapt_150_s": cpu["adapt_150_s"],
         "adapt_500_s": cpu["adapt_500_s"],
-        "adapt_150_generate8_s": cpu["adapt_150_generate8_s"],
+        **{f"adapt_150_generate{n}_s": cpu[f"adapt_150_generate{n}_s"] for n in args.generate},
         "act_over_fastest": cpu["act_p50_us"] / cpu["fastest_backend_p50_us"],
         "act_over_raw": cpu["act_over_raw"],
         "paper": {

@@ -7,7 +7,7 @@
 #   ml10_differences ml10_differences_seed1 validate_ml10 validate_ml10_reference validate_ml10_differences
 #   differences differences_seed1 validate_differences validate_differences_seed1
 #   ml10_steps6000 ml10_steps6000_seed1 validate_ml10_steps6000 validate_ml10_steps6000_seed1
-#   baseline_schedules near_far generate8
+#   baseline_schedules near_far generate8 generate_counts
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1
@@ -138,6 +138,19 @@ generate8() {
   [ -f "$bundle/spec.json" ] || $DMIL export runs/one-demo/ml45-dev-reference --embodiment sawyer-metaworld --out "$bundle"
   POLICY=$bundle near_far_eval ml45-dev-reference-generate8 --adapt-generate 8
   .venv/bin/python experiments/one-demo/near_far.py experiments/one-demo/results/near-far/ml45-dev-reference-generate8-draw*.json
+}
+# The count of generated demonstrations, chosen by the rule in README.md (fixed before these runs): 4, 6 and 8 on both
+# training seeds' references, beside each reference without generation. Seed 1 trained after the Sawyer's file
+# declared its frames, so its run is evaluated as it is.
+generate_counts() {
+  local seed0=runs/one-demo/ml45-dev-reference-bundle seed1=runs/one-demo/ml45-dev-reference-seed1
+  [ -f "$seed0/spec.json" ] || $DMIL export runs/one-demo/ml45-dev-reference --embodiment sawyer-metaworld --out "$seed0"
+  POLICY=$seed1 near_far_eval ml45-dev-reference-seed1
+  for count in 4 6 8; do
+    POLICY=$seed1 near_far_eval "ml45-dev-reference-seed1-generate$count" --adapt-generate "$count"
+    [ "$count" = 8 ] || POLICY=$seed0 near_far_eval "ml45-dev-reference-generate$count" --adapt-generate "$count"
+  done
+  .venv/bin/python experiments/one-demo/near_far.py experiments/one-demo/results/near-far/ml45-dev-reference-seed1-draw*.json
 }
 
 for section in "$@"; do "$section"; done
