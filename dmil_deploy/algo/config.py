@@ -101,6 +101,15 @@ class TrainConfig:
         "elsewhere in the data (or the object's declared range), the actions unchanged: the networks learn that "
         "those readings do not bear on them; needs an embodiment that declares its objects",
     )  # fmt: skip
+    future_horizon: int = _f(
+        0, "H: both levels also take the state H steps ahead in the demonstration (its own in training and "
+        "adaptation; while acting, looked up in the demonstration adapted on: the state H steps after the one "
+        "nearest the current state); 0: off",
+    )  # fmt: skip
+    future_slots: list[str] = option(
+        factory=list, help="the observation slots of that future state (default: every slot); needs data that "
+        "names its embodiment", commas=False,
+    )  # fmt: skip
     inner_steps: int | None = _f(
         None, "HI+LI repetitions in the inner loop (1; bc and em fix it at 0: no meta-learning)"
     )
@@ -140,6 +149,10 @@ class TrainConfig:
             raise ValueError("num_skills, depth and hidden must be positive")
         if self.inner_demos < 0:
             raise ValueError(f"inner_demos must be 0 (any demonstration) or a number of them, not {self.inner_demos}")
+        if self.future_horizon < 0 or (self.future_slots and not self.future_horizon):
+            raise ValueError("future_horizon must be a number of steps from 1 (0: off), and future_slots needs it")
+        if self.future_horizon and self.randomize_untouched:
+            raise ValueError("future_horizon and randomize_untouched cannot be combined yet: give one of them")
 
     @property
     def losses(self) -> LossConfig:

@@ -58,6 +58,10 @@ class Normalizer:
     features: np.ndarray | None = None
     feat_mean: np.ndarray | None = None
     feat_std: np.ndarray | None = None
+    # The observation dimensions of a future state the networks are conditioned on (data/future.py), appended
+    # to the observation as the networks' input [observation, condition] and normalised with those dimensions'
+    # own statistics; None: no condition.
+    condition: np.ndarray | None = None
 
     @classmethod
     def fit(
@@ -88,26 +92,44 @@ class Normalizer:
 
     @property
     def in_dim(self) -> int:
-        """What the networks' first layers take: the observation, and the features after it."""
-        return len(self.obs_mean) + (0 if self.features is None else len(self.features))
+        """What the networks' first layers take: the observation, the features after it, then the condition."""
+        n_feat = 0 if self.features is None else len(self.features)
+        return len(self.obs_mean) + n_feat + (0 if self.condition is None else len(self.condition))
+
+    @property
+    def input_dim(self) -> int:
+        """What the serving graph takes: the raw observation, and the raw condition after it."""
+        return len(self.obs_mean) + (0 if self.condition is None else len(self.condition))
 
     def norm_obs(self, obs: np.ndarray) -> np.ndarray:
-        z = ((obs - self.obs_mean) / self.obs_std).astype(np.float32)
-        if self.features is None:
-            return z
-        f = (np.asarray(obs, np.float32) @ self.features.T - self.feat_mean) / self.feat_std
-        return np.concatenate([z, f.astype(np.float32)], axis=-1)
+        """The networks' input from the raw one: an observation, or [observation, condition] when conditioned."""
+        obs = np.asarray(obs)
+        n = len(self.obs_mean)
+        x, cond = (obs, None) if self.condition is None else (obs[..., :n], obs[..., n:])
+        parts = [((x - self.obs_mean) / self.obs_std).astype(np.float32)]
+        if self.features is not None:
+            f = (np.asarray(x, np.float32) @ self.features.T - self.feat_mean) / self.feat_std
+            parts.append(f.astype(np.float32))
+        if cond is not None:
+            parts.append(((cond - self.obs_mean[self.condition]) / self.obs_std[self.condition]).astype(np.float32))
+        return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=-1)
 
     def obs_affine(self) -> tuple[np.ndarray, np.ndarray]:
-        """norm_obs as an affine map, float64: norm_obs(x) = P @ x + q, P [in_dim, obs_dim] (what the serving graph
-        folds into its first layers)."""
+        """norm_obs as an affine map, float64: norm_obs(x) = P @ x + q, P [in_dim, input_dim] (what the serving
+        graph folds into its first layers)."""
         inv_std = 1.0 / self.obs_std.astype(np.float64)
         p, q = np.diag(inv_std), -self.obs_mean.astype(np.float64) * inv_std
-        if self.features is None:
-            return p, q
-        inv_feat = 1.0 / self.feat_std.astype(np.float64)
-        p = np.vstack([p, self.features.astype(np.float64) * inv_feat[:, None]])
-        return p, np.concatenate([q, -self.feat_mean.astype(np.float64) * inv_feat])
+        if self.features is not None:
+            inv_feat = 1.0 / self.feat_std.astype(np.float64)
+            p = np.vstack([p, self.features.astype(np.float64) * inv_feat[:, None]])
+            q = np.concatenate([q, -self.feat_mean.astype(np.float64) * inv_feat])
+        if self.condition is not None:  # the condition's columns after the observation's, its rows after the rest
+            n, c = len(self.obs_mean), len(self.condition)
+            rows = np.zeros((c, n + c))
+            rows[np.arange(c), n + np.arange(c)] = inv_std[self.condition]
+            p = np.vstack([np.hstack([p, np.zeros((len(p), c))]), rows])
+            q = np.concatenate([q, -self.obs_mean.astype(np.float64)[self.condition] * inv_std[self.condition]])
+        return p, q
 
     def norm_act(self, act: np.ndarray) -> np.ndarray:
         return ((act - self.act_mean) / self.act_std).astype(np.float32)
@@ -118,17 +140,22 @@ class Normalizer:
     def to_dict(self) -> dict[str, list]:
         keys = ("obs_mean", "obs_std", "act_mean", "act_std")
         keys += () if self.features is None else ("features", "feat_mean", "feat_std")
-        return {k: getattr(self, k).tolist() for k in keys}
+        out = {k: getattr(self, k).tolist() for k in keys}
+        return out | ({} if self.condition is None else {"condition": [int(i) for i in self.condition]})
 
     @classmethod
     def from_dict(cls, data: dict[str, list]) -> Normalizer:
         keys = ("obs_mean", "obs_std", "act_mean", "act_std")
         keys += ("features", "feat_mean", "feat_std") if data.get("features") else ()
-        return cls(*(np.asarray(data[k], dtype=np.float32) for k in keys))
+        out = cls(*(np.asarray(data[k], dtype=np.float32) for k in keys))
+        if data.get("condition") is not None:
+            out.condition = np.asarray(data["condition"], dtype=np.int64)
+        return out
 
 
 def demos_to_batch(demos: list[Demo], norm: Normalizer, window: int | None = None) -> Batch:
-    """Whole demonstrations as one padded batch (used for adaptation and evaluation)."""
+    """Whole demonstrations as one padded batch (used for adaptation and evaluation); their observations are the
+    networks' raw input (with the condition appended, for a conditioned normaliser: data/future.py)."""
     length = window or max(len(d) for d in demos)
     segments = [(norm.norm_obs(d.observations[:length]), norm.norm_act(d.actions[:length])) for d in demos]
     return _pad(segments, length, segments[0][0].shape[1], demos[0].actions.shape[1])

@@ -21,6 +21,7 @@ from dmil_deploy.algo import dmil
 from dmil_deploy.algo.config import LossConfig
 from dmil_deploy.algo.dmil import LevelParams
 from dmil_deploy.data.demos import Demo, demos_to_batch
+from dmil_deploy.data.future import conditioned
 from dmil_deploy.deploy import generate as gen
 from dmil_deploy.deploy.adaptation_report import AdaptationReport
 from dmil_deploy.deploy.bundle import OBS_MARGIN_STD, Bundle
@@ -231,7 +232,7 @@ def adapt_validated(
     start = time.perf_counter()
     torch.manual_seed(seed)
     generated, records = generated_demos(bundle, demos, settings.generate or 0, seed)
-    batch = demos_to_batch(demos + generated, bundle.normalizer)
+    batch = demos_to_batch(network_inputs(bundle, demos + generated), bundle.normalizer)
     before = _losses(bundle, bundle.params, batch, losses)
     lam = dmil.adapt_params(bundle.model, batch, losses, steps, lr, adapt_high, adapt_low, max_norm)
     check_finite_params(lam, "the adapted weights")
@@ -280,11 +281,21 @@ def generated_demos(bundle: Bundle, demos: list[Demo], count: int, seed: int) ->
     return made, records
 
 
+def network_inputs(bundle: Bundle, demos: list[Demo]) -> list[Demo]:
+    """The demonstrations as the networks read them: as they are, or, for a hierarchy conditioned on a future
+    state, with each one's own state `horizon` steps later appended (data/future.py)."""
+    if bundle.normalizer.condition is None:
+        return demos
+    return conditioned(demos, int(bundle.spec["conditioning"]["horizon"]), bundle.normalizer.condition)
+
+
 def checked_policy(
     bundle: Bundle, params: LevelParams, report: AdaptationReport, demos: list[Demo], backend: str
 ) -> HierarchyPolicy:
-    """The policy that will act, checked on the demonstrations' states (finite actions, InputError otherwise)."""
-    policy = HierarchyPolicy(bundle, params, report, backend=backend)
+    """The policy that will act, checked on the demonstrations' states (finite actions, InputError otherwise); a
+    conditioned one looks its condition up in these demonstrations (the posted ones, not the generated)."""
+    lookup = bundle.lookup([d.observations for d in demos])
+    policy = HierarchyPolicy(bundle, params, report, backend=backend, lookup=lookup)
     policy.check_on(np.concatenate([d.observations for d in demos]))
     return policy
 

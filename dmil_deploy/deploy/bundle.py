@@ -35,6 +35,7 @@ from dmil_deploy.algo.config import TrainConfig
 from dmil_deploy.algo.dmil import LevelParams
 from dmil_deploy.algo.networks import Hierarchy
 from dmil_deploy.data.demos import Normalizer
+from dmil_deploy.data.future import LOOKUP_WINDOW, FutureLookup
 from dmil_deploy.deploy.graph import Limits
 from dmil_deploy.embodiments import EMBODIMENTS, SLOT_KINDS, Embodiment, EmbodimentMismatch, check_spec, parse_key
 from dmil_deploy.protocol import channel_kinds
@@ -84,6 +85,23 @@ class Bundle:
     @property
     def obs_names(self) -> list[str]:
         return self.spec.get("obs_names") or [f"obs[{j}]" for j in range(self.obs_dim)]
+
+    def lookup(self, demos: list[np.ndarray] | None = None) -> FutureLookup | None:
+        """A conditioned hierarchy's future-state lookup (data/future.py) in these demonstrations' observations,
+        or, without them, in the demonstration states the spec records (an adapted policy's bundle); None: the
+        hierarchy is not conditioned, or there are none."""
+        cond, dims = self.spec.get("conditioning"), self.normalizer.condition
+        if not cond or dims is None:
+            return None
+        std = np.asarray(self.normalizer.obs_std, np.float32)[dims]
+        window = int(cond.get("window", LOOKUP_WINDOW))
+        if demos is not None:
+            states = [np.asarray(obs, np.float32)[:, dims] for obs in demos]
+        elif cond.get("states"):
+            states = [np.asarray(s, np.float32) for s in cond["states"]]
+        else:
+            return None
+        return FutureLookup(states, dims, int(cond["horizon"]), std, window)
 
 
 def obs_limits_of(
@@ -174,6 +192,8 @@ def build_spec(
         },
         "normalization": norm.to_dict(),  # with `features` (the obs_features' rows over the observation), if any
         **({"obs_features": list(cfg.obs_differences)} if cfg.obs_differences else {}),
+        # the future state both levels take (data/future.py): its horizon and the lookup's window while acting
+        **({"conditioning": {"horizon": cfg.future_horizon, "window": LOOKUP_WINDOW}} if cfg.future_horizon else {}),
         "control_rate_hz": control_rate_hz,
         "adaptation": adaptation_defaults(cfg),
         "training_config": cfg.to_dict(),
@@ -290,6 +310,25 @@ def bundle_digest(path: str | Path) -> str:
     return h.hexdigest()
 
 
+def check_conditioning(spec: dict[str, Any], norm: Normalizer) -> None:
+    """A conditioned hierarchy's spec says so in both places (its normaliser's `condition`, its `conditioning`), with
+    condition dimensions of the observation, a horizon from 1, and recorded demonstration states of those dims."""
+    cond, dims, obs_dim = spec.get("conditioning"), norm.condition, int(spec["obs_dim"])
+    if (cond is None) != (dims is None):
+        raise BundleError("spec.json: 'conditioning' and the normalisation's 'condition' come together or not at all")
+    if cond is None:
+        return
+    horizon, window = cond.get("horizon"), cond.get("window", LOOKUP_WINDOW)
+    if type(horizon) is not int or horizon < 1 or type(window) is not int or window < 1:
+        raise BundleError("spec.json: conditioning.horizon and conditioning.window must be whole numbers from 1")
+    if len(dims) == 0 or dims.min() < 0 or dims.max() >= obs_dim:
+        raise BundleError(f"spec.json: the normalisation's condition must be observation dimensions in [0, {obs_dim})")
+    for i, states in enumerate(cond.get("states") or []):
+        shape = np.shape(states)
+        if len(shape) != 2 or shape[0] < 1 or shape[1] != len(dims) or not np.isfinite(states).all():
+            raise BundleError(f"spec.json: conditioning.states[{i}] must be finite [T, {len(dims)}] states")
+
+
 def load_bundle(path: str | Path) -> Bundle:
     path = Path(path)
     if not path.is_dir():
@@ -341,6 +380,7 @@ def bundle_from_parts(spec: dict[str, Any], tensors: dict[str, torch.Tensor], pa
         raise BundleError(f"{path or 'the bundle'}: {err}") from None
     if len(spec.get("hold_action", [])) != act_dim:
         raise BundleError(f"spec.json: hold_action must have act_dim={act_dim} values")
+    check_conditioning(spec, norm)
     model = Hierarchy(
         norm.in_dim, act_dim, k, tuple(spec["architecture"]["high_hidden"]), tuple(spec["architecture"]["skill_hidden"])
     )

@@ -36,6 +36,16 @@ class Limits:
         return cls(*(np.ascontiguousarray(v, dtype=np.float32) for v in (obs_low, obs_high, act_low, act_high)))
 
 
+def input_limits(limits: Limits, norm: Normalizer) -> Limits:
+    """The limits of the graph's raw input: the observation's, then, for a hierarchy conditioned on a future state
+    (data/future.py), the condition's: the observation limits of its dimensions."""
+    if norm.condition is None:
+        return limits
+    c = norm.condition
+    low, high = (np.concatenate([bound, bound[c]]) for bound in (limits.obs_low, limits.obs_high))
+    return Limits.of(low, high, limits.act_low, limits.act_high)
+
+
 def folded_layers(params: LevelParams, norm: Normalizer) -> tuple[list[tuple[np.ndarray, np.ndarray]], list]:
     """Float32 numpy layers with the normalisation folded in.
 
@@ -71,7 +81,8 @@ def folded_layers(params: LevelParams, norm: Normalizer) -> tuple[list[tuple[np.
 
 
 class InferenceHierarchy(nn.Module):
-    """obs [N, obs_dim] (raw) -> action [N, act_dim] (raw, clipped), skill [N] (int64), probs [N, K]."""
+    """obs [N, obs_dim] (raw; [observation, condition] for a conditioned hierarchy) -> action [N, act_dim] (raw,
+    clipped), skill [N] (int64), probs [N, K]."""
 
     def __init__(self, params: LevelParams, norm: Normalizer, limits: Limits) -> None:
         super().__init__()
@@ -83,6 +94,7 @@ class InferenceHierarchy(nn.Module):
             [nn.Parameter(torch.from_numpy(b[:, None, :]).contiguous(), requires_grad=False) for _, b in skills]
         )
         self.num_skills = int(skills[0][0].shape[0])
+        limits = input_limits(limits, norm)
         self.register_buffer("obs_low", torch.as_tensor(limits.obs_low))
         self.register_buffer("obs_high", torch.as_tensor(limits.obs_high))
         self.register_buffer("low", torch.as_tensor(limits.act_low))
@@ -116,6 +128,7 @@ def onnx_model(params: LevelParams, norm: Normalizer, limits: Limits):
 
     high, skills = folded_layers(params, norm)
     k, act_dim = skills[-1][0].shape[0], skills[-1][0].shape[2]
+    limits = input_limits(limits, norm)
     inits, nodes = [], []
 
     def const(name: str, value: np.ndarray) -> str:
@@ -191,7 +204,8 @@ def onnx_disagreement(path: str | Path, params: LevelParams, norm: Normalizer, l
     try:
         session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
         rng = np.random.default_rng(0)
-        obs = rng.uniform(limits.obs_low, limits.obs_high, (32, len(limits.obs_low))).astype(np.float32)
+        given = input_limits(limits, norm)
+        obs = rng.uniform(given.obs_low, given.obs_high, (32, len(given.obs_low))).astype(np.float32)
         action, _, probs = session.run(["action", "skill", "skill_probs"], {"observation": obs})
     except Exception as err:  # onnxruntime raises its own types for a graph it cannot load or run
         return f"onnxruntime cannot run it ({type(err).__name__}: {str(err)[:200]})"

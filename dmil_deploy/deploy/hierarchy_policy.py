@@ -16,23 +16,36 @@ import numpy as np
 import torch
 
 from dmil_deploy.algo.dmil import LevelParams
+from dmil_deploy.data.future import FutureLookup
 from dmil_deploy.deploy.adaptation_report import AdaptationReport
 from dmil_deploy.deploy.bundle import Bundle, code_version, write_bundle
-from dmil_deploy.deploy.graph import InferenceHierarchy, folded_layers
+from dmil_deploy.deploy.graph import InferenceHierarchy, folded_layers, input_limits
 from dmil_deploy.settings import BACKENDS, InputError, check_backend
 
 
 class HierarchyPolicy:
     """A hierarchy with these parameters, ready to act: adapted (with the `report` of its adaptation) or the
-    bundle's meta-trained one (`report` None)."""
+    bundle's meta-trained one (`report` None).
+
+    A hierarchy conditioned on a future state (data/future.py) keeps a `lookup` in the demonstrations it was
+    adapted on (else the one its bundle records, else none: the condition is then the current state itself) and
+    computes each step's condition with it; `reset()` starts a new episode."""
 
     def __init__(
-        self, bundle: Bundle, params: LevelParams, report: AdaptationReport | None = None, backend: str = "auto"
+        self,
+        bundle: Bundle,
+        params: LevelParams,
+        report: AdaptationReport | None = None,
+        backend: str = "auto",
+        lookup: FutureLookup | None = None,
     ) -> None:
         self.bundle, self.params, self.report = bundle, params, report
         self.obs_dim, self.act_dim = bundle.obs_dim, bundle.act_dim
         self.limits = bundle.limits
-        self._obs_low, self._obs_high = self.limits.obs_low, self.limits.obs_high
+        self.condition = bundle.normalizer.condition
+        self.lookup = lookup if lookup is not None else bundle.lookup()
+        given = input_limits(self.limits, bundle.normalizer)  # the observation's, and a condition's after them
+        self._obs_low, self._obs_high = given.obs_low, given.obs_high
         self._low, self._high = self.limits.act_low, self.limits.act_high
         high, skills = folded_layers(params, bundle.normalizer)
         if not all(np.isfinite(w).all() and np.isfinite(b).all() for w, b in (*high, *skills)):
@@ -66,8 +79,9 @@ class HierarchyPolicy:
     def check_on(self, observations: np.ndarray) -> None:
         """The actions on these observations are finite, by the serving backend and the batched graph (an
         adaptation's last check)."""
-        for obs in (observations[0], observations[len(observations) // 2], observations[-1]):
-            if not np.isfinite(self._forward(np.ascontiguousarray(obs, np.float32))[0]).all():
+        inputs = self._inputs(observations)
+        for x in (inputs[0], inputs[len(inputs) // 2], inputs[-1]):
+            if not np.isfinite(self._forward(np.ascontiguousarray(x, np.float32))[0]).all():
                 raise InputError("diverged", f"the adapted policy's actions ({self.backend}) are not finite")
         actions, _ = self.act_batch(observations)
         if not np.isfinite(actions).all():
@@ -122,10 +136,29 @@ class HierarchyPolicy:
     def raw_forward(self, backend: str):
         return {"numpy": self._numpy, "onnxruntime": self._onnx, "torch": self._torch_forward}[backend]
 
+    def _with_condition(self, obs: np.ndarray) -> np.ndarray:
+        """The graph's input for one checked observation: itself, or [it, its condition] (the lookup moves on)."""
+        if self.condition is None:
+            return obs
+        cond = self.lookup.condition(obs) if self.lookup is not None else obs[self.condition]
+        return np.concatenate([obs, cond]).astype(np.float32, copy=False)
+
+    def _inputs(self, observations: np.ndarray) -> np.ndarray:
+        """The graph's inputs for consecutive observations [N, obs_dim], as one episode from its start (a copy of
+        the lookup: the policy's own is not moved)."""
+        observations = np.asarray(observations, np.float32)
+        if self.condition is None:
+            return observations
+        if self.lookup is None:
+            return np.hstack([observations, observations[:, self.condition]])
+        lookup = copy.deepcopy(self.lookup)
+        lookup.reset()
+        return np.hstack([observations, np.stack([lookup.condition(o) for o in observations])])
+
     def _choose_backend(self, backend: str) -> str:
         if check_backend(backend) != "auto":
             return backend
-        obs = np.asarray(self.bundle.normalizer.obs_mean, np.float32)
+        obs = self._inputs(np.asarray(self.bundle.normalizer.obs_mean, np.float32)[None])[0]
         for name in self._available():
             fn = self.raw_forward(name)
             fn(obs)  # warm-up (builds the onnxruntime session)
@@ -141,23 +174,27 @@ class HierarchyPolicy:
     def act(self, obs) -> tuple[np.ndarray, int]:
         """One observation -> (action clipped to the bounds, chosen skill). The observation is clamped to the
         bundle's limits first; an action that is not finite is never returned (InputError "bad_action")."""
-        action, skill = self._forward(self._check(obs))
+        obs = self._check(obs)
+        action, skill = self._forward(obs if self.condition is None else self._with_condition(obs))
         if not math.isfinite(action.sum(dtype=np.float64)):
             raise InputError("bad_action", "the policy produced a non-finite action; hold")
         return action, skill
 
     def reset(self) -> None:
-        pass  # the hierarchy keeps no state between steps
+        """A new episode: a conditioned policy's lookup starts again from its demonstrations' first states."""
+        if self.lookup is not None:
+            self.lookup.reset()
 
     def act_batch(self, obs) -> tuple[np.ndarray, np.ndarray]:
-        """Many observations [N, obs_dim] -> (actions [N, act_dim], skills [N])."""
+        """Many observations [N, obs_dim] -> (actions [N, act_dim], skills [N]); a conditioned policy reads them as
+        one episode from its start."""
         obs = np.asarray(obs, dtype=np.float32)
         if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
             raise InputError("bad_size", f"observations have shape {obs.shape}; expected (N, {self.obs_dim})")
         if not np.isfinite(obs).all():
             raise InputError("non_finite", "observations contain NaN or inf")
         with torch.inference_mode():
-            action, skill, _ = self._torch(torch.from_numpy(obs))
+            action, skill, _ = self._torch(torch.from_numpy(self._inputs(obs)))
         return action.numpy(), skill.numpy()  # check_on() checks these at adaptation time
 
     def save(self, out: str | Path, name: str | None = None) -> Path:
@@ -171,6 +208,8 @@ class HierarchyPolicy:
             "code_version": code_version(),
             "date": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
         }
+        if self.lookup is not None:  # the demonstrations it looks its condition up in ride along in the spec
+            spec["conditioning"] |= self.lookup.to_dict()
         return write_bundle(out, spec, self.bundle.model, self.params)
 
 

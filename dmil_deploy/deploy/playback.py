@@ -16,8 +16,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from dmil_deploy.data.future import LOOKUP_WINDOW, nearest_ahead
+
 PLAYBACK = ("replay", "lookup")
-LOOKUP_WINDOW = 20  # steps ahead of the last index used
 
 
 @dataclass
@@ -53,11 +54,8 @@ class LookupPolicy:
         here = np.asarray(obs, np.float64)[self.dims]
         best = (np.inf, 0, 0)
         for d, states in enumerate(self.states):
-            start = self.last[d]
-            span = states[start : start + self.window]
-            i = int(np.argmin(np.linalg.norm(span - here, axis=1)))
-            self.last[d] = start + i  # never back past the index used
-            best = min(best, (float(np.linalg.norm(span[i] - here)), d, start + i))
+            self.last[d], dist = nearest_ahead(states, here, self.last[d], self.window)  # never back past it
+            best = min(best, (dist, d, self.last[d]))
         _, d, i = best
         return self.actions[d][i].astype(np.float32), d
 

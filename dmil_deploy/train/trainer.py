@@ -17,6 +17,7 @@ from dmil_deploy.algo.config import TrainConfig
 from dmil_deploy.algo.dmil import meta_step, skill_assignment, switch_rate
 from dmil_deploy.algo.networks import Hierarchy
 from dmil_deploy.data.demos import Demo, Normalizer, TaskSampler
+from dmil_deploy.data.future import conditioned
 from dmil_deploy.data.untouched import UntouchedObjects
 from dmil_deploy.embodiments import recorded_embodiment
 from dmil_deploy.train.checkpoint import (
@@ -67,6 +68,7 @@ class Trainer:
         self.device = self.world.device(cfg.device)
         all_demos = [d for demos in tasks.values() for d in demos]
         untouched = untouched_objects(cfg, extra or {}, all_demos)
+        condition = future_dims(cfg, extra or {}, all_demos[0].observations.shape[1])
         resume = self.out_dir is not None and (self.out_dir / "checkpoint.json").is_file()
         seed_everything(cfg.seed)
         if resume:
@@ -84,6 +86,7 @@ class Trainer:
             # the normaliser and the observation limits span what training shows: with randomised copies, if any
             shown = all_demos + (untouched.randomized_copies(all_demos, cfg.seed) if untouched else [])
             self.norm, self.step = Normalizer.fit(shown, min_obs_std=floor, features=features), 0
+            self.norm.condition = condition
             self.model = make_model(cfg, self.norm.in_dim, act_dim)
             self.obs_bounds = bounds_from_data([d.observations for d in shown])
             self.obs_bounds = untouched.widen(*self.obs_bounds) if untouched else self.obs_bounds
@@ -91,6 +94,8 @@ class Trainer:
             self.control_rate_hz, self.extra = control_rate_hz, dict(extra or {})
             self.extra |= {"untouched_objects": untouched.describe()} if untouched else {}
         self.model.to(self.device)
+        if condition is not None:  # each observation with its demonstration's own future state appended
+            tasks = {name: conditioned(demos, cfg.future_horizon, condition) for name, demos in tasks.items()}
         self.sampler = TaskSampler(tasks, self.norm, seed=cfg.seed, untouched=untouched)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.outer_lr)
         if resume:
@@ -217,6 +222,21 @@ def untouched_objects(cfg: TrainConfig, extra: dict, demos: list[Demo]) -> Untou
         raise ValueError("--randomize-untouched needs the scene's objects, but the data names no embodiment "
                          "(--embodiment)")  # fmt: skip
     return UntouchedObjects.fit(emb, demos)
+
+
+def future_dims(cfg: TrainConfig, extra: dict, obs_dim: int) -> np.ndarray | None:
+    """The observation dimensions of the future state `cfg.future_horizon` conditions on (None: off)."""
+    if not cfg.future_horizon:
+        return None
+    if not cfg.future_slots:
+        return np.arange(obs_dim)
+    emb = recorded_embodiment(extra)
+    if emb is None:
+        raise ValueError("--future-slots names observation slots, but the data names no embodiment (--embodiment)")
+    unknown = sorted(set(cfg.future_slots) - set(emb.slices))
+    if unknown:
+        raise ValueError(f"--future-slots: {emb.key} has no slots {unknown} (its slots: {', '.join(emb.slices)})")
+    return emb.dims_of(cfg.future_slots)
 
 
 def obs_features(cfg: TrainConfig, extra: dict) -> np.ndarray | None:

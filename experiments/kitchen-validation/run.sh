@@ -23,6 +23,9 @@
 #   untouched                  the reference with --randomize-untouched (the readings of the objects a demonstration
 #                              does not move drawn from elsewhere in the data or their declared range), seeds 0 and 1
 #                              (untouched_seed1), then validate_untouched at the chosen schedule (500 steps, lr 0.05)
+#   future                     the reference with --future-horizon 10 (both levels take the state 10 steps ahead in the
+#                              demonstration: its own in training, looked up while acting; FIST's H), on the joint and
+#                              object positions; seeds 0 and 1 (future_seed1), then validate_future (500 steps, lr 0.05)
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1 MUJOCO_GL=egl
@@ -54,15 +57,20 @@ floor03() {  # the object joint positions' std floored at 0.3 (franka-kitchen-fl
 inner1() { for split in "${SPLITS[@]}"; do train "$split" dmil-inner1 --inner-demos 1; done; }
 untouched() { for split in "${SPLITS[@]}"; do train "$split" dmil-untouched --randomize-untouched; done; }
 untouched_seed1() { for split in "${SPLITS[@]}"; do train "$split" dmil-untouched-seed1 --randomize-untouched --seed 1; done; }
-validate_untouched() {  # both seeds, each split, at the schedule chosen for the reference (500 steps at lr 0.05)
-  for name in dmil-untouched dmil-untouched-seed1; do
+FUTURE=(--future-horizon 10 --future-slots robot_joint_pos object_qpos)
+future() { for split in "${SPLITS[@]}"; do train "$split" dmil-future "${FUTURE[@]}"; done; }
+future_seed1() { for split in "${SPLITS[@]}"; do train "$split" dmil-future-seed1 "${FUTURE[@]}" --seed 1; done; }
+validate_candidate() {  # validate_candidate NAME: both seeds' runs on each split at the reference's chosen schedule
+  for name in "dmil-$1" "dmil-$1-seed1"; do
     for split in "${SPLITS[@]}"; do
       local run=runs/kitchen-validation/$split-$name
-      finished "$run" || { echo "skip $run: still training"; continue; }
-      evaluate "$run" "$split" "$split-$name-steps500-lr0.05" --adapt-steps 500 --adapt-lr 0.05
+      [ -f "$run/checkpoint.json" ] && finished "$run" || { echo "skip $run: still training"; continue; }
+      evaluate "$(policy_of "$run" "$split")" "$split" "$split-$name-steps500-lr0.05" --adapt-steps 500 --adapt-lr 0.05
     done
   done
 }
+validate_untouched() { validate_candidate untouched; }
+validate_future() { validate_candidate future; }
 policy_of() {  # policy_of <run> <split>: what evaluation adapts (the run, or its wide-limits bundle)
   # a higher floor keeps the opened hinge door inside the limits; randomised runs' limits span its declared range
   if [ "$2" = Kitchen-Val-HingeCabinet ] && [[ "$1" != *floor* ]] && [[ "$1" != *untouched* ]]; then
