@@ -278,6 +278,8 @@ class RemotePolicy:
         self.client, self.deadline_us = client, deadline_us
         self.late = 0
         self.last: ActResult | None = None
+        self.episodes = 0  # reset() calls: with a tag of this policy's own, the episode mark of its act queries
+        self._tag = secrets.token_hex(4)  # so that another client's (or a restarted one's) first mark differs
 
     def act(self, obs) -> tuple[np.ndarray, int]:
         r = self.last = self.client.act(obs)
@@ -286,4 +288,8 @@ class RemotePolicy:
         return r.action, r.skill
 
     def reset(self) -> None:
-        pass  # the server's policy keeps no state between steps
+        """A new episode: the act queries from now on carry a new episode mark ("<tag>-1", "<tag>-2", ...;
+        docs/protocol.md), so the server starts one too (a policy conditioned on its demonstration looks it up
+        from its start again; a recording server closes the episode file it had open)."""
+        self.episodes += 1
+        self.client.episode = f"{self._tag}-{self.episodes}"

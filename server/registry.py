@@ -31,7 +31,7 @@ from typing import Any
 from safetensors import SafetensorError
 from safetensors.torch import load_file
 
-from dmil_deploy.deploy.bundle import Bundle, BundleError, bundle_from_parts
+from dmil_deploy.deploy.bundle import Bundle, BundleError, bundle_from_parts, lookup_bytes
 from dmil_deploy.deploy.hierarchy_policy import HierarchyPolicy, meta_trained_policy
 from dmil_deploy.files import atomic_write
 from dmil_deploy.protocol import new_reply_key
@@ -169,6 +169,10 @@ class Registry:
         with robot.ops:
             self._alive(robot)
             version = max([h["version"] for h in robot.history], default=0) + 1
+            if policy.lookup is not None:  # the demonstration states a conditioned policy looks its condition up in
+                states = lookup_bytes(policy.lookup.states)
+                where = self._dir(robot.robot_id) / f"v{version}.lookup.safetensors"
+                atomic_write(where, lambda p: p.write_bytes(states))
             atomic_write(self._dir(robot.robot_id) / f"v{version}.safetensors", lambda p: p.write_bytes(weights))
             # the backend is kept, so that a restart serves this version bit for bit as it was served
             entry = {"version": version, "created": time.time(), "backend": policy.backend, "report": report,
@@ -207,12 +211,18 @@ class Registry:
             return True
 
     def base_of(self, bundle: Bundle) -> HierarchyPolicy:
-        return self.base[key_of(self.add(bundle))]
+        """The bundle's meta-trained policy, one for every robot bound to it; but a policy that looks its condition
+        up in the demonstrations its bundle carries (an adapted policy saved as a bundle) keeps where each robot is
+        in them, so each robot gets its own."""
+        base = self.base[key_of(self.add(bundle))]
+        return base if base.lookup is None else meta_trained_policy(base.bundle, base.backend)
 
     def set_stopped(self, robot: Robot, stopped: bool) -> None:
         with robot.ops:
             self._alive(robot)
             self._commit(robot, stopped=stopped)
+            if not stopped and robot.active is not None:  # a stop ends the episode: a conditioned policy starts over
+                robot.active.policy.reset()
 
     def delete(self, robot: Robot) -> None:
         with robot.ops:
@@ -276,6 +286,7 @@ class Registry:
         self._persist(robot)
         for v in drop:
             (self._dir(robot.robot_id) / f"v{v}.safetensors").unlink(missing_ok=True)
+            (self._dir(robot.robot_id) / f"v{v}.lookup.safetensors").unlink(missing_ok=True)
 
     def _policy(self, robot_id: str, bundle: Bundle, version: int, history: list[dict]) -> HierarchyPolicy:
         """The policy of a robot's version, checked (raises StateError saying why it cannot be served), on the
@@ -293,9 +304,20 @@ class Registry:
         model = bundle.name
         try:
             adapted = bundle_from_parts(bundle.spec, load_file(str(path)))
-            return HierarchyPolicy(bundle, adapted.params, backend=backend)
+            lookup = self._lookup(robot_id, bundle, version)
+            return HierarchyPolicy(bundle, adapted.params, backend=backend, lookup=lookup)
         except (SafetensorError, OSError, ValueError) as err:  # BundleError and InputError are ValueErrors
             raise StateError(f"{path.name} cannot be served with model {model!r}: {err}") from err
+
+    def _lookup(self, robot_id: str, bundle: Bundle, version: int):
+        """A conditioned version's lookup, in the demonstration states it was adapted on (None: not conditioned)."""
+        if bundle.normalizer.condition is None:
+            return None
+        path = self._inside(self._dir(robot_id) / f"v{version}.lookup.safetensors")
+        if not path.is_file():
+            raise StateError(f"the demonstration states of version {version} ({path.name}) are missing")
+        tensors = load_file(str(path))
+        return bundle.lookup(states=[tensors[f"states.{i}"].numpy() for i in range(len(tensors))])
 
     def _inside(self, path: Path) -> Path:
         resolved = path.resolve()

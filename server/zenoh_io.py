@@ -210,6 +210,7 @@ class ZenohServer:
                     "bad_size",
                     f"observation must be {obs_dim} little-endian float32 ({4 * obs_dim} bytes); got {len(raw)} bytes",
                 )
+            active.policy.mark_episode(meta.get("episode"))  # a conditioned policy starts its lookup again
             action, skill = (None, -1) if robot.stopped else active.policy.act(obs)
             action, stopped = self._served(robot, spec, action, obs)
             payload, skill = encode_floats(action), int(skill)

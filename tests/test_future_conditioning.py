@@ -145,3 +145,55 @@ def test_the_options_are_checked_before_training(tmp_path) -> None:
     cfg = synthetic.synthetic_config(steps=1, future_horizon=3, future_slots=["velocity"])
     with pytest.raises(ValueError, match=r"has no slots \['velocity'\]"):
         Trainer(cfg, tasks, out_dir=tmp_path / "a", extra=extra, progress=False)
+
+
+@pytest.mark.server
+def test_the_server_serves_the_lookup_restarts_it_each_episode_and_keeps_it_across_a_restart(
+    conditioned_bundle, tmp_path
+) -> None:
+    """Through a real server and real Zenoh clients: the served actions are the adapted policy's, acting on the
+    demonstration's states as one episode; a second episode (the client's reset: a new episode mark) and a stop
+    and resume each start the lookup over; a restarted server serves the version with the states it kept."""
+    from server_harness import ServerProcess, post
+
+    from dmil_deploy.client import ActClient, RemotePolicy, open_session
+
+    demo = a_demo()
+    local = adapt(load_bundle(conditioned_bundle), [demo], backend="torch")
+    local.reset()
+    want = np.array([local.act(o)[0] for o in demo.observations])
+
+    def episode(srv, key: str) -> np.ndarray:
+        session = open_session([srv.zenoh_endpoint])
+        try:
+            policy = RemotePolicy(ActClient(session, "arm", timeout=2.0, reply_key=key))
+            policy.reset()
+            return np.array([policy.act(o)[0].copy() for o in demo.observations])  # the client reuses its array
+        finally:
+            session.close()
+
+    state = tmp_path / "state"
+    srv = ServerProcess([str(conditioned_bundle)], state).wait_ready()
+    try:
+        key = srv.client.adapt("arm", [demo])["reply_key"]
+        first = episode(srv, key)
+        np.testing.assert_allclose(first, want, atol=1e-4)  # the lookup moved along the demonstration
+        np.testing.assert_array_equal(episode(srv, key), first)  # a new mark: from the start again
+        session = open_session([srv.zenoh_endpoint])
+        try:  # the same episode mark throughout, a stop and resume between two halves
+            client = ActClient(session, "arm", timeout=2.0, reply_key=key)
+            client.episode = "one"
+            half = [client.act(o).action.copy() for o in demo.observations[:10]]
+            assert post(srv, "/robots/arm/stop", b"", None)[0] == 200
+            assert post(srv, "/robots/arm/resume", b"", None)[0] == 200
+            again = [client.act(o).action.copy() for o in demo.observations[:10]]
+            np.testing.assert_array_equal(np.array(again), np.array(half))
+        finally:
+            session.close()
+    finally:
+        srv.stop()
+    srv = ServerProcess([str(conditioned_bundle)], state).wait_ready()
+    try:
+        np.testing.assert_array_equal(episode(srv, key), first)
+    finally:
+        srv.stop()

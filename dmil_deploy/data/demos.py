@@ -4,15 +4,20 @@
 from __future__ import annotations
 
 from dataclasses import InitVar, dataclass, field
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 
 from dmil_deploy.algo.batch import Batch, TaskBatches
 from dmil_deploy.settings import InputError
 
-if TYPE_CHECKING:
-    from dmil_deploy.data.untouched import UntouchedObjects
+
+class ObjectRandomizer(Protocol):
+    """What the sampler asks of a randomisation of untouched objects (data/untouched.py's UntouchedObjects)."""
+
+    def untouched(self, obs: np.ndarray) -> np.ndarray: ...
+
+    def randomize(self, obs: np.ndarray, untouched: np.ndarray, rng: np.random.Generator) -> np.ndarray: ...
 
 
 @dataclass
@@ -181,7 +186,7 @@ class TaskSampler:
     """
 
     def __init__(
-        self, tasks: dict[str, list[Demo]], norm: Normalizer, seed: int = 0, untouched: UntouchedObjects | None = None
+        self, tasks: dict[str, list[Demo]], norm: Normalizer, seed: int = 0, untouched: ObjectRandomizer | None = None
     ) -> None:
         """untouched: each segment's readings of the objects its demonstration does not move are randomised
         (data/untouched.py); the demonstrations are then kept as they are and normalised segment by segment."""

@@ -86,10 +86,12 @@ class Bundle:
     def obs_names(self) -> list[str]:
         return self.spec.get("obs_names") or [f"obs[{j}]" for j in range(self.obs_dim)]
 
-    def lookup(self, demos: list[np.ndarray] | None = None) -> FutureLookup | None:
-        """A conditioned hierarchy's future-state lookup (data/future.py) in these demonstrations' observations,
-        or, without them, in the demonstration states the spec records (an adapted policy's bundle); None: the
-        hierarchy is not conditioned, or there are none."""
+    def lookup(
+        self, demos: list[np.ndarray] | None = None, states: list[np.ndarray] | None = None
+    ) -> FutureLookup | None:
+        """A conditioned hierarchy's future-state lookup (data/future.py) in these demonstrations' observations, or
+        in these `states` (the condition's dimensions of them), or, without either, in the states the spec records
+        (an adapted policy's bundle); None: the hierarchy is not conditioned, or there are none."""
         cond, dims = self.spec.get("conditioning"), self.normalizer.condition
         if not cond or dims is None:
             return None
@@ -97,10 +99,12 @@ class Bundle:
         window = int(cond.get("window", LOOKUP_WINDOW))
         if demos is not None:
             states = [np.asarray(obs, np.float32)[:, dims] for obs in demos]
-        elif cond.get("states"):
+        elif states is None and cond.get("states"):
             states = [np.asarray(s, np.float32) for s in cond["states"]]
-        else:
+        if not states:
             return None
+        if any(s.ndim != 2 or s.shape[1] != len(dims) or not np.isfinite(s).all() for s in states):
+            raise BundleError(f"the lookup's demonstration states must be finite [T, {len(dims)}] arrays")
         return FutureLookup(states, dims, int(cond["horizon"]), std, window)
 
 
@@ -308,6 +312,14 @@ def bundle_digest(path: str | Path) -> str:
         h.update(b"%s\0%d\0" % (name.encode(), len(data)))
         h.update(data)
     return h.hexdigest()
+
+
+def lookup_bytes(states: list[np.ndarray]) -> bytes:
+    """A lookup's demonstration states as safetensors bytes (`states.0`, `states.1`, ...): what the server keeps
+    beside an adapted version's weights."""
+    from safetensors.torch import save
+
+    return save({f"states.{i}": torch.from_numpy(np.ascontiguousarray(s, np.float32)) for i, s in enumerate(states)})
 
 
 def check_conditioning(spec: dict[str, Any], norm: Normalizer) -> None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import copy
 import datetime as dt
 import math
+import threading
 import time
 from pathlib import Path
 
@@ -44,6 +45,8 @@ class HierarchyPolicy:
         self.limits = bundle.limits
         self.condition = bundle.normalizer.condition
         self.lookup = lookup if lookup is not None else bundle.lookup()
+        self._episode = None  # the client's episode mark last seen (mark_episode)
+        self._lookup_lock = threading.Lock()  # one robot's acts moving its lookup one at a time
         given = input_limits(self.limits, bundle.normalizer)  # the observation's, and a condition's after them
         self._obs_low, self._obs_high = given.obs_low, given.obs_high
         self._low, self._high = self.limits.act_low, self.limits.act_high
@@ -140,7 +143,11 @@ class HierarchyPolicy:
         """The graph's input for one checked observation: itself, or [it, its condition] (the lookup moves on)."""
         if self.condition is None:
             return obs
-        cond = self.lookup.condition(obs) if self.lookup is not None else obs[self.condition]
+        if self.lookup is None:
+            cond = obs[self.condition]
+        else:
+            with self._lookup_lock:
+                cond = self.lookup.condition(obs)
         return np.concatenate([obs, cond]).astype(np.float32, copy=False)
 
     def _inputs(self, observations: np.ndarray) -> np.ndarray:
@@ -183,7 +190,16 @@ class HierarchyPolicy:
     def reset(self) -> None:
         """A new episode: a conditioned policy's lookup starts again from its demonstrations' first states."""
         if self.lookup is not None:
-            self.lookup.reset()
+            with self._lookup_lock:
+                self.lookup.reset()
+
+    def mark_episode(self, episode) -> None:
+        """An act's episode mark (the client's, docs/protocol.md; None: it sends none): where it changes from the
+        last one seen, a new episode starts (`reset`). A policy without a lookup keeps nothing to reset."""
+        if self.lookup is None or episode is None or episode == self._episode:
+            return
+        self._episode = episode
+        self.reset()
 
     def act_batch(self, obs) -> tuple[np.ndarray, np.ndarray]:
         """Many observations [N, obs_dim] -> (actions [N, act_dim], skills [N]); a conditioned policy reads them as
