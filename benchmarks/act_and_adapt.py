@@ -100,6 +100,7 @@ def measure(preset: str, norm: Normalizer, demos, states, calls: int, root: Path
         f"  act()            p50 {out['act_p50_us']:8.1f} us   p99 {out['act_p99_us']:8.1f} us   "
         f"({out['act_over_raw']:.2f}x its raw {policy.backend} forward, called in turn with it)"
     )
+    out |= conditioned_act(preset, norm, demos, states, calls, root, policy)
     rng = np.random.default_rng(0)
     defaults = bundle.spec["adaptation"]
     for length in (150, 500):
@@ -120,6 +121,24 @@ def measure(preset: str, norm: Normalizer, demos, states, calls: int, root: Path
                 f"{out[f'adapt_{length}{name}_s']:.3f} s"
                 f"  ({defaults['steps']} HI+LI steps, lr {defaults['lr']}, median of 3)"
             )
+    return out
+
+
+def conditioned_act(preset: str, norm: Normalizer, demos, states, calls: int, root: Path, plain) -> dict:
+    """act() of a hierarchy conditioned on the state 10 steps ahead (dmil train --future-horizon 10), adapted on a
+    500-step demonstration whose states it looks the condition up in at every step, in turn with the plain one's
+    act(): the goal is under 1 ms."""
+    cfg = make_config(preset, future_horizon=10)
+    bundle = load_bundle(initialised_bundle(root / f"{preset}-future", cfg, SAWYER_METAWORLD, norm))
+    demo = demo_of_length(demos, 500, np.random.default_rng(1))
+    policy = adapt(bundle, [demo], AdaptSettings(steps=1), backend=plain.backend)
+    pair = interleaved({"plain": plain.act, "conditioned": policy.act}, states, calls)
+    out = {"act_conditioned_p50_us": pair["conditioned"][0], "act_conditioned_p99_us": pair["conditioned"][1]}
+    print(
+        f"  act() conditioned on a 500-step demonstration (H=10, a window of {policy.lookup.window}): p50 "
+        f"{pair['conditioned'][0]:8.1f} us   p99 {pair['conditioned'][1]:8.1f} us   (plain, in turn: p50 "
+        f"{pair['plain'][0]:.1f} us; {pair['conditioned'][0] / pair['plain'][0]:.2f}x)"
+    )
     return out
 
 
@@ -155,6 +174,8 @@ def main() -> None:
         **{f"adapt_150_generate{n}_s": cpu[f"adapt_150_generate{n}_s"] for n in args.generate},
         "act_over_fastest": cpu["act_p50_us"] / cpu["fastest_backend_p50_us"],
         "act_over_raw": cpu["act_over_raw"],
+        "act_conditioned_p50_us": cpu["act_conditioned_p50_us"],
+        "act_conditioned_p99_us": cpu["act_conditioned_p99_us"],
         "paper": {
             k: paper[k]
             for k in ("act_p50_us", "act_p99_us", "fastest_backend_p50_us", "backend", "adapt_150_s", "adapt_500_s")

@@ -16,6 +16,7 @@ disagree between spec and weights, NaN weights, anything that would need pickle.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -248,11 +249,13 @@ def initialised_bundle(
     they measure the plumbing, not a policy's skill. The provenance says so."""
     obs_dim, act_dim = emb.obs_dim, len(emb.act_names)
     torch.manual_seed(seed)
-    model = Hierarchy(obs_dim, act_dim, cfg.num_skills, cfg.hidden_sizes, cfg.hidden_sizes)
     norm = norm or Normalizer(
         np.zeros(obs_dim, np.float32), np.ones(obs_dim, np.float32),
         np.zeros(act_dim, np.float32), np.ones(act_dim, np.float32),
     )  # fmt: skip
+    if cfg.future_horizon and norm.condition is None:  # conditioned on the whole future state
+        norm = dataclasses.replace(norm, condition=np.arange(obs_dim))
+    model = Hierarchy(norm.in_dim, act_dim, cfg.num_skills, cfg.hidden_sizes, cfg.hidden_sizes)
     obs_bounds = ([-obs_bound] * obs_dim, [obs_bound] * obs_dim)
     act_bounds = ([-1.0] * act_dim, [1.0] * act_dim)
     spec = build_spec(
