@@ -7,7 +7,7 @@
 #   ml10_differences ml10_differences_seed1 validate_ml10 validate_ml10_reference validate_ml10_differences
 #   differences differences_seed1 validate_differences validate_differences_seed1
 #   ml10_steps6000 ml10_steps6000_seed1 validate_ml10_steps6000 validate_ml10_steps6000_seed1
-#   baseline_schedules near_far generate8 generate_counts
+#   baseline_schedules near_far generate8 generate_counts final_generate (COUNT=N)
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1
@@ -151,6 +151,20 @@ generate_counts() {
     [ "$count" = 8 ] || POLICY=$seed0 near_far_eval "ml45-dev-reference-generate$count" --adapt-generate "$count"
   done
   .venv/bin/python experiments/one-demo/near_far.py experiments/one-demo/results/near-far/ml45-dev-reference-seed1-draw*.json
+}
+# The final runs with the count the rule chose (COUNT=N): the shipped ML45 and ML10 bundles, no retraining, each
+# demonstration adapted on with N generated from it; evaluated as their committed results were (draw 0 on the
+# meta-train and meta-test tasks, docs/results/<suite>-dmil.json; draw 1 on the meta-test tasks, docs/results/draws/).
+final_generate() {
+  local count=${COUNT:?COUNT=N: the count of generated demonstrations the rule chose}
+  mkdir -p docs/results/generate
+  for suite in ML45 ML10; do
+    local name=${suite,,}-dmil-generate$count
+    [ -f "docs/results/generate/$name-draw0.json" ] || $DMIL evaluate "bundles/metaworld-${suite,,}" --data "data/$suite" \
+      --out "docs/results/generate/$name-draw0.json" --workers 1 --splits train test --draw 0 --adapt-generate "$count"
+    [ -f "docs/results/generate/$name-draw1.json" ] || $DMIL evaluate "bundles/metaworld-${suite,,}" --data "data/$suite" \
+      --out "docs/results/generate/$name-draw1.json" --workers 1 --splits test --draw 1 --adapt-generate "$count"
+  done
 }
 
 for section in "$@"; do "$section"; done
