@@ -274,3 +274,37 @@ def test_adaptation_adds_the_generated_demonstrations_and_reports_them(tmp_path)
     with pytest.raises(InputError) as refused:
         adapt(frameless, [flat], AdaptSettings(steps=1, generate=2), backend="numpy")
     assert refused.value.code == "generation_unavailable"
+
+
+def test_meta_training_inner_batches_draw_from_demonstrations_generated_from_theirs(tmp_path) -> None:
+    """--inner-generate: tau1 and tau2 draw windows from the inner demonstration and those generated from it (which
+    start at other positions); tau3 and tau4 only from the task's other demonstrations; a resumed run draws the same."""
+    from dmil_deploy.algo.config import make_config
+    from dmil_deploy.data.demos import Demo
+    from dmil_deploy.train.trainer import Trainer
+
+    demos = {"pick": [Demo(*pick_place_demo(seed)) for seed in range(3)]}
+    extra = {"embodiment": SAWYER_METAWORLD.key, "embodiment_definition": SAWYER_METAWORLD.to_file_dict()}
+    cfg = make_config("synthetic", steps=2, window=20, tasks_per_step=1, trajs_per_batch=16, inner_demos=1,
+                      inner_generate=4, checkpoint_every=1)  # fmt: skip
+    trainer = Trainer(cfg, demos, out_dir=tmp_path / "run", extra=extra, progress=False)
+    norm = trainer.norm
+    (batches,) = trainer.sampler.meta_batch(1, 16, 20, inner_demos=1)
+    real = np.concatenate([norm.norm_obs(d.observations) for d in demos["pick"]])
+
+    def unseen(batch) -> int:  # windows with a state no real demonstration has
+        rows = batch.obs.reshape(-1, batch.obs.shape[-1]).numpy()[batch.mask.reshape(-1).numpy() > 0]
+        return sum(not np.isclose(real, row, atol=1e-5).all(1).any() for row in rows)
+
+    assert unseen(batches.tau1) > 0 and unseen(batches.tau2) > 0  # generated windows in the inner batches
+    assert unseen(batches.tau3) == 0 and unseen(batches.tau4) == 0  # the outer ones are real demonstrations
+    straight = Trainer(cfg, demos, out_dir=tmp_path / "straight", extra=extra, progress=False).train().state_dict()
+    Trainer(cfg, demos, out_dir=tmp_path / "stopped", extra=extra, progress=False).train(steps=1)
+    resumed = Trainer(cfg, demos, out_dir=tmp_path / "stopped", extra=extra, progress=False).train().state_dict()
+    assert all(np.array_equal(resumed[k].numpy(), straight[k].numpy()) for k in straight)
+    with pytest.raises(ValueError, match="needs inner_demos"):
+        make_config("synthetic", inner_generate=4)
+    bare = {"embodiment": POINT_MASS.key, "embodiment_definition": POINT_MASS.to_file_dict()}
+    points = {"a": [Demo(np.zeros((5, 2)), np.zeros((5, 2))) for _ in range(3)]}
+    with pytest.raises(ValueError, match="--inner-generate: embodiment point-mass"):
+        Trainer(make_config("synthetic", inner_demos=1, inner_generate=2), points, extra=bare, progress=False)

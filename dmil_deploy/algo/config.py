@@ -90,6 +90,11 @@ class TrainConfig:
         0, "demonstrations of a task that tau1 and tau2 (the inner loop) draw from, as the test adapts on k; tau3 and "
         "tau4 then draw from its other ones (0: every batch from any demonstration)",
     )  # fmt: skip
+    inner_generate: int = _f(
+        0, "demonstrations generated from each of tau1 and tau2's k demonstrations at new object and goal positions "
+        "(as adaptation's settings.generate makes them), which those batches then also draw from: meta-trained the "
+        "way a test that generates adapts; needs --inner-demos k and an embodiment that declares frames (0: off)",
+    )  # fmt: skip
     obs_differences: list[str] = option(
         factory=list, help="differences of observation slots the networks also see, PLUS-MINUS by slot name (e.g. "
         "obj1_pos-hand_pos goal_pos-hand_pos obj1_pos-goal_pos: the object and goal relative to the hand), computed "
@@ -151,6 +156,10 @@ class TrainConfig:
             raise ValueError(f"inner_demos must be 0 (any demonstration) or a number of them, not {self.inner_demos}")
         if self.future_horizon < 0 or (self.future_slots and not self.future_horizon):
             raise ValueError("future_horizon must be a number of steps from 1 (0: off), and future_slots needs it")
+        if self.inner_generate < 0 or (self.inner_generate and not self.inner_demos):
+            raise ValueError("inner_generate needs inner_demos: the demonstrations of tau1 and tau2 it generates from")
+        if self.inner_generate and (self.randomize_untouched or self.future_horizon):
+            raise ValueError("inner_generate cannot be combined with randomize_untouched or future_horizon yet")
         if self.future_horizon and self.randomize_untouched:
             raise ValueError("future_horizon and randomize_untouched cannot be combined yet: give one of them")
 

@@ -12,6 +12,13 @@ from dmil_deploy.algo.batch import Batch, TaskBatches
 from dmil_deploy.settings import InputError
 
 
+class InnerGenerator(Protocol):
+    """Demonstrations generated from one (observations, actions) with a seed: meta-training's inner batches draw
+    from them too (the trainer makes it from deploy/generate.py)."""
+
+    def __call__(self, obs: np.ndarray, actions: np.ndarray, seed: int) -> list[tuple[np.ndarray, np.ndarray]]: ...
+
+
 class ObjectRandomizer(Protocol):
     """What the sampler asks of a randomisation of untouched objects (data/untouched.py's UntouchedObjects)."""
 
@@ -186,10 +193,16 @@ class TaskSampler:
     """
 
     def __init__(
-        self, tasks: dict[str, list[Demo]], norm: Normalizer, seed: int = 0, untouched: ObjectRandomizer | None = None
+        self,
+        tasks: dict[str, list[Demo]],
+        norm: Normalizer,
+        seed: int = 0,
+        untouched: ObjectRandomizer | None = None,
+        inner_generate: InnerGenerator | None = None,
     ) -> None:
         """untouched: each segment's readings of the objects its demonstration does not move are randomised
-        (data/untouched.py); the demonstrations are then kept as they are and normalised segment by segment."""
+        (data/untouched.py); the demonstrations are then kept as they are and normalised segment by segment.
+        inner_generate: with inner_demos, tau1 and tau2 also draw from demonstrations generated from theirs."""
         if not tasks:
             raise ValueError("no tasks to train on")
         empty = [name for name, demos in tasks.items() if not demos]
@@ -197,7 +210,8 @@ class TaskSampler:
             raise ValueError(f"tasks without demonstrations: {empty}")
         self.names = sorted(tasks)
         self.norm = norm
-        self.untouched = untouched
+        self.untouched, self.inner_generate = untouched, inner_generate
+        self._raw = {n: [(d.observations, d.actions) for d in tasks[n]] for n in self.names} if inner_generate else {}
         keep = (lambda obs: obs) if untouched else norm.norm_obs
         self._data = {n: [(keep(d.observations), norm.norm_act(d.actions)) for d in tasks[n]] for n in self.names}
         still = untouched.untouched if untouched else lambda obs: None
@@ -206,10 +220,16 @@ class TaskSampler:
         self.obs_dim, self.act_dim = norm.in_dim, first[1].shape[1]
         self.rng = np.random.default_rng(seed)
 
-    def segments(self, task: str, count: int, window: int, among: np.ndarray | None = None) -> Batch:
-        """`count` windows, each from a random demonstration of the task (of those at indices `among`, if given)."""
+    def segments(
+        self, task: str, count: int, window: int, among: np.ndarray | None = None, extra: list | None = None
+    ) -> Batch:
+        """`count` windows, each from a random demonstration of the task (of those at indices `among`, if given;
+        and of `extra`, normalised (observations, actions) pairs, if given)."""
         demos = self._data[task]
         if among is None:
+            picks = self.rng.integers(len(demos), size=count)
+        elif extra:
+            demos = [*(demos[i] for i in among), *extra]
             picks = self.rng.integers(len(demos), size=count)
         else:
             picks = among[self.rng.integers(len(among), size=count)]
@@ -236,7 +256,18 @@ class TaskSampler:
             raise ValueError(f"task {task!r} has {n} demonstrations; inner_demos={k} needs at least {k + 1}")
         order = self.rng.permutation(n)
         inner, outer = order[:k], order[k:]
-        return TaskBatches(*(self.segments(task, trajs, window, part) for part in (inner, inner, outer, outer)))
+        made = self._generated(task, inner) if self.inner_generate else None
+        return TaskBatches(
+            *(self.segments(task, trajs, window, part, made if part is inner else None)
+              for part in (inner, inner, outer, outer))
+        )  # fmt: skip
+
+    def _generated(self, task: str, inner: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Demonstrations generated from each of the inner ones, normalised (their targets from this sampler's
+        generator, so a resumed run generates what the interrupted one would have)."""
+        seed = int(self.rng.integers(2**31))
+        made = [pair for i, j in enumerate(inner) for pair in self.inner_generate(*self._raw[task][j], seed + i)]
+        return [(self.norm.norm_obs(obs), self.norm.norm_act(act)) for obs, act in made]
 
     def get_state(self) -> dict:
         return self.rng.bit_generator.state

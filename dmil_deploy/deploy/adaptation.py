@@ -274,8 +274,7 @@ def generated_demos(bundle: Bundle, demos: list[Demo], count: int, seed: int) ->
     low, high = (np.asarray(bundle.spec["obs_bounds"][k], np.float64) for k in ("low", "high"))
     made, records = [], []
     for i, demo in enumerate(demos):
-        targets = gen.sample_targets(demo.observations, layout, low, high, count, seed=seed * 1000 + i)
-        pairs, record = gen.generate_many(demo.observations, demo.actions, targets, layout)
+        pairs, record = gen.generate_around(demo.observations, demo.actions, layout, low, high, count, seed * 1000 + i)
         made += [Demo(obs, act, {"generated_from": i}) for obs, act in pairs]
         records.append(record.to_dict())
     return made, records

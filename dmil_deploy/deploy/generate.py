@@ -257,3 +257,11 @@ def sample_targets(
         dims = layout.positions
         out.append(Target({k: np.clip(start[k] + m, low[dims[k]], high[dims[k]]) for k, m in moves.items()}))
     return out
+
+
+def generate_around(
+    obs: np.ndarray, actions: np.ndarray, layout: Layout, low: np.ndarray, high: np.ndarray, count: int, seed: int
+) -> tuple[list[tuple[np.ndarray, np.ndarray]], GenerationRecord]:
+    """`count` demonstrations from one, at targets drawn from `seed` around its own positions within [low, high]
+    (the training range of the slots): what adaptation adds to its batch, and meta-training to its inner batches."""
+    return generate_many(obs, actions, sample_targets(obs, layout, low, high, count, seed=seed), layout)

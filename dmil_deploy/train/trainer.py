@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import random
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -96,7 +97,8 @@ class Trainer:
         self.model.to(self.device)
         if condition is not None:  # each observation with its demonstration's own future state appended
             tasks = {name: conditioned(demos, cfg.future_horizon, condition) for name, demos in tasks.items()}
-        self.sampler = TaskSampler(tasks, self.norm, seed=cfg.seed, untouched=untouched)
+        generator = inner_generator(cfg, self.extra, self.obs_bounds)
+        self.sampler = TaskSampler(tasks, self.norm, seed=cfg.seed, untouched=untouched, inner_generate=generator)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.outer_lr)
         if resume:
             load_optimizer_state(self.out_dir, self.optimizer)
@@ -222,6 +224,24 @@ def untouched_objects(cfg: TrainConfig, extra: dict, demos: list[Demo]) -> Untou
         raise ValueError("--randomize-untouched needs the scene's objects, but the data names no embodiment "
                          "(--embodiment)")  # fmt: skip
     return UntouchedObjects.fit(emb, demos)
+
+
+def inner_generator(cfg: TrainConfig, extra: dict, obs_bounds) -> Callable | None:
+    """What makes `cfg.inner_generate` demonstrations from one of an inner batch's, as adaptation's
+    settings.generate does (targets within the training range `obs_bounds`); None: not asked for."""
+    if not cfg.inner_generate:
+        return None
+    from dmil_deploy.deploy import generate as gen
+
+    emb = recorded_embodiment(extra)
+    if emb is None:
+        raise ValueError("--inner-generate needs the robot's frames, but the data names no embodiment (--embodiment)")
+    try:
+        layout = gen.layout_of(emb)
+    except gen.GenerationUnavailable as err:
+        raise ValueError(f"--inner-generate: {err}") from None
+    low, high = (np.asarray(b, np.float64) for b in obs_bounds)
+    return lambda obs, act, seed: gen.generate_around(obs, act, layout, low, high, cfg.inner_generate, seed)[0]
 
 
 def future_dims(cfg: TrainConfig, extra: dict, obs_dim: int) -> np.ndarray | None:

@@ -8,6 +8,7 @@
 #   differences differences_seed1 validate_differences validate_differences_seed1
 #   ml10_steps6000 ml10_steps6000_seed1 validate_ml10_steps6000 validate_ml10_steps6000_seed1
 #   baseline_schedules near_far generate8 generate_counts final_generate (COUNT=N)
+#   inner_generate inner_generate_seed1 validate_inner_generate
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1
@@ -152,6 +153,18 @@ generate_counts() {
   done
   .venv/bin/python experiments/one-demo/near_far.py experiments/one-demo/results/near-far/ml45-dev-reference-seed1-draw*.json
 }
+# Meta-trained as a test that generates adapts (issue item 2): tau1 and tau2 from one demonstration and 8 generated
+# from it (--inner-demos 1 --inner-generate 8), tau3 and tau4 from the task's other demonstrations; validated with 8
+# generated at adaptation, beside the references' rows of generate_counts. Not run yet (two 5000-step trainings,
+# about 30% slower a step than the reference's: 20 steps took 8 s against 6 s here).
+inner_generate() { dev_run ml45-dev-inner-generate8 --inner-demos 1 --inner-generate 8; }
+inner_generate_seed1() { dev_run ml45-dev-inner-generate8-seed1 --inner-demos 1 --inner-generate 8 --seed 1; }
+validate_inner_generate() {
+  for run in ml45-dev-inner-generate8 ml45-dev-inner-generate8-seed1; do
+    POLICY=runs/one-demo/$run near_far_eval "$run-generate8" --adapt-generate 8
+  done
+}
+
 # The final runs with the count the rule chose (COUNT=N): the shipped ML45 and ML10 bundles, no retraining, each
 # demonstration adapted on with N generated from it; evaluated as their committed results were (draw 0 on the
 # meta-train and meta-test tasks, docs/results/<suite>-dmil.json; draw 1 on the meta-test tasks, docs/results/draws/).
