@@ -165,18 +165,21 @@ validate_inner_generate() {
   done
 }
 
-# The final runs with the count the rule chose (COUNT=N): the shipped ML45 and ML10 bundles, no retraining, each
-# demonstration adapted on with N generated from it; evaluated as their committed results were (draw 0 on the
-# meta-train and meta-test tasks, docs/results/<suite>-dmil.json; draw 1 on the meta-test tasks, docs/results/draws/).
+# The final runs with the count the rule chose (COUNT=N): the shipped ML45 and ML10 bundles, no retraining, on their
+# meta-test tasks, both draws, each demonstration adapted on with N generated from it, and without them again beside
+# it (the same code and episodes as the committed results: a check that they are the runs the docs report).
 final_generate() {
-  local count=${COUNT:?COUNT=N: the count of generated demonstrations the rule chose}
-  mkdir -p docs/results/generate
+  local count=${COUNT:?COUNT=N: the count of generated demonstrations the rule chose} out=docs/results/generate
+  mkdir -p "$out"
   for suite in ML45 ML10; do
-    local name=${suite,,}-dmil-generate$count
-    [ -f "docs/results/generate/$name-draw0.json" ] || $DMIL evaluate "bundles/metaworld-${suite,,}" --data "data/$suite" \
-      --out "docs/results/generate/$name-draw0.json" --workers 1 --splits train test --draw 0 --adapt-generate "$count"
-    [ -f "docs/results/generate/$name-draw1.json" ] || $DMIL evaluate "bundles/metaworld-${suite,,}" --data "data/$suite" \
-      --out "docs/results/generate/$name-draw1.json" --workers 1 --splits test --draw 1 --adapt-generate "$count"
+    for draw in 0 1; do
+      local name=${suite,,}-dmil
+      [ -f "$out/$name-draw$draw.json" ] || $DMIL evaluate "bundles/metaworld-${suite,,}" --data "data/$suite" \
+        --out "$out/$name-draw$draw.json" --workers 1 --splits test --draw "$draw"
+      [ -f "$out/$name-generate$count-draw$draw.json" ] || $DMIL evaluate "bundles/metaworld-${suite,,}" \
+        --data "data/$suite" --out "$out/$name-generate$count-draw$draw.json" --workers 1 --splits test \
+        --draw "$draw" --adapt-generate "$count"
+    done
   done
 }
 
