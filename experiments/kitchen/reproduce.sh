@@ -17,6 +17,7 @@
 #   bundle     the shipped bundles/kitchen: DMIL at K=4 on all 36 orders, and its run on the three unseen orders
 #   final      the four splits' DMIL runs at the test-time schedule chosen on the validation splits, both draws
 #   final_baselines  the baselines at that schedule, both draws (retrained where missing)
+#   train_untouched, final_untouched  DMIL with --randomize-untouched on the four splits, then evaluated as `final`
 #   bundle_schedule  the shipped bundle at the schedule chosen on Kitchen-Val-Orders, on the three unseen orders
 #   sim        dmil-sim kitchen through the server with the shipped bundle on the three unseen orders
 # Two sections (or one section on two SPLITS) run side by side fill the 2 cores (each training uses one thread): `dmil` beside `baselines`;
@@ -112,6 +113,17 @@ final() {
   for split in "${SPLITS[@]}"; do
     train "$split" dmil --num-skills 4  # resumes; a finished run is kept
     evaluate_final "$split" dmil
+  done
+}
+# The candidate chosen on the validation splits if it is (experiments/kitchen-validation/README.md, "Future-state
+# conditioning and objects the policy learns to ignore"): DMIL with --randomize-untouched on the four test splits,
+# then evaluated once at the chosen schedule, both draws (train_untouched can run before the choice: it chooses
+# nothing).
+train_untouched() { for split in "${SPLITS[@]}"; do train "$split" dmil-untouched --num-skills 4 --randomize-untouched; done; }
+final_untouched() {
+  for split in "${SPLITS[@]}"; do
+    train "$split" dmil-untouched --num-skills 4 --randomize-untouched  # resumes; a finished run is kept
+    evaluate_final "$split" dmil-untouched
   done
 }
 # The baselines at DMIL's chosen schedule (no sweep of their own on Kitchen: the same schedule for every method, as
