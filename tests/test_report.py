@@ -39,3 +39,18 @@ def test_dmil_report_means_only_on_the_command_line(tmp_path, capsys) -> None:
     assert main(["report", "--means-only", str(folder)]) == 0
     printed = capsys.readouterr().out
     assert "mean over demo draws 0, 1" in printed and "(demo draw 1)" not in printed and "| DMIL |" not in printed
+
+
+def test_a_row_names_the_training_options_beyond_the_recipe() -> None:
+    """Two runs that differ only in an option (here --randomize-untouched) get two labels, not one."""
+    import json
+    from pathlib import Path
+
+    from dmil_deploy.eval.report.labels import method_name
+
+    final = Path(__file__).parent.parent / "docs" / "results" / "kitchen" / "final"
+    plain, randomised = (json.loads((final / f"Kitchen-TopBurner-{m}-draw0.json").read_text())
+                         for m in ("dmil", "dmil-untouched"))  # fmt: skip
+    assert "untouched randomised" in method_name(randomised) and "untouched" not in method_name(plain)
+    cfg = dict(plain["train_config"], future_horizon=10, inner_demos=1, inner_generate=8)
+    assert "1 inner demo(s), 8 generated inner, future H=10" in method_name(dict(plain, train_config=cfg))

@@ -27,6 +27,7 @@ def method_name(result: dict, schedule: bool = False) -> str:
         extras.append(f"K={cfg['num_skills']}")
     if cfg["continuity"] == 0 and not one_skill:
         extras.append("no continuity")
+    extras += training_options(cfg)
     if cfg.get("seed", 0) != 0:
         extras.append(f"training seed {cfg['seed']}")
     if ev.get("draw", 0) != 0:
@@ -39,6 +40,16 @@ def method_name(result: dict, schedule: bool = False) -> str:
         extras.append({"both": "test-time HI+LI", "high": "test-time HI only", "low": "test-time LI only"}[
             overrides["levels"]])  # fmt: skip
     return name + (f" ({', '.join(extras)})" if extras else "")
+
+
+def training_options(cfg: dict) -> list[str]:
+    """The options beyond the paper's recipe a training config turned on (configs written before them have none)."""
+    out = [f"{cfg['inner_demos']} inner demo(s)"] if cfg.get("inner_demos") else []
+    out += [f"{cfg['inner_generate']} generated inner"] if cfg.get("inner_generate") else []
+    out += ["untouched randomised"] if cfg.get("randomize_untouched") else []
+    out += [f"future H={cfg['future_horizon']}"] if cfg.get("future_horizon") else []
+    out += [f"differences {' '.join(cfg['obs_differences'])}"] if cfg.get("obs_differences") else []
+    return out
 
 
 def adapt_overrides(config: dict) -> dict:
