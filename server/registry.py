@@ -31,7 +31,7 @@ from typing import Any
 from safetensors import SafetensorError
 from safetensors.torch import load_file
 
-from dmil_deploy.deploy.bundle import Bundle, BundleError, bundle_from_parts, lookup_bytes
+from dmil_deploy.deploy.bundle import Bundle, BundleError, bundle_from_parts, lookup_bytes, lookup_states
 from dmil_deploy.deploy.hierarchy_policy import HierarchyPolicy, meta_trained_policy
 from dmil_deploy.files import atomic_write
 from dmil_deploy.protocol import new_reply_key
@@ -316,8 +316,7 @@ class Registry:
         path = self._inside(self._dir(robot_id) / f"v{version}.lookup.safetensors")
         if not path.is_file():
             raise StateError(f"the demonstration states of version {version} ({path.name}) are missing")
-        tensors = load_file(str(path))
-        return bundle.lookup(states=[tensors[f"states.{i}"].numpy() for i in range(len(tensors))])
+        return bundle.lookup(states=lookup_states(path))
 
     def _inside(self, path: Path) -> Path:
         resolved = path.resolve()

@@ -104,7 +104,7 @@ class Bundle:
             states = [np.asarray(s, np.float32) for s in cond["states"]]
         if not states:
             return None
-        if any(s.ndim != 2 or s.shape[1] != len(dims) or not np.isfinite(s).all() for s in states):
+        if bad_states(states, len(dims)) is not None:
             raise BundleError(f"the lookup's demonstration states must be finite [T, {len(dims)}] arrays")
         return FutureLookup(states, dims, int(cond["horizon"]), std, window)
 
@@ -317,12 +317,27 @@ def bundle_digest(path: str | Path) -> str:
     return h.hexdigest()
 
 
+def bad_states(states: list, width: int) -> int | None:
+    """The index of the first of a lookup's demonstration states that is not a finite [T >= 1, width] array."""
+    for i, one in enumerate(states):
+        shape = np.shape(one)
+        if len(shape) != 2 or shape[0] < 1 or shape[1] != width or not np.isfinite(one).all():
+            return i
+    return None
+
+
 def lookup_bytes(states: list[np.ndarray]) -> bytes:
     """A lookup's demonstration states as safetensors bytes (`states.0`, `states.1`, ...): what the server keeps
-    beside an adapted version's weights."""
+    beside an adapted version's weights (`lookup_states` reads them back)."""
     from safetensors.torch import save
 
     return save({f"states.{i}": torch.from_numpy(np.ascontiguousarray(s, np.float32)) for i, s in enumerate(states)})
+
+
+def lookup_states(path: str | Path) -> list[np.ndarray]:
+    """The demonstration states `lookup_bytes` wrote to `path`, in order."""
+    tensors = load_file(str(path))
+    return [tensors[f"states.{i}"].numpy() for i in range(len(tensors))]
 
 
 def check_conditioning(spec: dict[str, Any], norm: Normalizer) -> None:
@@ -338,10 +353,9 @@ def check_conditioning(spec: dict[str, Any], norm: Normalizer) -> None:
         raise BundleError("spec.json: conditioning.horizon and conditioning.window must be whole numbers from 1")
     if len(dims) == 0 or dims.min() < 0 or dims.max() >= obs_dim:
         raise BundleError(f"spec.json: the normalisation's condition must be observation dimensions in [0, {obs_dim})")
-    for i, states in enumerate(cond.get("states") or []):
-        shape = np.shape(states)
-        if len(shape) != 2 or shape[0] < 1 or shape[1] != len(dims) or not np.isfinite(states).all():
-            raise BundleError(f"spec.json: conditioning.states[{i}] must be finite [T, {len(dims)}] states")
+    bad = bad_states(cond.get("states") or [], len(dims))
+    if bad is not None:
+        raise BundleError(f"spec.json: conditioning.states[{bad}] must be finite [T, {len(dims)}] states")
 
 
 def load_bundle(path: str | Path) -> Bundle:

@@ -20,7 +20,7 @@ from dmil_deploy.algo.networks import Hierarchy
 from dmil_deploy.data.demos import Demo, Normalizer, TaskSampler
 from dmil_deploy.data.future import conditioned
 from dmil_deploy.data.untouched import UntouchedObjects
-from dmil_deploy.embodiments import recorded_embodiment
+from dmil_deploy.embodiments import Embodiment, recorded_embodiment
 from dmil_deploy.train.checkpoint import (
     Checkpoint,
     bounds_from_data,
@@ -215,15 +215,19 @@ def least_obs_std(extra: dict, obs_dim: int, act_dim: int) -> np.ndarray | None:
     return emb.min_obs_std()
 
 
+def embodiment_needed(extra: dict, needs: str) -> Embodiment:
+    """The embodiment the data was recorded for, which an option needs (`needs` says what for): ValueError without."""
+    emb = recorded_embodiment(extra)
+    if emb is None:
+        raise ValueError(f"{needs}, but the data names no embodiment (--embodiment)")
+    return emb
+
+
 def untouched_objects(cfg: TrainConfig, extra: dict, demos: list[Demo]) -> UntouchedObjects | None:
     """The randomisation of untouched objects `cfg.randomize_untouched` asks for (None: not asked for)."""
     if not cfg.randomize_untouched:
         return None
-    emb = recorded_embodiment(extra)
-    if emb is None:
-        raise ValueError("--randomize-untouched needs the scene's objects, but the data names no embodiment "
-                         "(--embodiment)")  # fmt: skip
-    return UntouchedObjects.fit(emb, demos)
+    return UntouchedObjects.fit(embodiment_needed(extra, "--randomize-untouched needs the scene's objects"), demos)
 
 
 def inner_generator(cfg: TrainConfig, extra: dict, obs_bounds) -> Callable | None:
@@ -233,11 +237,8 @@ def inner_generator(cfg: TrainConfig, extra: dict, obs_bounds) -> Callable | Non
         return None
     from dmil_deploy.deploy import generate as gen
 
-    emb = recorded_embodiment(extra)
-    if emb is None:
-        raise ValueError("--inner-generate needs the robot's frames, but the data names no embodiment (--embodiment)")
     try:
-        layout = gen.layout_of(emb)
+        layout = gen.layout_of(embodiment_needed(extra, "--inner-generate needs the robot's frames"))
     except gen.GenerationUnavailable as err:
         raise ValueError(f"--inner-generate: {err}") from None
     low, high = (np.asarray(b, np.float64) for b in obs_bounds)
@@ -250,9 +251,7 @@ def future_dims(cfg: TrainConfig, extra: dict, obs_dim: int) -> np.ndarray | Non
         return None
     if not cfg.future_slots:
         return np.arange(obs_dim)
-    emb = recorded_embodiment(extra)
-    if emb is None:
-        raise ValueError("--future-slots names observation slots, but the data names no embodiment (--embodiment)")
+    emb = embodiment_needed(extra, "--future-slots names observation slots")
     unknown = sorted(set(cfg.future_slots) - set(emb.slices))
     if unknown:
         raise ValueError(f"--future-slots: {emb.key} has no slots {unknown} (its slots: {', '.join(emb.slices)})")
@@ -263,10 +262,7 @@ def obs_features(cfg: TrainConfig, extra: dict) -> np.ndarray | None:
     """The slot differences `cfg.obs_differences` names, as rows over the observation (None: none asked for)."""
     if not cfg.obs_differences:
         return None
-    emb = recorded_embodiment(extra)
-    if emb is None:
-        raise ValueError("--obs-differences names observation slots, but the data names no embodiment (--embodiment)")
-    return emb.difference_matrix(cfg.obs_differences)
+    return embodiment_needed(extra, "--obs-differences names observation slots").difference_matrix(cfg.obs_differences)
 
 
 def check_resumable(out_dir: Path, ckpt: Checkpoint, demos: list[Demo], extra: dict) -> None:
