@@ -16,6 +16,14 @@ from dmil_deploy.options import option
 BACKENDS = ("numpy", "onnxruntime", "torch")  # how an adapted policy computes actions (a server setting)
 # AdaptSettings.levels -> (adapt the high level, adapt the sub-skills); None: the variant's, as the spec records.
 ADAPT_LEVELS = {"both": (True, True), "high": (True, False), "low": (False, True)}
+# How a hierarchy conditioned on a future state (data/future.py) picks, of the demonstrations it adapted on, the one
+# its condition is looked up in (with one demonstration they are the same). The spec's conditioning.select is the
+# bundle's default; older bundles, which do not record it, look up by step.
+LOOKUP_SELECT = {
+    "step": "the demonstration whose state is nearest at this step",
+    "episode": "the demonstration whose states have been nearest over the episode so far (the sum of the distances)",
+}
+DEFAULT_LOOKUP = "step"
 
 
 class InputError(ValueError):
@@ -53,6 +61,12 @@ class AdaptSettings:
         "batch (deploy/generate.py; an embodiment that declares its frames; default 0: none)"
     )
 
+    lookup: str | None = _f(
+        "a future-conditioned bundle: which demonstration the condition is looked up in, 'step' (the nearest at "
+        "each step) or 'episode' (the nearest over the episode so far); default: the bundle's",
+        choices=list(LOOKUP_SELECT),
+    )
+
     def check(self) -> AdaptSettings:
         """Raise InputError("bad_settings") on a value outside its bounds; returns self."""
         is_int = lambda v: isinstance(v, int | np.integer) and not isinstance(v, bool)  # noqa: E731
@@ -70,6 +84,8 @@ class AdaptSettings:
             raise InputError(
                 "bad_settings", f"generate must be an integer in [0, {self.MAX_GENERATE}] (got {self.generate!r})"
             )
+        if self.lookup is not None and self.lookup not in LOOKUP_SELECT:
+            raise InputError("bad_settings", f"lookup must be 'step' or 'episode' (got {self.lookup!r})")
         if self.clip_actions is not None and not isinstance(self.clip_actions, bool):
             raise InputError("bad_settings", f"clip_actions must be true or false (got {self.clip_actions!r})")
         return self

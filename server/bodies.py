@@ -225,6 +225,7 @@ class SettingsBody(Body):
     levels: Literal["both", "high", "low"] | None = None
     clip_actions: bool | None = None
     generate: int | None = None  # demonstrations generated from each one posted (embodiments declaring frames)
+    lookup: Literal["step", "episode"] | None = None  # a future-conditioned bundle: where its condition comes from
 
 
 class DemoBody(Body):
@@ -333,7 +334,7 @@ def adapt_settings(raw: Any) -> AdaptSettings:
     if isinstance(raw, str):
         raw = parse_json(raw.encode())
     if not isinstance(raw, dict | SettingsBody):
-        fields = "steps, lr, seed, levels, clip_actions, generate"
+        fields = ", ".join(SettingsBody.model_fields)
         raise bad("bad_settings", f"settings must be an object with optional {fields}")
     body = raw if isinstance(raw, SettingsBody) else validated(SettingsBody, raw, "bad_settings")
     try:

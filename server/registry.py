@@ -170,7 +170,7 @@ class Registry:
             self._alive(robot)
             version = max([h["version"] for h in robot.history], default=0) + 1
             if policy.lookup is not None:  # the demonstration states a conditioned policy looks its condition up in
-                states = lookup_bytes(policy.lookup.states)
+                states = lookup_bytes(policy.lookup)
                 where = self._dir(robot.robot_id) / f"v{version}.lookup.safetensors"
                 atomic_write(where, lambda p: p.write_bytes(states))
             atomic_write(self._dir(robot.robot_id) / f"v{version}.safetensors", lambda p: p.write_bytes(weights))
@@ -316,7 +316,8 @@ class Registry:
         path = self._inside(self._dir(robot_id) / f"v{version}.lookup.safetensors")
         if not path.is_file():
             raise StateError(f"the demonstration states of version {version} ({path.name}) are missing")
-        return bundle.lookup(states=lookup_states(path))
+        states, select = lookup_states(path)
+        return bundle.lookup(states=states, select=select)
 
     def _inside(self, path: Path) -> Path:
         resolved = path.resolve()

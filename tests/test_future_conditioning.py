@@ -18,10 +18,12 @@ from dmil_deploy.deploy.bundle import BundleError, load_bundle
 from dmil_deploy.deploy.graph import onnx_disagreement
 from dmil_deploy.deploy.hierarchy_policy import meta_trained_policy
 from dmil_deploy.envs import synthetic
+from dmil_deploy.settings import AdaptSettings, InputError
 from dmil_deploy.train.export import export_checkpoint
 from dmil_deploy.train.trainer import Trainer
 
 HORIZON = 5
+LOOKUPS = ("step", "episode")
 
 
 def test_the_normaliser_reads_the_condition_with_its_dimensions_statistics_and_folds_exactly() -> None:
@@ -70,6 +72,23 @@ def test_the_nearest_of_several_demonstrations_gives_the_condition() -> None:
     assert lookup.last == [19, 1] and lookup.condition(np.array([4.0, 0.0]))[0] == 19
 
 
+def test_the_episode_select_follows_the_demonstration_nearest_over_the_episode() -> None:
+    a = np.arange(20, dtype=np.float32)[:, None]
+    b = a + 0.6  # the same motion, a little further on at each step
+    step, episode = (FutureLookup([a, b], np.array([0]), 2, np.ones(1, np.float32), select=s) for s in LOOKUPS)
+    assert step.condition(np.array([0.0]))[0] == episode.condition(np.array([0.0]))[0] == 2  # a, nearest so far
+    # b is nearer at this step (0.1 against 0.5), a over the episode (0.5 against 0.7)
+    assert step.condition(np.array([1.5]))[0] == pytest.approx(3.6)
+    assert episode.condition(np.array([1.5]))[0] == 3
+    assert episode.condition(np.array([2.6]))[0] == pytest.approx(4.6)  # now b over the episode too (0.7 < 0.9)
+    episode.reset()
+    assert episode.travelled.tolist() == [0.0, 0.0] and episode.condition(np.array([0.0]))[0] == 2
+    with pytest.raises(ValueError, match="select must be one of"):
+        FutureLookup([a], np.array([0]), 2, np.ones(1, np.float32), select="nearest")
+    with pytest.raises(InputError, match="lookup must be 'step' or 'episode'"):
+        AdaptSettings(lookup="nearest").check()
+
+
 @pytest.fixture(scope="module")
 def conditioned_bundle(tmp_path_factory):
     root = tmp_path_factory.mktemp("future")
@@ -79,15 +98,15 @@ def conditioned_bundle(tmp_path_factory):
     return export_checkpoint(root / "run", root / "bundle")
 
 
-def a_demo() -> Demo:
-    return next(iter(synthetic.make_dataset(synthetic.test_tasks()[:1], 1, seed=5).values()))[0]
+def a_demo(seed: int = 5) -> Demo:
+    return next(iter(synthetic.make_dataset(synthetic.test_tasks()[:1], 1, seed=seed).values()))[0]
 
 
 def test_a_conditioned_bundle_records_its_horizon_and_its_graph_takes_the_condition(conditioned_bundle) -> None:
     import onnxruntime as ort
 
     bundle = load_bundle(conditioned_bundle)
-    assert bundle.spec["conditioning"] == {"horizon": HORIZON, "window": 20}
+    assert bundle.spec["conditioning"] == {"horizon": HORIZON, "window": 20, "select": "step"}
     assert bundle.normalizer.condition.tolist() == list(range(bundle.obs_dim))  # default: every slot
     session = ort.InferenceSession(str(conditioned_bundle / "hierarchy.onnx"), providers=["CPUExecutionProvider"])
     assert session.get_inputs()[0].shape == ["batch", 2 * bundle.obs_dim]
@@ -114,6 +133,7 @@ def test_every_backend_acts_alike_and_a_saved_adaptation_acts_the_same_when_load
     again = np.array([loaded.act(o)[0] for o in demo.observations])
     np.testing.assert_allclose(again, episodes["numpy"], atol=1e-6)
 
+    assert policy.report.lookup == "step" and loaded.lookup.select == "step"  # the spec's default
     unadapted = meta_trained_policy(bundle, "numpy")  # no demonstration: the condition is the state itself
     assert unadapted.lookup is None and np.isfinite(unadapted.act(demo.observations[0])[0]).all()
 
@@ -124,6 +144,7 @@ def test_a_spec_whose_conditioning_disagrees_with_its_normaliser_is_refused(cond
     for change, message in (
         (lambda s: s.pop("conditioning"), "come together or not at all"),
         (lambda s: s["conditioning"].update(horizon=0), "whole numbers from 1"),
+        (lambda s: s["conditioning"].update(select="nearest"), "conditioning.select must be one of"),
         (lambda s: s["conditioning"].update(states=[[[0.0]]]), r"conditioning.states\[0\] must be finite"),
     ):
         broken = tmp_path / f"broken{len(list(tmp_path.iterdir()))}"
@@ -138,8 +159,8 @@ def test_a_spec_whose_conditioning_disagrees_with_its_normaliser_is_refused(cond
 def test_the_options_are_checked_before_training(tmp_path) -> None:
     with pytest.raises(ValueError, match="future_slots needs it"):
         make_config("synthetic", future_slots=["state"])
-    with pytest.raises(ValueError, match="cannot be combined yet"):
-        make_config("synthetic", future_horizon=3, randomize_untouched=True)
+    with pytest.raises(ValueError, match="cannot be combined with randomize_untouched or future_horizon yet"):
+        make_config("synthetic", future_horizon=3, inner_demos=1, inner_generate=2)
     tasks = synthetic.make_dataset(synthetic.train_tasks(), 2, seed=0)
     extra = {"embodiment": "point-mass-synthetic/1"}
     cfg = synthetic.synthetic_config(steps=1, future_horizon=3, future_slots=["velocity"])
@@ -151,31 +172,40 @@ def test_the_options_are_checked_before_training(tmp_path) -> None:
 def test_the_server_serves_the_lookup_restarts_it_each_episode_and_keeps_it_across_a_restart(
     conditioned_bundle, tmp_path
 ) -> None:
-    """Through a real server and real Zenoh clients: the served actions are the adapted policy's, acting on the
-    demonstration's states as one episode; a second episode (the client's reset: a new episode mark) and a stop
+    """Through a real server and real Zenoh clients: the served actions are the adapted policy's (two
+    demonstrations, looked up by episode), acting on states between theirs as one episode; a second episode (the client's reset: a new episode mark) and a stop
     and resume each start the lookup over; a restarted server serves the version with the states it kept."""
     from server_harness import ServerProcess, post
 
     from dmil_deploy.client import ActClient, RemotePolicy, open_session
 
-    demo = a_demo()
-    local = adapt(load_bundle(conditioned_bundle), [demo], backend="torch")
-    local.reset()
-    want = np.array([local.act(o)[0] for o in demo.observations])
+    demo, other = a_demo(), a_demo(seed=6)
+    bundle = load_bundle(conditioned_bundle)
+    n = min(len(demo), len(other))
+    walk = 0.5 * (demo.observations[:n] + other.observations[:n])  # between the two: the selects part
+    served = {}
+    for select in LOOKUPS:
+        local = adapt(bundle, [demo, other], AdaptSettings(lookup=select), backend="torch")
+        local.reset()
+        served[select] = np.array([local.act(o)[0] for o in walk])
+    want = served["episode"]
+    assert not np.allclose(served["step"], want, atol=1e-3)  # so the restarted server shows which one it kept
 
     def episode(srv, key: str) -> np.ndarray:
         session = open_session([srv.zenoh_endpoint])
         try:
             policy = RemotePolicy(ActClient(session, "arm", timeout=2.0, reply_key=key))
             policy.reset()
-            return np.array([policy.act(o)[0].copy() for o in demo.observations])  # the client reuses its array
+            return np.array([policy.act(o)[0].copy() for o in walk])  # the client reuses its array
         finally:
             session.close()
 
     state = tmp_path / "state"
     srv = ServerProcess([str(conditioned_bundle)], state).wait_ready()
     try:
-        key = srv.client.adapt("arm", [demo])["reply_key"]
+        reply = srv.client.adapt("arm", [demo, other], settings={"lookup": "episode"})
+        assert reply["report"]["lookup"] == "episode"
+        key = reply["reply_key"]
         first = episode(srv, key)
         np.testing.assert_allclose(first, want, atol=1e-4)  # the lookup moved along the demonstration
         np.testing.assert_array_equal(episode(srv, key), first)  # a new mark: from the start again
@@ -183,10 +213,10 @@ def test_the_server_serves_the_lookup_restarts_it_each_episode_and_keeps_it_acro
         try:  # the same episode mark throughout, a stop and resume between two halves
             client = ActClient(session, "arm", timeout=2.0, reply_key=key)
             client.episode = "one"
-            half = [client.act(o).action.copy() for o in demo.observations[:10]]
+            half = [client.act(o).action.copy() for o in walk[:10]]
             assert post(srv, "/robots/arm/stop", b"", None)[0] == 200
             assert post(srv, "/robots/arm/resume", b"", None)[0] == 200
-            again = [client.act(o).action.copy() for o in demo.observations[:10]]
+            again = [client.act(o).action.copy() for o in walk[:10]]
             np.testing.assert_array_equal(np.array(again), np.array(half))
         finally:
             session.close()

@@ -12,6 +12,7 @@ from safetensors.torch import load_file
 
 from dmil_deploy.algo.config import make_config
 from dmil_deploy.data.demos import Demo, Normalizer, TaskSampler
+from dmil_deploy.data.future import conditioned
 from dmil_deploy.data.untouched import UntouchedObjects
 from dmil_deploy.embodiments import FRANKA_KITCHEN, EmbodimentFileError, embodiment_from_dict
 from dmil_deploy.train.trainer import Trainer
@@ -136,3 +137,30 @@ def test_randomising_needs_an_embodiment_that_declares_its_objects(tmp_path) -> 
     extra = {"embodiment": "test-table/1", "embodiment_definition": bare}
     with pytest.raises(ValueError, match="declares none"):
         Trainer(cfg, tasks, out_dir=tmp_path / "b", extra=extra, progress=False)
+
+
+def test_with_a_future_state_the_held_reading_is_the_objects_future_reading_too(tmp_path) -> None:
+    """`--randomize-untouched` with `--future-horizon`: the appended future state of an untouched object carries the
+    same one reading; a moved object's future, and the hand's, are as recorded; the two train together."""
+    tasks = tasks_of(np.random.default_rng(4))
+    demos = [d for ds in tasks.values() for d in ds]
+    condition = np.array([0, 2, 4])  # the hand's first dimension, the drawer, the lid's second
+    objects = UntouchedObjects.fit(TABLE, demos).with_condition(condition, 5)
+    sweep = conditioned(tasks["sweep"][:1], 3, condition)[0].observations
+    out = objects.randomize(sweep, [DRAWER, LID], np.random.default_rng(0))
+    np.testing.assert_array_equal(out[:, [5]], sweep[:, [5]])  # the hand's future as recorded
+    np.testing.assert_array_equal(out[:, 6], out[:, 2])  # the drawer's future: its held reading
+    np.testing.assert_array_equal(out[:, 7], out[:, 4])  # the lid's second dimension
+    assert out[0, 2] != sweep[0, 2]
+
+    cfg = make_config("synthetic", steps=2, window=20, tasks_per_step=2, randomize_untouched=True,
+                      future_horizon=3, future_slots=["objects"])  # fmt: skip
+    extra = {"embodiment": TABLE.key, "embodiment_definition": TABLE.to_file_dict()}
+    trainer = Trainer(cfg, tasks, out_dir=tmp_path / "both", extra=extra, progress=False)
+    trainer.train()
+    assert trainer.norm.condition.tolist() == [2, 3, 4]
+    still, opening = trainer.sampler.segments("sweep", 4, 20).obs, trainer.sampler.segments("open", 4, 20).obs
+    assert still.shape[-1] == 8  # the condition, normalised as its dimensions are: an object at rest reads alike
+    torch.testing.assert_close(still[..., 5:8], still[..., 2:5], rtol=0, atol=0)
+    assert not torch.equal(opening[..., 5], opening[..., 2])  # the drawer it opens: its own future
+    torch.testing.assert_close(opening[..., 6:8], opening[..., 3:5], rtol=0, atol=0)  # the lid, held

@@ -160,8 +160,6 @@ class TrainConfig:
             raise ValueError("inner_generate needs inner_demos: the demonstrations of tau1 and tau2 it generates from")
         if self.inner_generate and (self.randomize_untouched or self.future_horizon):
             raise ValueError("inner_generate cannot be combined with randomize_untouched or future_horizon yet")
-        if self.future_horizon and self.randomize_untouched:
-            raise ValueError("future_horizon and randomize_untouched cannot be combined yet: give one of them")
 
     @property
     def losses(self) -> LossConfig:

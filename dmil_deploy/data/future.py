@@ -5,7 +5,10 @@ in adaptation, on the demonstrations adapted on) it is the demonstration's own s
 state near the end). While acting, the policy keeps the demonstrations it was adapted on and looks the condition
 up on every step: the demonstration state nearest to the current one (L2 over the condition's dimensions, each
 divided by its training std), searched in a window of `window` steps from the last index used and never going
-back past it, then the state H steps after it. So a policy whose observation says nothing of the task (the
+back past it, then the state H steps after it. Of several demonstrations, the condition comes from one: by default
+(`select="step"`) the one whose state is nearest at this step; with `select="episode"` the one whose states have been
+nearest over the episode so far (the sum of its distances), so that the condition does not jump between demonstrations
+that reached a state at different times. So a policy whose observation says nothing of the task (the
 Kitchen: the same start for every order) is told at every step where its demonstration went next.
 
 The networks' input is [observation, condition] (`Normalizer.condition` names the condition's dimensions); the
@@ -20,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dmil_deploy.data.demos import Demo
+from dmil_deploy.settings import DEFAULT_LOOKUP, LOOKUP_SELECT
 
 LOOKUP_WINDOW = 20  # steps ahead of the last index used that the lookup searches
 
@@ -49,34 +53,40 @@ def nearest_ahead(states: np.ndarray, here: np.ndarray, start: int, window: int)
 class FutureLookup:
     """The condition while acting, from the demonstrations adapted on: per demonstration its states (the
     condition's dimensions `dims` of its observations, raw) and the index last used; `scale` (the dimensions'
-    training std) divides each dimension for the distance."""
+    training std) divides each dimension for the distance; `select` (LOOKUP_SELECT) which demonstration the
+    condition comes from."""
 
     states: list[np.ndarray]
     dims: np.ndarray
     horizon: int
     scale: np.ndarray
     window: int = LOOKUP_WINDOW
+    select: str = DEFAULT_LOOKUP
     last: list[int] = field(default_factory=list)
+    travelled: np.ndarray = field(default_factory=lambda: np.zeros(0))  # per demonstration, its distances summed
 
     def __post_init__(self) -> None:
+        if self.select not in LOOKUP_SELECT:
+            raise ValueError(f"the lookup's select must be one of {sorted(LOOKUP_SELECT)} (got {self.select!r})")
         self._scaled = [s / self.scale for s in self.states]
         self.reset()
 
     def reset(self) -> None:
         """A new episode: every demonstration is searched from its start again."""
         self.last = [0] * len(self.states)
+        self.travelled = np.zeros(len(self.states))
 
     def condition(self, obs: np.ndarray) -> np.ndarray:
         """The condition for this observation; each demonstration's index moves on to its nearest state."""
         here = np.asarray(obs, np.float32)[self.dims] / self.scale
-        best = (np.inf, 0)
+        dist = np.empty(len(self.states))
         for d, scaled in enumerate(self._scaled):
-            self.last[d], dist = nearest_ahead(scaled, here, self.last[d], self.window)
-            best = min(best, (dist, d))
-        d = best[1]
+            self.last[d], dist[d] = nearest_ahead(scaled, here, self.last[d], self.window)
+        self.travelled += dist
+        d = int(np.argmin(dist if self.select == "step" else self.travelled))  # ties: the first
         states = self.states[d]
         return states[min(self.last[d] + self.horizon, len(states) - 1)]
 
     def to_dict(self) -> dict:
         """What a bundle of the adapted policy records, so that it acts the same when loaded (spec.json)."""
-        return {"states": [s.tolist() for s in self.states], "window": self.window}
+        return {"states": [s.tolist() for s in self.states], "window": self.window, "select": self.select}

@@ -13,7 +13,7 @@ object at rest has none, wherever it rests).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -35,6 +35,9 @@ class UntouchedObjects:
     low: list[np.ndarray]
     high: list[np.ndarray]
     pools: list[np.ndarray | None]
+    # per object, [dimension of `dims`, column] pairs of a future state appended to the observation (data/future.py;
+    # `with_condition`): the held reading is the object's future reading too
+    copies: list[np.ndarray] = field(default_factory=list)
 
     @classmethod
     def fit(cls, emb: Embodiment, demos: Sequence[Demo]) -> UntouchedObjects:
@@ -55,6 +58,16 @@ class UntouchedObjects:
             out.pools.append(np.concatenate(movers) if movers else None)
         return out
 
+    def with_condition(self, condition: np.ndarray, obs_dim: int) -> UntouchedObjects:
+        """For observations with the state of dimensions `condition` appended (`--future-horizon`): an untouched
+        object's one reading then stands in its appended future dimensions as well. Returns self."""
+        column = {int(d): obs_dim + j for j, d in enumerate(condition)}
+        self.copies = [
+            np.array([(k, column[int(d)]) for k, d in enumerate(dims) if int(d) in column], np.int64).reshape(-1, 2)
+            for dims in self.dims
+        ]
+        return self
+
     def moved(self, obs: np.ndarray) -> np.ndarray:
         """Per object, whether the demonstration with these observations moves it."""
         travel = [np.ptp(obs[:, dims], axis=0) for dims in self.dims]
@@ -71,9 +84,10 @@ class UntouchedObjects:
         out = np.array(obs, dtype=np.float32, copy=True)
         for i in untouched:
             pool = self.pools[i]
-            out[:, self.dims[i]] = pool[rng.integers(len(pool))] if pool is not None else rng.uniform(
-                self.low[i], self.high[i]
-            )
+            reading = pool[rng.integers(len(pool))] if pool is not None else rng.uniform(self.low[i], self.high[i])
+            out[:, self.dims[i]] = reading
+            if self.copies:
+                out[:, self.copies[i][:, 1]] = reading[self.copies[i][:, 0]]
         return out
 
     def randomized_copies(self, demos: Sequence[Demo], seed: int) -> list[Demo]:

@@ -26,7 +26,7 @@ from dmil_deploy.deploy import generate as gen
 from dmil_deploy.deploy.adaptation_report import AdaptationReport
 from dmil_deploy.deploy.bundle import OBS_MARGIN_STD, Bundle
 from dmil_deploy.deploy.hierarchy_policy import HierarchyPolicy
-from dmil_deploy.settings import ADAPT_LEVELS, AdaptSettings, InputError, check_backend
+from dmil_deploy.settings import ADAPT_LEVELS, DEFAULT_LOOKUP, AdaptSettings, InputError, check_backend
 
 # The bound on each test-time step's gradient norm (per level). Ordinary adaptations stay below it, so they are
 # bit-identical to unbounded ones; demonstrations at the edge of the observation limits diverge without it
@@ -256,6 +256,7 @@ def adapt_validated(
         levels=settings.levels or "variant",
         outside_training_range=outside_training_range(bundle, demos),
         generated=records,
+        lookup=lookup_select(bundle, settings),
     )
     check_converged(before, after, (report.switch_rate, *report.skill_usage))
     return lam, report
@@ -280,6 +281,13 @@ def generated_demos(bundle: Bundle, demos: list[Demo], count: int, seed: int) ->
     return made, records
 
 
+def lookup_select(bundle: Bundle, settings: AdaptSettings) -> str | None:
+    """How a conditioned hierarchy's lookup will pick its demonstration: the request's, else the spec's (None: the
+    hierarchy is not conditioned)."""
+    cond = bundle.spec.get("conditioning")
+    return (settings.lookup or cond.get("select", DEFAULT_LOOKUP)) if cond else None
+
+
 def network_inputs(bundle: Bundle, demos: list[Demo]) -> list[Demo]:
     """The demonstrations as the networks read them: as they are, or, for a hierarchy conditioned on a future
     state, with each one's own state `horizon` steps later appended (data/future.py)."""
@@ -293,7 +301,7 @@ def checked_policy(
 ) -> HierarchyPolicy:
     """The policy that will act, checked on the demonstrations' states (finite actions, InputError otherwise); a
     conditioned one looks its condition up in these demonstrations (the posted ones, not the generated)."""
-    lookup = bundle.lookup([d.observations for d in demos])
+    lookup = bundle.lookup([d.observations for d in demos], select=report.lookup)
     policy = HierarchyPolicy(bundle, params, report, backend=backend, lookup=lookup)
     policy.check_on(np.concatenate([d.observations for d in demos]))
     return policy

@@ -40,7 +40,7 @@ from dmil_deploy.data.future import LOOKUP_WINDOW, FutureLookup
 from dmil_deploy.deploy.graph import Limits
 from dmil_deploy.embodiments import EMBODIMENTS, SLOT_KINDS, Embodiment, EmbodimentMismatch, check_spec, parse_key
 from dmil_deploy.protocol import channel_kinds
-from dmil_deploy.settings import ADAPT_LEVELS
+from dmil_deploy.settings import ADAPT_LEVELS, DEFAULT_LOOKUP, LOOKUP_SELECT
 
 FORMAT = "dmil-bundle/1"
 FILES = ("spec.json", "weights.safetensors", "hierarchy.onnx")
@@ -88,16 +88,21 @@ class Bundle:
         return self.spec.get("obs_names") or [f"obs[{j}]" for j in range(self.obs_dim)]
 
     def lookup(
-        self, demos: list[np.ndarray] | None = None, states: list[np.ndarray] | None = None
+        self,
+        demos: list[np.ndarray] | None = None,
+        states: list[np.ndarray] | None = None,
+        select: str | None = None,
     ) -> FutureLookup | None:
         """A conditioned hierarchy's future-state lookup (data/future.py) in these demonstrations' observations, or
         in these `states` (the condition's dimensions of them), or, without either, in the states the spec records
-        (an adapted policy's bundle); None: the hierarchy is not conditioned, or there are none."""
+        (an adapted policy's bundle); None: the hierarchy is not conditioned, or there are none. `select`: how it
+        picks the demonstration (settings.LOOKUP_SELECT; None: the spec's)."""
         cond, dims = self.spec.get("conditioning"), self.normalizer.condition
         if not cond or dims is None:
             return None
         std = np.asarray(self.normalizer.obs_std, np.float32)[dims]
         window = int(cond.get("window", LOOKUP_WINDOW))
+        select = select or cond.get("select", DEFAULT_LOOKUP)
         if demos is not None:
             states = [np.asarray(obs, np.float32)[:, dims] for obs in demos]
         elif states is None and cond.get("states"):
@@ -106,7 +111,12 @@ class Bundle:
             return None
         if bad_states(states, len(dims)) is not None:
             raise BundleError(f"the lookup's demonstration states must be finite [T, {len(dims)}] arrays")
-        return FutureLookup(states, dims, int(cond["horizon"]), std, window)
+        return FutureLookup(states, dims, int(cond["horizon"]), std, window, select)
+
+
+def conditioning_of(cfg: TrainConfig) -> dict[str, Any]:
+    """A conditioned hierarchy's `conditioning` in a new spec."""
+    return {"horizon": cfg.future_horizon, "window": LOOKUP_WINDOW, "select": DEFAULT_LOOKUP}
 
 
 def obs_limits_of(
@@ -197,8 +207,8 @@ def build_spec(
         },
         "normalization": norm.to_dict(),  # with `features` (the obs_features' rows over the observation), if any
         **({"obs_features": list(cfg.obs_differences)} if cfg.obs_differences else {}),
-        # the future state both levels take (data/future.py): its horizon and the lookup's window while acting
-        **({"conditioning": {"horizon": cfg.future_horizon, "window": LOOKUP_WINDOW}} if cfg.future_horizon else {}),
+        # the future state both levels take (data/future.py): its horizon, the lookup's window and select while acting
+        **({"conditioning": conditioning_of(cfg)} if cfg.future_horizon else {}),
         "control_rate_hz": control_rate_hz,
         "adaptation": adaptation_defaults(cfg),
         "training_config": cfg.to_dict(),
@@ -326,18 +336,24 @@ def bad_states(states: list, width: int) -> int | None:
     return None
 
 
-def lookup_bytes(states: list[np.ndarray]) -> bytes:
-    """A lookup's demonstration states as safetensors bytes (`states.0`, `states.1`, ...): what the server keeps
-    beside an adapted version's weights (`lookup_states` reads them back)."""
+def lookup_bytes(lookup: FutureLookup) -> bytes:
+    """A lookup's demonstration states as safetensors bytes (`states.0`, `states.1`, ...), its select in the
+    metadata: what the server keeps beside an adapted version's weights (`lookup_states` reads them back)."""
     from safetensors.torch import save
 
-    return save({f"states.{i}": torch.from_numpy(np.ascontiguousarray(s, np.float32)) for i, s in enumerate(states)})
+    tensors = {f"states.{i}": torch.from_numpy(np.ascontiguousarray(s, np.float32))
+               for i, s in enumerate(lookup.states)}  # fmt: skip
+    return save(tensors, metadata={"select": lookup.select})
 
 
-def lookup_states(path: str | Path) -> list[np.ndarray]:
-    """The demonstration states `lookup_bytes` wrote to `path`, in order."""
-    tensors = load_file(str(path))
-    return [tensors[f"states.{i}"].numpy() for i in range(len(tensors))]
+def lookup_states(path: str | Path) -> tuple[list[np.ndarray], str | None]:
+    """The demonstration states `lookup_bytes` wrote to `path`, in order, and the select it recorded (None: a
+    file written before lookups recorded it)."""
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="np") as f:
+        select = (f.metadata() or {}).get("select")
+        return [f.get_tensor(f"states.{i}") for i in range(len(f.keys()))], select
 
 
 def check_conditioning(spec: dict[str, Any], norm: Normalizer) -> None:
@@ -351,6 +367,8 @@ def check_conditioning(spec: dict[str, Any], norm: Normalizer) -> None:
     horizon, window = cond.get("horizon"), cond.get("window", LOOKUP_WINDOW)
     if type(horizon) is not int or horizon < 1 or type(window) is not int or window < 1:
         raise BundleError("spec.json: conditioning.horizon and conditioning.window must be whole numbers from 1")
+    if cond.get("select", DEFAULT_LOOKUP) not in LOOKUP_SELECT:
+        raise BundleError(f"spec.json: conditioning.select must be one of {sorted(LOOKUP_SELECT)}")
     if len(dims) == 0 or dims.min() < 0 or dims.max() >= obs_dim:
         raise BundleError(f"spec.json: the normalisation's condition must be observation dimensions in [0, {obs_dim})")
     bad = bad_states(cond.get("states") or [], len(dims))

@@ -97,6 +97,7 @@ class Trainer:
         self.model.to(self.device)
         if condition is not None:  # each observation with its demonstration's own future state appended
             tasks = {name: conditioned(demos, cfg.future_horizon, condition) for name, demos in tasks.items()}
+            untouched = untouched.with_condition(condition, len(self.norm.obs_mean)) if untouched else None
         generator = inner_generator(cfg, self.extra, self.obs_bounds)
         self.sampler = TaskSampler(tasks, self.norm, seed=cfg.seed, untouched=untouched, inner_generate=generator)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.outer_lr)

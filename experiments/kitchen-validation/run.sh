@@ -26,6 +26,10 @@
 #   future                     the reference with --future-horizon 10 (both levels take the state 10 steps ahead in the
 #                              demonstration: its own in training, looked up while acting; FIST's H), on the joint and
 #                              object positions; seeds 0 and 1 (future_seed1), then validate_future (500 steps, lr 0.05)
+#   validate_future_episode    the future runs again with the condition looked up in the demonstration nearest over
+#                              the episode so far (--adapt-lookup episode), not the nearest at each step
+#   future_untouched           both candidates together (--future-horizon 10 ... --randomize-untouched), seeds 0 and 1
+#                              (future_untouched_seed1), then validate_future_untouched (LOOKUP: the lookup's select)
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1 MUJOCO_GL=egl
@@ -60,17 +64,30 @@ untouched_seed1() { for split in "${SPLITS[@]}"; do train "$split" dmil-untouche
 FUTURE=(--future-horizon 10 --future-slots robot_joint_pos object_qpos)
 future() { for split in "${SPLITS[@]}"; do train "$split" dmil-future "${FUTURE[@]}"; done; }
 future_seed1() { for split in "${SPLITS[@]}"; do train "$split" dmil-future-seed1 "${FUTURE[@]}" --seed 1; done; }
-validate_candidate() {  # validate_candidate NAME: both seeds' runs on each split at the reference's chosen schedule
-  for name in "dmil-$1" "dmil-$1-seed1"; do
+validate_candidate() {  # validate_candidate NAME [evaluate options...]: both seeds' runs on each split at the
+  local candidate=$1  # reference's chosen schedule (TAG: added to the result names)
+  shift
+  for name in "dmil-$candidate" "dmil-$candidate-seed1"; do
     for split in "${SPLITS[@]}"; do
       local run=runs/kitchen-validation/$split-$name
       [ -f "$run/checkpoint.json" ] && finished "$run" || { echo "skip $run: still training"; continue; }
-      evaluate "$(policy_of "$run" "$split")" "$split" "$split-$name-steps500-lr0.05" --adapt-steps 500 --adapt-lr 0.05
+      evaluate "$(policy_of "$run" "$split")" "$split" "$split-$name${TAG:-}-steps500-lr0.05" --adapt-steps 500 \
+        --adapt-lr 0.05 "$@"
     done
   done
 }
 validate_untouched() { validate_candidate untouched; }
 validate_future() { validate_candidate future; }
+validate_future_episode() { TAG=-episode validate_candidate future --adapt-lookup episode; }
+future_untouched() {
+  for split in "${SPLITS[@]}"; do train "$split" dmil-future-untouched "${FUTURE[@]}" --randomize-untouched; done
+}
+future_untouched_seed1() {
+  for split in "${SPLITS[@]}"; do
+    train "$split" dmil-future-untouched-seed1 "${FUTURE[@]}" --randomize-untouched --seed 1
+  done
+}
+validate_future_untouched() { validate_candidate future-untouched --adapt-lookup "${LOOKUP:?LOOKUP=step|episode}"; }
 policy_of() {  # policy_of <run> <split>: what evaluation adapts (the run, or its wide-limits bundle)
   # a higher floor keeps the opened hinge door inside the limits; randomised runs' limits span its declared range
   if [ "$2" = Kitchen-Val-HingeCabinet ] && [[ "$1" != *floor* ]] && [[ "$1" != *untouched* ]]; then
