@@ -11,9 +11,11 @@ exists (`dmil collect metaworld --suite ML10 --out data/ML10`), else Gaussian. R
   it; adaptation wall time (HI+LI at the bundle's default settings) for a 150-step and a
   500-step demonstration: the goal is under 1 s for 150 steps; and for the 150-step one with N demonstrations
   generated from it at new object and goal positions (settings.generate, N from --generate, default 8; the goal:
-  under 2 s), in turn with the plain one.
+  under 2 s), and with N segments retrieved from a full retrieval index (settings.retrieve, N from --retrieve,
+  default 16; deploy/retrieval.py: 10000 segments of real states, the search included; the goal: under 2 s), in
+  turn with the plain one.
 
-    python benchmarks/act_and_adapt.py [--calls 5000] [--generate 4 6 8]
+    python benchmarks/act_and_adapt.py [--calls 5000] [--generate 4 6 8] [--retrieve 8 16]
 
 Last line: one JSON object with the figures.
 """
@@ -36,6 +38,7 @@ from dmil_deploy.data.format import load_split
 from dmil_deploy.deploy.adaptation import adapt
 from dmil_deploy.deploy.bundle import initialised_bundle, load_bundle
 from dmil_deploy.deploy.hierarchy_policy import meta_trained_policy
+from dmil_deploy.deploy.retrieval import MAX_SEGMENTS, SEGMENT_STEPS, build_index
 from dmil_deploy.embodiments import SAWYER_METAWORLD
 from dmil_deploy.settings import AdaptSettings
 
@@ -81,7 +84,9 @@ def interleaved(fns: dict, states: np.ndarray, calls: int) -> dict[str, tuple[fl
     return {n: (float(np.percentile(t, 50) * 1e6), float(np.percentile(t, 99) * 1e6)) for n, t in times.items()}
 
 
-def measure(preset: str, norm: Normalizer, demos, states, calls: int, root: Path, counts=(8,)) -> dict:
+def measure(
+    preset: str, norm: Normalizer, demos, states, calls: int, root: Path, counts=(8,), retrieve=(16,)
+) -> dict:
     bundle = make_bundle(preset, norm, root)
     policy = meta_trained_policy(bundle)
     out: dict = {"backend": policy.backend}
@@ -103,11 +108,14 @@ def measure(preset: str, norm: Normalizer, demos, states, calls: int, root: Path
     out |= conditioned_act(preset, norm, demos, states, calls, root, policy)
     rng = np.random.default_rng(0)
     defaults = bundle.spec["adaptation"]
+    if retrieve:
+        out |= with_index(bundle, demos, rng)
     for length in (150, 500):
         demo = demo_of_length(demos, length, rng)
         adapt(bundle, [demo])  # warm-up
         generated = {f"_generate{n}": AdaptSettings(generate=n) for n in counts} if length == 150 else {}
-        settings = {"": AdaptSettings(), **generated}
+        retrieved = {f"_retrieve{n}": AdaptSettings(retrieve=n) for n in retrieve} if length == 150 else {}
+        settings = {"": AdaptSettings(), **generated, **retrieved}
         walls: dict[str, list[float]] = {name: [] for name in settings}
         for _ in range(3):  # in turn: drift hits both alike
             for name, chosen in settings.items():
@@ -117,11 +125,30 @@ def measure(preset: str, norm: Normalizer, demos, states, calls: int, root: Path
         for name, times in walls.items():
             out[f"adapt_{length}{name}_s"] = statistics.median(times)
             print(
-                f"  adapt {length}-step demo{name.replace('_generate', ' + ') + ' generated' if name else ''}: "
+                f"  adapt {length}-step demo{added(name)}: "
                 f"{out[f'adapt_{length}{name}_s']:.3f} s"
                 f"  ({defaults['steps']} HI+LI steps, lr {defaults['lr']}, median of 3)"
             )
     return out
+
+
+def added(name: str) -> str:
+    """What a timing's name says the batch was given beside the demonstration ("_generate8": " + 8 generated")."""
+    for prefix, what in (("_generate", "generated"), ("_retrieve", "retrieved")):
+        if name.startswith(prefix):
+            return f" + {name.removeprefix(prefix)} {what}"
+    return ""
+
+
+def with_index(bundle, demos, rng: np.random.Generator) -> dict:
+    """The bundle given a full retrieval index (MAX_SEGMENTS segments of real states, what `dmil export
+    --retrieval-index` keeps of a larger dataset), as a loaded one keys it; its file's size."""
+    pool = [demo_of_length(demos, 5 * SEGMENT_STEPS, rng) for _ in range(MAX_SEGMENTS // 5)]
+    index = build_index(pool, MAX_SEGMENTS)
+    bundle.retrieval = index.keyed(bundle.normalizer)
+    size = len(index.to_bytes())
+    print(f"  retrieval index: {len(index)} segments of {SEGMENT_STEPS} steps, {size / 1e6:.1f} MB")
+    return {"retrieval_index_mb": size / 1e6}
 
 
 def conditioned_act(preset: str, norm: Normalizer, demos, states, calls: int, root: Path, plain) -> dict:
@@ -147,6 +174,8 @@ def main() -> None:
     parser.add_argument("--calls", type=int, default=5000, help="act calls per measurement (default: 5000)")
     parser.add_argument("--generate", type=int, nargs="+", default=[8], metavar="N",
                         help="counts of generated demonstrations to time adaptation with (default: 8)")  # fmt: skip
+    parser.add_argument("--retrieve", type=int, nargs="+", default=[16], metavar="N",
+                        help="counts of retrieved segments to time adaptation with (default: 16)")  # fmt: skip
     args = parser.parse_args()
     demos = real_demos()
     rng = np.random.default_rng(0)
@@ -162,8 +191,8 @@ def main() -> None:
         print(f"real Meta-world states from {DATA}/fewshot ({len(states)} states)")
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads for adaptation")
     with tempfile.TemporaryDirectory() as tmp:
-        cpu = measure("cpu", norm, demos, states, args.calls, Path(tmp), args.generate)
-        paper = measure("paper", norm, demos, states, args.calls, Path(tmp))
+        cpu = measure("cpu", norm, demos, states, args.calls, Path(tmp), args.generate, args.retrieve)
+        paper = measure("paper", norm, demos, states, args.calls, Path(tmp), retrieve=())
     result = {
         "act_p50_us": cpu["act_p50_us"],
         "act_p99_us": cpu["act_p99_us"],
@@ -172,6 +201,8 @@ def main() -> None:
         "adapt_150_s": cpu["adapt_150_s"],
         "adapt_500_s": cpu["adapt_500_s"],
         **{f"adapt_150_generate{n}_s": cpu[f"adapt_150_generate{n}_s"] for n in args.generate},
+        **{f"adapt_150_retrieve{n}_s": cpu[f"adapt_150_retrieve{n}_s"] for n in args.retrieve},
+        "retrieval_index_mb": cpu["retrieval_index_mb"],
         "act_over_fastest": cpu["act_p50_us"] / cpu["fastest_backend_p50_us"],
         "act_over_raw": cpu["act_over_raw"],
         "act_conditioned_p50_us": cpu["act_conditioned_p50_us"],

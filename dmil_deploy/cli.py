@@ -126,6 +126,24 @@ def build_parser() -> argparse.ArgumentParser:
         help="with --adapt-steps/--adapt-lr: how they were chosen (recorded in the spec's provenance)",
     )
     list_argument(export, "--gripper-channels", kind=int, help="generic robots: the gripper action channels (e.g. 6)")
+    export.add_argument(
+        "--retrieval-index",
+        action="store_true",
+        help="also write retrieval.safetensors: segments of the training tasks' demonstrations that adaptation's "
+        "settings.retrieve draws the nearest of (docs/bundle.md#retrieval; from a checkpoint or a bundle; not for "
+        "--future-horizon runs)",
+    )
+    export.add_argument(
+        "--retrieval-data",
+        default=None,
+        help="with --retrieval-index: the data directory (default: the one the checkpoint trained on)",
+    )
+    export.add_argument(
+        "--retrieval-segments",
+        type=int,
+        default=None,
+        help="with --retrieval-index: the most segments kept, drawn at random (default 10000: 17 MB for a Sawyer)",
+    )
 
     evaluate = sub.add_parser(
         "evaluate",
@@ -252,17 +270,32 @@ def cmd_export(args: argparse.Namespace) -> int:
         emb = resolve_embodiment(args.embodiment) if args.embodiment else None
         schedule = {"steps": args.adapt_steps, "lr": args.adapt_lr, "chosen_on": args.schedule_chosen_on}
         given_schedule = args.adapt_steps is not None or args.adapt_lr is not None
-        out = reexport_bundle(args.checkpoint, args.out, args.name, emb, schedule if given_schedule else None)
+        schedule = schedule if given_schedule else None
+        out = reexport_bundle(args.checkpoint, args.out, args.name, emb, schedule, retrieval_options(args))
     elif args.adapt_steps is not None or args.adapt_lr is not None:
         raise ValueError("--adapt-steps/--adapt-lr re-export a bundle; a checkpoint exports its training config's")
     else:
-        out = export_checkpoint(args.checkpoint, args.out, args.name, args.embodiment, grippers)
+        retrieval = retrieval_options(args)
+        out = export_checkpoint(args.checkpoint, args.out, args.name, args.embodiment, grippers, retrieval)
     bundle = load_bundle(out)
     print(
         f"wrote bundle {out} (model {bundle.name!r}, {bundle.spec['embodiment']}, obs {bundle.obs_dim}, "
         f"act {bundle.act_dim}, K={bundle.spec['num_skills']})"
     )
     return 0
+
+
+def retrieval_options(args: argparse.Namespace):
+    """`dmil export`'s --retrieval-* options (None: no index asked for); the others refused without the first."""
+    from dmil_deploy.deploy.retrieval import RetrievalOptions
+
+    if not args.retrieval_index:
+        if args.retrieval_data is not None or args.retrieval_segments is not None:
+            raise ValueError("--retrieval-data and --retrieval-segments need --retrieval-index")
+        return None
+    options = RetrievalOptions(args.retrieval_data)
+    options.max_segments = args.retrieval_segments if args.retrieval_segments is not None else options.max_segments
+    return options
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:

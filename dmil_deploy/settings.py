@@ -50,6 +50,7 @@ class AdaptSettings:
     MAX_LR: ClassVar[float] = 1.0
     SEED_LIMIT: ClassVar[int] = 2**31
     MAX_GENERATE: ClassVar[int] = 32
+    MAX_RETRIEVE: ClassVar[int] = 512
 
     steps: int | None = _f("HI+LI repetitions on the demonstrations")
     lr: float | None = _f("SGD learning rate of test-time adaptation")
@@ -61,6 +62,13 @@ class AdaptSettings:
         "batch (deploy/generate.py; an embodiment that declares its frames; default 0: none)"
     )
 
+    retrieve: int | None = _f(
+        "segments of the bundle's training data retrieved per demonstration given (the nearest to it, "
+        "deploy/retrieval.py; a bundle exported with --retrieval-index; default 0: none)"
+    )
+    retrieve_weight: float | None = _f(
+        "with retrieve: what a retrieved step weighs in the losses against a given one's 1 (default 0.5)"
+    )
     lookup: str | None = _f(
         "a future-conditioned bundle: which demonstration the condition is looked up in, 'step' (the nearest at "
         "each step) or 'episode' (the nearest over the episode so far); default: the bundle's",
@@ -70,11 +78,10 @@ class AdaptSettings:
     def check(self) -> AdaptSettings:
         """Raise InputError("bad_settings") on a value outside its bounds; returns self."""
         is_int = lambda v: isinstance(v, int | np.integer) and not isinstance(v, bool)  # noqa: E731
+        is_number = lambda v: isinstance(v, int | float) and not isinstance(v, bool)  # noqa: E731
         if self.steps is not None and not (is_int(self.steps) and 0 <= self.steps <= self.MAX_STEPS):
             raise InputError("bad_settings", f"steps must be an integer in [0, {self.MAX_STEPS}] (got {self.steps!r})")
-        if self.lr is not None and not (
-            isinstance(self.lr, int | float) and not isinstance(self.lr, bool) and 0 < self.lr <= self.MAX_LR
-        ):
+        if self.lr is not None and not (is_number(self.lr) and 0 < self.lr <= self.MAX_LR):
             raise InputError("bad_settings", f"lr must be a number in (0, {self.MAX_LR:g}] (got {self.lr!r})")
         if self.seed is not None and not (is_int(self.seed) and 0 <= self.seed < self.SEED_LIMIT):
             raise InputError("bad_settings", f"seed must be an integer in [0, 2^31) (got {self.seed!r})")
@@ -84,6 +91,13 @@ class AdaptSettings:
             raise InputError(
                 "bad_settings", f"generate must be an integer in [0, {self.MAX_GENERATE}] (got {self.generate!r})"
             )
+        if self.retrieve is not None and not (is_int(self.retrieve) and 0 <= self.retrieve <= self.MAX_RETRIEVE):
+            raise InputError(
+                "bad_settings", f"retrieve must be an integer in [0, {self.MAX_RETRIEVE}] (got {self.retrieve!r})"
+            )
+        weight = self.retrieve_weight
+        if weight is not None and not (is_number(weight) and 0 < weight <= 1):
+            raise InputError("bad_settings", f"retrieve_weight must be a number in (0, 1] (got {weight!r})")
         if self.lookup is not None and self.lookup not in LOOKUP_SELECT:
             raise InputError("bad_settings", f"lookup must be 'step' or 'episode' (got {self.lookup!r})")
         if self.clip_actions is not None and not isinstance(self.clip_actions, bool):

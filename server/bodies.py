@@ -225,6 +225,8 @@ class SettingsBody(Body):
     levels: Literal["both", "high", "low"] | None = None
     clip_actions: bool | None = None
     generate: int | None = None  # demonstrations generated from each one posted (embodiments declaring frames)
+    retrieve: int | None = None  # training segments retrieved per demonstration (a bundle with a retrieval index)
+    retrieve_weight: float | None = None
     lookup: Literal["step", "episode"] | None = None  # a future-conditioned bundle: where its condition comes from
 
 

@@ -21,7 +21,7 @@ import tarfile
 import tempfile
 from pathlib import Path, PurePosixPath
 
-from dmil_deploy.deploy.bundle import FILES, Bundle, BundleError, bundle_digest, load_bundle
+from dmil_deploy.deploy.bundle import FILES, OPTIONAL_FILES, Bundle, BundleError, bundle_digest, files_of, load_bundle
 from dmil_deploy.files import atomic_write
 from server.errors import ServerError
 
@@ -38,14 +38,15 @@ class BundleStore:
     def stage_dir(self, src: Path, max_bytes: int) -> Path:
         """Copy the bundle's files (regular files only, no links) into a staging directory."""
         sizes = {}
-        for name in FILES:
+        names = FILES + tuple(n for n in OPTIONAL_FILES if (src / n).exists() or (src / n).is_symlink())
+        for name in names:
             f = src / name
             if f.is_symlink() or not f.is_file():
                 raise ServerError(400, "bad_bundle", f"{src.name}/{name}: missing or not a regular file")
             sizes[name] = f.stat().st_size
         check_size(sum(sizes.values()), max_bytes)
         stage = self._staging()
-        for name in FILES:
+        for name in names:
             shutil.copyfile(src / name, stage / name, follow_symlinks=False)
         return stage
 
@@ -66,7 +67,7 @@ class BundleStore:
         if final.is_dir():  # the same files are already kept
             shutil.rmtree(stage, ignore_errors=True)
             return final
-        for name in FILES:
+        for name in files_of(stage):
             with open(stage / name, "rb") as fh:
                 os.fsync(fh.fileno())
         os.chmod(stage, 0o755)
@@ -127,7 +128,7 @@ def tar_files(data: bytes, max_bytes: int) -> dict[str, bytes]:
     try:
         with tarfile.open(fileobj=io.BytesIO(data), mode="r:*") as tar:
             for n, member in enumerate(tar):
-                if n >= 2 * len(FILES) + 2:
+                if n >= 2 * len(FILES + OPTIONAL_FILES) + 2:
                     raise ServerError(400, "bad_tar", "the tar holds more than a bundle's files")
                 name = tar_member_name(member)
                 if name is None:  # the directory that holds the files
@@ -145,7 +146,7 @@ def tar_files(data: bytes, max_bytes: int) -> dict[str, bytes]:
         raise ServerError(400, "bad_tar", f"not a readable tar ({type(err).__name__}: {err})") from err
     missing = sorted(set(FILES) - set(files))
     if missing:
-        raise ServerError(400, "bad_tar", f"the tar lacks {missing} (a bundle holds exactly {list(FILES)})")
+        raise ServerError(400, "bad_tar", f"the tar lacks {missing} (a bundle holds {list(FILES)})")
     return files
 
 
@@ -160,6 +161,7 @@ def tar_member_name(member: tarfile.TarInfo) -> str | None:
         raise ServerError(400, "bad_tar", f"{member.name!r:.100}: a directory inside the bundle")
     if not member.isreg():
         raise ServerError(400, "bad_tar", f"{member.name!r:.100}: a link or special file (only regular files)")
-    if path.name not in FILES:
-        raise ServerError(400, "bad_tar", f"{member.name!r:.100}: not one of the bundle's files {list(FILES)}")
+    if path.name not in FILES + OPTIONAL_FILES:
+        names = list(FILES + OPTIONAL_FILES)
+        raise ServerError(400, "bad_tar", f"{member.name!r:.100}: not one of the bundle's files {names}")
     return path.name

@@ -12,7 +12,8 @@ if TYPE_CHECKING:
 
 @dataclass
 class Batch:
-    """Trajectory segments of one task, normalised: obs [B, L, obs], act [B, L, act], mask [B, L] (1 = real step)."""
+    """Trajectory segments of one task, normalised: obs [B, L, obs], act [B, L, act], mask [B, L] (1 = real step;
+    0 = padding; a value between: a step that weighs that much in the losses, e.g. a retrieved one)."""
 
     obs: torch.Tensor
     act: torch.Tensor
@@ -29,6 +30,13 @@ class Batch:
     @property
     def flat_mask(self) -> torch.Tensor:
         return self.mask.reshape(-1)
+
+    def joined(self, other: Batch) -> Batch:
+        """This batch's rows, then `other`'s (of the same length)."""
+        import torch
+
+        return Batch(*(torch.cat([a, b]) for a, b in zip((self.obs, self.act, self.mask),
+                                                         (other.obs, other.act, other.mask), strict=True)))  # fmt: skip
 
     def to(self, device: torch.device | str, dtype: torch.dtype | None = None) -> Batch:
         return Batch(*(t.to(device=device, dtype=dtype or t.dtype) for t in (self.obs, self.act, self.mask)))

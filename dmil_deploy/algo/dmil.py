@@ -126,9 +126,12 @@ def low_loss(model: Hierarchy, skills: Params, batch: Batch, assignment: torch.T
     counts = torch.bincount(skill[valid], minlength=weights.shape[-1])
     pred = skill_actions(model, skills, obs.index_select(0, valid), counts=counts.tolist())
     err = (pred - act.index_select(0, valid)).pow(2).mean(-1)
-    # mean over each skill's own N_k states, summed over skills (a skill with no states adds nothing)
-    per_state = 1.0 / counts.clamp_min(1).to(err.dtype)
-    return (err * per_state[skill[valid]]).sum()
+    # mean over each skill's own N_k states, summed over skills (a skill with no states adds nothing); a state
+    # weighs its mask's value (1; less for a retrieved one), so N_k is the sum of the weights
+    w = mask.index_select(0, valid).to(err.dtype)
+    total = torch.bincount(skill[valid], weights=w, minlength=weights.shape[-1]).to(err.dtype)
+    per_state = w / total.clamp_min(1e-8)[skill[valid]]  # 1 / N_k exactly when every weight is 1
+    return (err * per_state).sum()
 
 
 # --------------------------------------------------------------------------------------------------------------

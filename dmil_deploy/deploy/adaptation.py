@@ -26,6 +26,7 @@ from dmil_deploy.deploy import generate as gen
 from dmil_deploy.deploy.adaptation_report import AdaptationReport
 from dmil_deploy.deploy.bundle import OBS_MARGIN_STD, Bundle
 from dmil_deploy.deploy.hierarchy_policy import HierarchyPolicy
+from dmil_deploy.deploy.retrieval import DEFAULT_WEIGHT, packed
 from dmil_deploy.settings import ADAPT_LEVELS, DEFAULT_LOOKUP, AdaptSettings, InputError, check_backend
 
 # The bound on each test-time step's gradient norm (per level). Ordinary adaptations stay below it, so they are
@@ -233,6 +234,9 @@ def adapt_validated(
     torch.manual_seed(seed)
     generated, records = generated_demos(bundle, demos, settings.generate or 0, seed)
     batch = demos_to_batch(network_inputs(bundle, demos + generated), bundle.normalizer)
+    retrieved, weight, retrieval = retrieved_demos(bundle, demos, settings)
+    if retrieved:  # the retrieved segments' rows after the demonstrations', as long as theirs
+        batch = batch.joined(packed(retrieved, bundle.normalizer, batch.mask.shape[1], weight))
     before = _losses(bundle, bundle.params, batch, losses)
     lam = dmil.adapt_params(bundle.model, batch, losses, steps, lr, adapt_high, adapt_low, max_norm)
     check_finite_params(lam, "the adapted weights")
@@ -256,6 +260,7 @@ def adapt_validated(
         levels=settings.levels or "variant",
         outside_training_range=outside_training_range(bundle, demos),
         generated=records,
+        retrieved=retrieval,
         lookup=lookup_select(bundle, settings),
     )
     check_converged(before, after, (report.switch_rate, *report.skill_usage))
@@ -279,6 +284,30 @@ def generated_demos(bundle: Bundle, demos: list[Demo], count: int, seed: int) ->
         made += [Demo(obs, act, {"generated_from": i}) for obs, act in pairs]
         records.append(record.to_dict())
     return made, records
+
+
+def retrieved_demos(
+    bundle: Bundle, demos: list[Demo], settings: AdaptSettings
+) -> tuple[list[Demo], float, dict | None]:
+    """The segments of the bundle's index nearest to each demonstration given (`settings.retrieve` per
+    demonstration, each once), their weight, and the report's record (None: none asked for)."""
+    count = settings.retrieve or 0
+    if not count:
+        return [], 1.0, None
+    if bundle.retrieval is None:
+        raise InputError(
+            "retrieval_unavailable",
+            f"settings.retrieve: model {bundle.name!r} carries no retrieval index (export it with --retrieval-index)",
+        )
+    weight = DEFAULT_WEIGHT if settings.retrieve_weight is None else float(settings.retrieve_weight)
+    chosen: dict[int, tuple[Demo, float]] = {}
+    for demo in demos:
+        for segment, dist in zip(*bundle.retrieval.nearest(bundle.normalizer, demo.observations, count), strict=True):
+            chosen.setdefault(segment.info["retrieved"], (segment, float(dist)))
+    distances = [dist for _, dist in chosen.values()]
+    record = {"segments": len(chosen), "weight": weight, "distance_median": float(np.median(distances)),
+              "distance_max": float(np.max(distances))}  # fmt: skip
+    return [segment for segment, _ in chosen.values()], weight, record
 
 
 def lookup_select(bundle: Bundle, settings: AdaptSettings) -> str | None:

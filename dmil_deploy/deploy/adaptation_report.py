@@ -29,6 +29,8 @@ class AdaptationReport:
     outside_training_range: list[str] = field(default_factory=list)
     # what `generate` added to the batch: per demonstration given, deploy/generate.py's record (count, phases, ...)
     generated: list[dict[str, Any]] = field(default_factory=list)
+    # what `retrieve` added: segments of the bundle's index, their weight and their distances (deploy/retrieval.py)
+    retrieved: dict[str, Any] | None = None
     # a future-conditioned hierarchy: how its lookup picks the demonstration (settings.LOOKUP_SELECT); None: not one
     lookup: str | None = None
 

@@ -38,12 +38,16 @@ from dmil_deploy.algo.networks import Hierarchy
 from dmil_deploy.data.demos import Normalizer
 from dmil_deploy.data.future import LOOKUP_WINDOW, FutureLookup
 from dmil_deploy.deploy.graph import Limits
+from dmil_deploy.deploy.retrieval import FILE as RETRIEVAL_FILE
+from dmil_deploy.deploy.retrieval import RetrievalIndex, RetrievalOptions, load_index, retrieval_index
 from dmil_deploy.embodiments import EMBODIMENTS, SLOT_KINDS, Embodiment, EmbodimentMismatch, check_spec, parse_key
 from dmil_deploy.protocol import channel_kinds
 from dmil_deploy.settings import ADAPT_LEVELS, DEFAULT_LOOKUP, LOOKUP_SELECT
 
 FORMAT = "dmil-bundle/1"
 FILES = ("spec.json", "weights.safetensors", "hierarchy.onnx")
+# What a bundle may also hold: its index of training segments (deploy/retrieval.py), if exported with one
+OPTIONAL_FILES = (RETRIEVAL_FILE,)
 # How far outside the training range (`obs_bounds`) an observation may lie, in units of the training std of its
 # dimension: the observation limits. A demonstration with a value beyond them is refused (out_of_range) and the
 # serving graph clamps observations to them. Set on the training tasks' demonstrations (docs/bundle.md).
@@ -66,6 +70,7 @@ class Bundle:
     act_high: np.ndarray
     limits: Limits  # what acting clamps observations and actions to (`spec_limits`)
     digest: str = ""  # the sha256 of its files as loaded (`bundle_digest`): with the name, what identifies it
+    retrieval: RetrievalIndex | None = None  # its index of training segments, keyed (None: exported without one)
 
     @property
     def name(self) -> str:
@@ -216,8 +221,15 @@ def build_spec(
     }
 
 
-def write_bundle(out: str | Path, spec: dict[str, Any], model: Hierarchy, params: LevelParams) -> Path:
-    """Write spec, weights and ONNX into a temp directory, then move it into place (no half-written bundle)."""
+def write_bundle(
+    out: str | Path,
+    spec: dict[str, Any],
+    model: Hierarchy,
+    params: LevelParams,
+    optional: dict[str, bytes] | None = None,
+) -> Path:
+    """Write spec, weights and ONNX (and `optional`, by name: OPTIONAL_FILES' contents) into a temp directory, then
+    move it into place (no half-written bundle)."""
     from dmil_deploy.deploy.graph import export_onnx
 
     out = Path(out)
@@ -232,7 +244,11 @@ def write_bundle(out: str | Path, spec: dict[str, Any], model: Hierarchy, params
         save_file(tensors, str(tmp / "weights.safetensors"))
         export_onnx(params, norm, limits, tmp / "hierarchy.onnx")
         (tmp / "spec.json").write_text(json.dumps(spec, indent=1))
-        for f in FILES:
+        for name, content in (optional or {}).items():
+            if name not in OPTIONAL_FILES:
+                raise ValueError(f"{name} is not one of a bundle's optional files {list(OPTIONAL_FILES)}")
+            (tmp / name).write_bytes(content)
+        for f in files_of(tmp):
             with open(tmp / f, "rb") as fh:
                 os.fsync(fh.fileno())
             os.chmod(tmp / f, 0o644)
@@ -281,13 +297,15 @@ def reexport_bundle(
     name: str | None = None,
     emb: Embodiment | None = None,
     schedule: dict[str, Any] | None = None,
+    retrieval: RetrievalOptions | None = None,
 ) -> Path:
     """`dmil export BUNDLE`: a bundle written again by this version, weights and normaliser unchanged; its
     observation limits (and the ONNX graph's observation clamp) are computed again by this version's rule, with the
     margin the bundle recorded and the slot kinds and least margins of its embodiment: the registered one of its
     name, or `emb` (a file of the same embodiment with other margins: how a slot's limits are widened). `schedule`
     ({"steps", "lr"}, either): new defaults of test-time adaptation, with `schedule["chosen_on"]` saying how they
-    were chosen (recorded in the spec's provenance)."""
+    were chosen (recorded in the spec's provenance). `retrieval`: with an index of its training tasks'
+    demonstrations (those its provenance names), made again if it had one; its other optional files are kept."""
     bundle = load_bundle(source)
     spec = json.loads(json.dumps(bundle.spec))
     margin = float((spec.get("obs_limits") or {}).get("margin_std", OBS_MARGIN_STD))
@@ -314,13 +332,35 @@ def reexport_bundle(
         before = {k: spec["adaptation"][k] for k in ("steps", "lr")}
         spec["adaptation"] |= {k: v for k, v in schedule.items() if k in ("steps", "lr") and v is not None}
         spec["provenance"]["schedule"] = {"before": before, "chosen_on": schedule.get("chosen_on")}
-    return write_bundle(out, spec, bundle.model, bundle.params)
+    kept = {name: (bundle.path / name).read_bytes() for name in files_of(bundle.path) if name in OPTIONAL_FILES}
+    if retrieval is not None:
+        made = spec["provenance"]
+        add_retrieval(spec, kept, made.get("tasks") or [], retrieval.data or made.get("data"), bundle.config.seed,
+                      retrieval.max_segments)  # fmt: skip
+    return write_bundle(out, spec, bundle.model, bundle.params, kept)
+
+
+def add_retrieval(
+    spec: dict[str, Any], optional: dict[str, bytes], tasks: list[str], data: str | None, seed: int, most: int
+) -> None:
+    """A spec's `retrieval` record, and the index file among the `optional` files to write beside it: the
+    segments of these training tasks' demonstrations in `data` (deploy/retrieval.py)."""
+    if spec.get("conditioning"):
+        raise BundleError("a hierarchy conditioned on a future state cannot carry a retrieval index")
+    index, spec["retrieval"] = retrieval_index(tasks, data, seed, most)
+    optional[RETRIEVAL_FILE] = index.to_bytes()
+
+
+def files_of(path: str | Path) -> tuple[str, ...]:
+    """A bundle directory's files: the three every bundle holds, then each optional one it holds."""
+    return FILES + tuple(name for name in OPTIONAL_FILES if (Path(path) / name).is_file())
 
 
 def bundle_digest(path: str | Path) -> str:
-    """The content hash of a bundle directory: sha256 over each file's name, length and bytes, in FILES' order."""
+    """The content hash of a bundle directory: sha256 over each file's name, length and bytes, in `files_of`'s
+    order (a bundle without optional files hashes as it always did)."""
     h = hashlib.sha256()
-    for name in FILES:
+    for name in files_of(path):
         data = (Path(path) / name).read_bytes()
         h.update(b"%s\0%d\0" % (name.encode(), len(data)))
         h.update(data)
@@ -381,11 +421,14 @@ def load_bundle(path: str | Path) -> Bundle:
     if not path.is_dir():
         raise BundleError(f"{path}: not a bundle directory")
     present = {p.name for p in path.iterdir() if not p.name.startswith(".")}
-    missing, extra = sorted(set(FILES) - present), sorted(present - set(FILES))
+    missing, extra = sorted(set(FILES) - present), sorted(present - set(FILES) - set(OPTIONAL_FILES))
     if missing:
-        raise BundleError(f"{path}: missing file(s) {missing} (a bundle holds exactly {list(FILES)})")
+        raise BundleError(f"{path}: missing file(s) {missing} (a bundle holds {list(FILES)})")
     if extra:
-        raise BundleError(f"{path}: unexpected file(s) {extra} (a bundle holds exactly {list(FILES)}; no pickle)")
+        raise BundleError(
+            f"{path}: unexpected file(s) {extra} (a bundle holds {list(FILES)}, and may hold {list(OPTIONAL_FILES)}; "
+            "no pickle)"
+        )
     try:
         spec = json.loads((path / "spec.json").read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
@@ -397,8 +440,25 @@ def load_bundle(path: str | Path) -> Bundle:
     except (SafetensorError, OSError, ValueError) as err:
         raise BundleError(f"{path / 'weights.safetensors'}: not a safetensors file ({err})") from err
     bundle = bundle_from_parts(spec, tensors, path)
+    bundle.retrieval = retrieval_of(bundle, path)
     bundle.digest = bundle_digest(path)
     return bundle
+
+
+def retrieval_of(bundle: Bundle, path: Path) -> RetrievalIndex | None:
+    """The bundle's index of training segments, keyed with its normaliser; the spec's `retrieval` and the file
+    come together or not at all."""
+    file, recorded = path / RETRIEVAL_FILE, bundle.spec.get("retrieval")
+    if file.is_file() != (recorded is not None):
+        raise BundleError(f"{path}: spec.json's 'retrieval' and {RETRIEVAL_FILE} come together or not at all")
+    if recorded is None:
+        return None
+    if bundle.normalizer.condition is not None:
+        raise BundleError(f"{path}: a hierarchy conditioned on a future state cannot carry a retrieval index")
+    try:
+        return load_index(file, bundle.obs_dim, bundle.act_dim).keyed(bundle.normalizer)
+    except (SafetensorError, OSError, ValueError) as err:
+        raise BundleError(f"{file}: not this bundle's retrieval index ({err})") from err
 
 
 def bundle_from_parts(spec: dict[str, Any], tensors: dict[str, torch.Tensor], path: Path | None = None) -> Bundle:

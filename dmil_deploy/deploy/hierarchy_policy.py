@@ -224,6 +224,7 @@ class HierarchyPolicy:
             "code_version": code_version(),
             "date": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
         }
+        spec.pop("retrieval", None)  # what it retrieved is in its weights: an adapted bundle carries no index
         if self.lookup is not None:  # the demonstrations it looks its condition up in ride along in the spec
             spec["conditioning"] |= self.lookup.to_dict()
         return write_bundle(out, spec, self.bundle.model, self.params)

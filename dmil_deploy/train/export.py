@@ -9,7 +9,16 @@ from typing import Any
 
 from dmil_deploy.algo.dmil import LevelParams
 from dmil_deploy.algo.networks import Hierarchy
-from dmil_deploy.deploy.bundle import Bundle, BundleError, build_spec, bundle_from_parts, code_version, write_bundle
+from dmil_deploy.deploy.bundle import (
+    Bundle,
+    BundleError,
+    add_retrieval,
+    build_spec,
+    bundle_from_parts,
+    code_version,
+    write_bundle,
+)
+from dmil_deploy.deploy.retrieval import RetrievalOptions
 from dmil_deploy.embodiments import EMBODIMENTS, Embodiment, generic, recorded_embodiment, resolve_embodiment
 from dmil_deploy.envs.registry import EMBODIMENT_OF
 from dmil_deploy.train.checkpoint import load_checkpoint
@@ -96,7 +105,15 @@ def export_checkpoint(
     name: str | None = None,
     embodiment: str | None = None,
     gripper_channels: tuple[int, ...] = (),
+    retrieval: RetrievalOptions | None = None,
 ) -> Path:
-    """`dmil export`: a checkpoint's meta-trained hierarchy as a bundle."""
+    """`dmil export`: a checkpoint's meta-trained hierarchy as a bundle (with `retrieval`: and an index of its
+    training data's segments, deploy/retrieval.py)."""
     spec, model = spec_from_checkpoint(checkpoint, name or Path(out).name, embodiment, gripper_channels)
-    return write_bundle(out, spec, model, LevelParams(*model.split_params()))
+    optional = {}
+    if retrieval is not None:
+        ckpt = load_checkpoint(checkpoint)
+        add_retrieval(spec, optional, ckpt.tasks, retrieval.data or ckpt.extra.get("data"), ckpt.config.seed,
+                      retrieval.max_segments)  # fmt: skip
+    return write_bundle(out, spec, model, LevelParams(*model.split_params()), optional)
+
