@@ -33,7 +33,7 @@ def test_an_index_holds_whole_segments_of_the_demonstrations_at_most_the_bound()
     demos = [line_demo(0.0, 60), line_demo(100.0, 45), line_demo(200.0, 10)]  # 3 + 2 + none (too short)
     index = build_index(demos)
     assert index.obs.shape == (5, SEGMENT_STEPS, 2) and index.obs.dtype == np.float16
-    np.testing.assert_array_equal(index.obs[3].astype(np.float32), demos[1].observations[:SEGMENT_STEPS].astype(np.float16))
+    np.testing.assert_array_equal(index.obs[3], demos[1].observations[:SEGMENT_STEPS].astype(np.float16))
     bounded = build_index(demos, max_segments=2, seed=3)
     assert len(bounded) == 2 and np.equal(bounded.obs, build_index(demos, 2, seed=3).obs).all()  # the seed's draw
     with pytest.raises(ValueError, match="nothing to index"):
@@ -60,7 +60,8 @@ def test_retrieved_segments_pack_into_rows_with_a_masked_step_between_them() -> 
     assert batch.mask.shape == (3, 2 * SEGMENT_STEPS + 1)  # two to a row
     assert float(batch.mask[0, SEGMENT_STEPS]) == 0.0 and float(batch.mask[0, 0]) == 0.25
     assert float(batch.mask.sum()) == pytest.approx(5 * SEGMENT_STEPS * 0.25)
-    torch.testing.assert_close(batch.obs[1, SEGMENT_STEPS + 1], torch.from_numpy(norm.norm_obs(segments[3].observations[0])))
+    want = torch.from_numpy(norm.norm_obs(segments[3].observations[0]))
+    torch.testing.assert_close(batch.obs[1, SEGMENT_STEPS + 1], want)
 
 
 @pytest.fixture(scope="module")
@@ -85,8 +86,9 @@ def a_demo() -> Demo:
 
 def test_adaptation_retrieves_from_the_bundles_index_with_a_weight(indexed) -> None:
     plain, with_index = (load_bundle(p) for p in indexed)
-    assert with_index.spec["retrieval"] == {"segments": 40, "segment_steps": SEGMENT_STEPS, "data": str(indexed[1].parent / "data"),
-                                            "tasks": len(synthetic.train_tasks())}  # fmt: skip
+    data, tasks = str(indexed[1].parent / "data"), len(synthetic.train_tasks())
+    record = {"segments": 40, "segment_steps": SEGMENT_STEPS, "data": data, "tasks": tasks}
+    assert with_index.spec["retrieval"] == record
     assert with_index.digest != plain.digest and len(with_index.retrieval) == 40
     demo = a_demo()
     alone = adapt(with_index, [demo], backend="torch")
@@ -131,20 +133,35 @@ def test_the_index_survives_re_export_and_is_refused_when_it_does_not_match(inde
 
 @pytest.mark.server
 def test_the_server_retrieves_and_keeps_the_index_with_its_copy_of_the_bundle(indexed, tmp_path) -> None:
-    """A real server serving the indexed bundle adapts with retrieve; restarted after the bundle's directory is
-    gone, it serves its own copy, index included."""
-    from server_harness import ServerProcess
+    """A real server serving the indexed bundle adapts with retrieve, and keeps the index in its own copy of the
+    bundle; an indexed bundle loaded as a tar through the model repository retrieves too."""
+    import io
+    import tarfile
+
+    from server_harness import ServerProcess, post
 
     source = tmp_path / "bundle"
     shutil.copytree(indexed[1], source)
     state = tmp_path / "state"
-    srv = ServerProcess([str(source)], state).wait_ready()
+    srv = ServerProcess([f"indexed={source}", f"plain={indexed[0]}"], state).wait_ready()
     try:
-        reply = srv.client.adapt("arm", [a_demo()], settings={"retrieve": 3})
+        reply = srv.client.adapt("arm", [a_demo()], model="indexed", settings={"retrieve": 3})
         assert reply["report"]["retrieved"]["segments"] == 3
+        refused = post(srv, "/adapt", json.dumps({"robot_id": "other", "model": "plain", "demonstrations": [
+            {"observations": a_demo().observations.tolist(), "actions": a_demo().actions.tolist()}],
+            "settings": {"retrieve": 3}}).encode(), "application/json")  # fmt: skip
+        assert (refused[0], refused[1]["error"]) == (422, "retrieval_unavailable"), refused
+        buf = io.BytesIO()
+        with tarfile.open(fileobj=buf, mode="w") as tar:
+            for f in sorted(source.iterdir()):
+                tar.add(f, arcname=f"indexed/{f.name}")
+        status, body = post(srv, "/v2/repository/models/uploaded/load", buf.getvalue(), "application/x-tar")
+        assert status == 200, body
+        again = srv.client.adapt("arm2", [a_demo()], model="uploaded", settings={"retrieve": 2})
+        assert again["report"]["retrieved"]["segments"] == 2
     finally:
         srv.stop()
     kept = [d for d in (state / "bundles").iterdir() if not d.name.startswith(".")]
-    assert [sorted(p.name for p in d.iterdir()) for d in kept] == [
-        ["hierarchy.onnx", "retrieval.safetensors", "spec.json", "weights.safetensors"]
+    assert ["hierarchy.onnx", "retrieval.safetensors", "spec.json", "weights.safetensors"] in [
+        sorted(p.name for p in d.iterdir()) for d in kept
     ]

@@ -20,6 +20,9 @@
 #   train_untouched, final_untouched  DMIL with --randomize-untouched on the four splits, then evaluated as `final`
 #   bundle_schedule  the shipped bundle at the schedule chosen on Kitchen-Val-Orders, on the three unseen orders
 #   sim        dmil-sim kitchen through the server with the shipped bundle on the three unseen orders
+#   bundle_untouched  the shipped bundle's recipe with --randomize-untouched (the option chosen on the validation
+#              splits), at the schedule bundle_schedule chose, on the three unseen orders; ship_untouched makes it
+#              bundles/kitchen
 # Two sections (or one section on two SPLITS) run side by side fill the 2 cores (each training uses one thread): `dmil` beside `baselines`;
 # `evaluate` skips runs still training and results already written, so it can be run again as runs finish
 # (WORKERS=1 beside two trainings).
@@ -152,6 +155,26 @@ against 1.29 (150) and 1.23 (50)"
       --workers "${WORKERS:-1}" --out "$out"
   done
 }
+# The shipped bundle with the option chosen on the validation splits (experiments/kitchen-validation/README.md:
+# --randomize-untouched): `bundle`'s recipe on all 36 orders, exported with the schedule Kitchen-Val-Orders chose,
+# then on the three unseen orders, both draws (choosing nothing: the option and the schedule were chosen before).
+bundle_untouched() {
+  local run=runs/kitchen/all-dmil-untouched out=runs/kitchen/bundle-untouched
+  $DMIL train --data data/Kitchen --tasks-per-step 4 --steps 3000 --num-skills 4 --randomize-untouched --out "$run"
+  if [ ! -f "$out/spec.json" ]; then
+    rm -rf "$out-50"
+    $DMIL export "$run" --out "$out-50" --name kitchen
+    $DMIL export "$out-50" --out "$out" --name kitchen "${SCHEDULE[@]}" --schedule-chosen-on "Kitchen-Val-Orders (as \
+bundle_schedule: 500 steps at lr 0.05); --randomize-untouched chosen on the three validation splits"
+    rm -rf "$out-50"
+  fi
+  for draw in 0 1; do
+    local result=docs/results/kitchen/bundle/kitchen-bundle-untouched-steps500-draw$draw.json
+    [ -f "$result" ] || $DMIL evaluate "$out" --data data/Kitchen --splits test --draw "$draw" \
+      --workers "${WORKERS:-1}" --out "$result"
+  done
+}
+ship_untouched() { rm -rf bundles/kitchen && cp -r runs/kitchen/bundle-untouched bundles/kitchen; }
 # dmil-sim kitchen through the server with the shipped bundle on the three unseen orders (5 episodes each, seed
 # block 3, not one the result files use); the logs' summary lines go to docs/results/kitchen/bundle/sim/
 sim() {
