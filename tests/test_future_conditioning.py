@@ -173,8 +173,9 @@ def test_the_server_serves_the_lookup_restarts_it_each_episode_and_keeps_it_acro
     conditioned_bundle, tmp_path
 ) -> None:
     """Through a real server and real Zenoh clients: the served actions are the adapted policy's (two
-    demonstrations, looked up by episode), acting on states between theirs as one episode; a second episode (the client's reset: a new episode mark) and a stop
-    and resume each start the lookup over; a restarted server serves the version with the states it kept."""
+    demonstrations, looked up by episode), acting on states between theirs as one episode; a second episode (the
+    client's reset: a new episode mark) and a stop and resume each start the lookup over; a restarted server serves
+    the version with the states and the select it kept."""
     from server_harness import ServerProcess, post
 
     from dmil_deploy.client import ActClient, RemotePolicy, open_session
