@@ -46,10 +46,11 @@ def test_the_nearest_segments_are_those_along_the_demonstration_nearest_first() 
     demos = [line_demo(start) for start in (0.0, 50.0, 100.0)]
     norm = Normalizer.fit(demos)
     index = build_index(demos).keyed(norm)
-    found, dist = index.nearest(norm, line_demo(50.0).observations[:40], 2)
+    along = line_demo(50.0)
+    found, dist = index.nearest(norm, Demo(along.observations[:40], along.actions[:40]), 2)
     assert [d.info["retrieved"] for d in found] == [3, 4]  # the second demonstration's first two segments
-    assert dist[0] < 1e-2 and dist[0] <= dist[1]
-    found, _ = index.nearest(norm, line_demo(50.0).observations, 100)
+    assert dist[0] < 0.1 and dist[0] <= dist[1]  # float16 rounding of the stored states
+    found, _ = index.nearest(norm, line_demo(50.0), 100)
     assert len(found) == len(index)  # no more than it holds
 
 

@@ -302,7 +302,7 @@ def retrieved_demos(
     weight = DEFAULT_WEIGHT if settings.retrieve_weight is None else float(settings.retrieve_weight)
     chosen: dict[int, tuple[Demo, float]] = {}
     for demo in demos:
-        for segment, dist in zip(*bundle.retrieval.nearest(bundle.normalizer, demo.observations, count), strict=True):
+        for segment, dist in zip(*bundle.retrieval.nearest(bundle.normalizer, demo, count), strict=True):
             chosen.setdefault(segment.info["retrieved"], (segment, float(dist)))
     distances = [dist for _, dist in chosen.values()]
     record = {"segments": len(chosen), "weight": weight, "distance_median": float(np.median(distances)),

@@ -7,7 +7,9 @@ SEGMENT_STEPS consecutive steps (observations and actions, float16) cut from its
 and last step (computed when the bundle loads, with the bundle's normaliser). At adaptation, the posted
 demonstration is cut into segments of the same length (half a segment apart) and keyed alike; the `count` index
 segments nearest to any of them (L2 between keys) are added to the batch, each weighing `weight` against a real step's
-1 in both levels' losses. No learned embedding: the keys are the states themselves, as the lookup's are.
+1 in both levels' losses. No learned embedding: a key is the segment's states and actions themselves (Behavior
+Retrieval embeds state-action pairs, so that what is retrieved is the same behaviour in the same place, not any
+motion through the demonstration's states).
 """
 
 from __future__ import annotations
@@ -31,19 +33,19 @@ MAX_SEGMENTS = 10_000  # about 17 MB for a Sawyer (39 observation, 4 action dime
 class RetrievalIndex:
     obs: np.ndarray  # [N, SEGMENT_STEPS, obs_dim] raw observations
     act: np.ndarray  # [N, SEGMENT_STEPS, act_dim] raw actions
-    keys: np.ndarray | None = None  # [N, 3 * obs_dim]: `keyed` computes them with the bundle's normaliser
+    keys: np.ndarray | None = None  # [N, 3 * (obs_dim + act_dim)]: `keyed` computes them with the bundle's normaliser
 
     def __len__(self) -> int:
         return len(self.obs)
 
     def keyed(self, norm: Normalizer) -> RetrievalIndex:
-        self.keys = segment_keys(norm, self.obs.astype(np.float32))
+        self.keys = segment_keys(norm, self.obs.astype(np.float32), self.act.astype(np.float32))
         return self
 
-    def nearest(self, norm: Normalizer, observations: np.ndarray, count: int) -> tuple[list[Demo], np.ndarray]:
-        """The `count` segments nearest to those of one demonstration's observations (nearest first), and their
-        distances."""
-        query = segment_keys(norm, cut(np.asarray(observations, np.float32), SEGMENT_STEPS // 2))
+    def nearest(self, norm: Normalizer, demo: Demo, count: int) -> tuple[list[Demo], np.ndarray]:
+        """The `count` segments nearest to those of one demonstration (nearest first), and their distances."""
+        stride = SEGMENT_STEPS // 2
+        query = segment_keys(norm, *(cut(np.asarray(x, np.float32), stride) for x in (demo.observations, demo.actions)))
         # the squared distance of every index key to every query key, without an [N, Q, D] array
         sq = (self.keys**2).sum(1)[:, None] - 2.0 * self.keys @ query.T + (query**2).sum(1)[None, :]
         dist = np.sqrt(np.maximum(sq.min(1), 0.0))
@@ -60,19 +62,22 @@ class RetrievalIndex:
         return save({"obs": self.obs.astype(np.float16), "act": self.act.astype(np.float16)})
 
 
-def cut(obs: np.ndarray, stride: int) -> np.ndarray:
-    """[S, SEGMENT_STEPS, D]: the segments of one demonstration's observations, `stride` steps apart (a demonstration
-    shorter than a segment is one segment, its last step repeated)."""
-    if len(obs) < SEGMENT_STEPS:
-        obs = np.vstack([obs, np.repeat(obs[-1:], SEGMENT_STEPS - len(obs), axis=0)])
-    starts = range(0, len(obs) - SEGMENT_STEPS + 1, stride)
-    return np.stack([obs[s : s + SEGMENT_STEPS] for s in starts])
+def cut(x: np.ndarray, stride: int) -> np.ndarray:
+    """[S, SEGMENT_STEPS, D]: the segments of one demonstration's observations (or actions), `stride` steps apart (a
+    demonstration shorter than a segment is one segment, its last step repeated)."""
+    if len(x) < SEGMENT_STEPS:
+        x = np.vstack([x, np.repeat(x[-1:], SEGMENT_STEPS - len(x), axis=0)])
+    starts = range(0, len(x) - SEGMENT_STEPS + 1, stride)
+    return np.stack([x[s : s + SEGMENT_STEPS] for s in starts])
 
 
-def segment_keys(norm: Normalizer, segments: np.ndarray) -> np.ndarray:
-    """[S, 3 * obs_dim] float32: each segment's normalised observation at its first, middle and last step."""
-    steps = segments[:, [0, SEGMENT_STEPS // 2, SEGMENT_STEPS - 1]]
-    return ((steps - norm.obs_mean) / norm.obs_std).reshape(len(segments), -1).astype(np.float32)
+def segment_keys(norm: Normalizer, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
+    """[S, 3 * (obs_dim + act_dim)] float32: each segment's normalised observation and action at its first, middle
+    and last step."""
+    at = [0, SEGMENT_STEPS // 2, SEGMENT_STEPS - 1]
+    states = (obs[:, at] - norm.obs_mean) / norm.obs_std
+    actions = (act[:, at] - norm.act_mean) / norm.act_std
+    return np.concatenate([states, actions], axis=-1).reshape(len(obs), -1).astype(np.float32)
 
 
 def build_index(demos: list[Demo], max_segments: int = MAX_SEGMENTS, seed: int = 0) -> RetrievalIndex:
