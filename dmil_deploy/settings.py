@@ -37,6 +37,14 @@ class InputError(ValueError):
         return (InputError, (self.code, self.detail))
 
 
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int | np.integer) and not isinstance(v, bool)
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
 def _f(help: str, **meta: Any) -> Any:
     return option(None, help, **meta)
 
@@ -69,6 +77,10 @@ class AdaptSettings:
     retrieve_weight: float | None = _f(
         "with retrieve: what a retrieved step weighs in the losses against a given one's 1 (default 0.5)"
     )
+    window: int | None = _f(
+        "adapt on the demonstrations cut into windows of this many steps, as meta-training's segments are (default: "
+        "each demonstration whole)"
+    )
     lookup: str | None = _f(
         "a future-conditioned bundle: which demonstration the condition is looked up in, 'step' (the nearest at "
         "each step) or 'episode' (the nearest over the episode so far); default: the bundle's",
@@ -77,27 +89,20 @@ class AdaptSettings:
 
     def check(self) -> AdaptSettings:
         """Raise InputError("bad_settings") on a value outside its bounds; returns self."""
-        is_int = lambda v: isinstance(v, int | np.integer) and not isinstance(v, bool)  # noqa: E731
-        is_number = lambda v: isinstance(v, int | float) and not isinstance(v, bool)  # noqa: E731
-        if self.steps is not None and not (is_int(self.steps) and 0 <= self.steps <= self.MAX_STEPS):
-            raise InputError("bad_settings", f"steps must be an integer in [0, {self.MAX_STEPS}] (got {self.steps!r})")
-        if self.lr is not None and not (is_number(self.lr) and 0 < self.lr <= self.MAX_LR):
+        for name, low, high in (("steps", 0, self.MAX_STEPS), ("generate", 0, self.MAX_GENERATE),
+                                ("retrieve", 0, self.MAX_RETRIEVE), ("window", 2, self.MAX_STEPS)):  # fmt: skip
+            value = getattr(self, name)
+            if value is not None and not (_is_int(value) and low <= value <= high):
+                raise InputError("bad_settings", f"{name} must be an integer in [{low}, {high}] (got {value!r})")
+        if self.lr is not None and not (_is_number(self.lr) and 0 < self.lr <= self.MAX_LR):
             raise InputError("bad_settings", f"lr must be a number in (0, {self.MAX_LR:g}] (got {self.lr!r})")
-        if self.seed is not None and not (is_int(self.seed) and 0 <= self.seed < self.SEED_LIMIT):
+        if self.seed is not None and not (_is_int(self.seed) and 0 <= self.seed < self.SEED_LIMIT):
             raise InputError("bad_settings", f"seed must be an integer in [0, 2^31) (got {self.seed!r})")
+        weight = self.retrieve_weight
+        if weight is not None and not (_is_number(weight) and 0 < weight <= 1):
+            raise InputError("bad_settings", f"retrieve_weight must be a number in (0, 1] (got {weight!r})")
         if self.levels is not None and self.levels not in ADAPT_LEVELS:
             raise InputError("bad_settings", f"levels must be 'both', 'high' or 'low' (got {self.levels!r})")
-        if self.generate is not None and not (is_int(self.generate) and 0 <= self.generate <= self.MAX_GENERATE):
-            raise InputError(
-                "bad_settings", f"generate must be an integer in [0, {self.MAX_GENERATE}] (got {self.generate!r})"
-            )
-        if self.retrieve is not None and not (is_int(self.retrieve) and 0 <= self.retrieve <= self.MAX_RETRIEVE):
-            raise InputError(
-                "bad_settings", f"retrieve must be an integer in [0, {self.MAX_RETRIEVE}] (got {self.retrieve!r})"
-            )
-        weight = self.retrieve_weight
-        if weight is not None and not (is_number(weight) and 0 < weight <= 1):
-            raise InputError("bad_settings", f"retrieve_weight must be a number in (0, 1] (got {weight!r})")
         if self.lookup is not None and self.lookup not in LOOKUP_SELECT:
             raise InputError("bad_settings", f"lookup must be 'step' or 'episode' (got {self.lookup!r})")
         if self.clip_actions is not None and not isinstance(self.clip_actions, bool):

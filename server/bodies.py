@@ -227,6 +227,7 @@ class SettingsBody(Body):
     generate: int | None = None  # demonstrations generated from each one posted (embodiments declaring frames)
     retrieve: int | None = None  # training segments retrieved per demonstration (a bundle with a retrieval index)
     retrieve_weight: float | None = None
+    window: int | None = None  # adapt on windows of this many steps, not whole demonstrations
     lookup: Literal["step", "episode"] | None = None  # a future-conditioned bundle: where its condition comes from
 
 

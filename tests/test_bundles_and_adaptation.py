@@ -226,6 +226,22 @@ def test_adaptation_lowers_held_out_loss_and_is_deterministic(bundle) -> None:
         assert all(torch.equal(a[n], b[n]) for n in a)
 
 
+def test_adaptation_on_windows_cuts_each_demonstration_into_consecutive_rows(bundle) -> None:
+    from dmil_deploy.deploy.adaptation import windows
+
+    support, query = held_out_demos(2)
+    cut = windows([support], 7)
+    assert [len(w) for w in cut] == [7] * (len(support) // 7) + ([len(support) % 7] if len(support) % 7 else [])
+    np.testing.assert_array_equal(np.concatenate([w.observations for w in cut]), support.observations)
+    windowed = adapt(bundle, [support], AdaptSettings(window=7))
+    assert windowed.report.demo_steps == len(support)  # the same steps, in other rows
+    assert bc_loss(windowed, query) < 0.5 * bc_loss(meta_trained_policy(bundle), query)
+    assert windowed.report.high_loss_before != adapt(bundle, [support]).report.high_loss_before  # continuity cut
+    for bad in (1, 2001, 2.5):
+        with pytest.raises(InputError, match=r"window must be an integer in \[2, 2000\]"):
+            AdaptSettings(window=bad).check()
+
+
 @pytest.mark.parametrize(
     ("before", "after", "others", "refused"),
     [

@@ -233,7 +233,7 @@ def adapt_validated(
     start = time.perf_counter()
     torch.manual_seed(seed)
     generated, records = generated_demos(bundle, demos, settings.generate or 0, seed)
-    batch = demos_to_batch(network_inputs(bundle, demos + generated), bundle.normalizer)
+    batch = demos_to_batch(windows(network_inputs(bundle, demos + generated), settings.window), bundle.normalizer)
     retrieved, weight, retrieval = retrieved_demos(bundle, demos, settings)
     if retrieved:  # the retrieved segments' rows after the demonstrations', as long as theirs
         batch = batch.joined(packed(retrieved, bundle.normalizer, batch.mask.shape[1], weight))
@@ -308,6 +308,15 @@ def retrieved_demos(
     record = {"segments": len(chosen), "weight": weight, "distance_median": float(np.median(distances)),
               "distance_max": float(np.max(distances))}  # fmt: skip
     return [segment for segment, _ in chosen.values()], weight, record
+
+
+def windows(demos: list[Demo], window: int | None) -> list[Demo]:
+    """The demonstrations as the adaptation batch's rows: whole (window None), or cut into consecutive windows of
+    `window` steps (the last one shorter), as meta-training's segments are."""
+    if window is None:
+        return demos
+    return [Demo(d.observations[s : s + window], d.actions[s : s + window]) for d in demos
+            for s in range(0, len(d), window)]  # fmt: skip
 
 
 def lookup_select(bundle: Bundle, settings: AdaptSettings) -> str | None:

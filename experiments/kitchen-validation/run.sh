@@ -30,6 +30,9 @@
 #                              the episode so far (--adapt-lookup episode), not the nearest at each step
 #   future_untouched           both candidates together (--future-horizon 10 ... --randomize-untouched), seeds 0 and 1
 #                              (future_untouched_seed1), then validate_future_untouched (LOOKUP: the lookup's select)
+#   finetune                   the issue's third candidate, a longer fine-tune's shape, on the untouched runs: only the
+#                              high level or only the sub-skills adapted, or adaptation on 100-step windows (the
+#                              meta-training segments' length) instead of whole demonstrations
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1 MUJOCO_GL=egl
@@ -86,6 +89,11 @@ future_untouched_seed1() {
   for split in "${SPLITS[@]}"; do
     train "$split" dmil-future-untouched-seed1 "${FUTURE[@]}" --randomize-untouched --seed 1
   done
+}
+finetune() {
+  TAG=-levels-high validate_candidate untouched --adapt-levels high
+  TAG=-levels-low validate_candidate untouched --adapt-levels low
+  TAG=-window100 validate_candidate untouched --adapt-window 100
 }
 validate_future_untouched() { validate_candidate future-untouched --adapt-lookup "${LOOKUP:?LOOKUP=step|episode}"; }
 policy_of() {  # policy_of <run> <split>: what evaluation adapts (the run, or its wide-limits bundle)
