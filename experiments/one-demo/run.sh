@@ -8,7 +8,7 @@
 #   differences differences_seed1 validate_differences validate_differences_seed1
 #   ml10_steps6000 ml10_steps6000_seed1 validate_ml10_steps6000 validate_ml10_steps6000_seed1
 #   baseline_schedules near_far generate8 generate_counts final_generate (COUNT=N)
-#   inner_generate inner_generate_seed1 validate_inner_generate
+#   inner_generate inner_generate_seed1 validate_inner_generate retrieval final_retrieval (COUNT=N)
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1
@@ -162,6 +162,34 @@ inner_generate_seed1() { dev_run ml45-dev-inner-generate8-seed1 --inner-demos 1 
 validate_inner_generate() {
   for run in ml45-dev-inner-generate8 ml45-dev-inner-generate8-seed1; do
     POLICY=runs/one-demo/$run near_far_eval "$run-generate8" --adapt-generate 8
+  done
+}
+
+# Retrieval (issue item 3; README "the rules, fixed before their runs"): both references exported with an index of
+# their 40 development tasks (10000 segments), no retraining; 8 and 16 segments retrieved per demonstration.
+retrieval() {
+  for run in ml45-dev-reference ml45-dev-reference-seed1; do
+    local bundle=runs/one-demo/$run-retrieval
+    [ -f "$bundle/spec.json" ] || $DMIL export "runs/one-demo/$run" --embodiment sawyer-metaworld --out "$bundle" \
+      --retrieval-index
+    for count in 8 16; do POLICY=$bundle near_far_eval "$run-retrieve$count" --adapt-retrieve "$count"; done
+  done
+  .venv/bin/python experiments/one-demo/generate_rule.py --lever retrieve 8 16
+}
+# Its final runs (COUNT=N: the count of the rule's table above): the shipped ML45 and ML10 bundles re-exported with an
+# index of their training tasks (same weights), once on their meta-test tasks, both draws, beside final_generate's rows
+# without it (docs/results/generate/).
+final_retrieval() {
+  local count=${COUNT:?COUNT=N: the count of retrieved segments} out=docs/results/retrieval
+  mkdir -p "$out"
+  for suite in ML45 ML10; do
+    local bundle=runs/one-demo/metaworld-${suite,,}-retrieval
+    [ -f "$bundle/spec.json" ] || $DMIL export "bundles/metaworld-${suite,,}" --out "$bundle" --retrieval-index
+    for draw in 0 1; do
+      local name=${suite,,}-dmil-retrieve$count-draw$draw
+      [ -f "$out/$name.json" ] || $DMIL evaluate "$bundle" --data "data/$suite" --out "$out/$name.json" --workers 1 \
+        --splits test --draw "$draw" --adapt-retrieve "$count"
+    done
   done
 }
 
