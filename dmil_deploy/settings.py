@@ -18,12 +18,18 @@ BACKENDS = ("numpy", "onnxruntime", "torch")  # how an adapted policy computes a
 ADAPT_LEVELS = {"both": (True, True), "high": (True, False), "low": (False, True)}
 # How a hierarchy conditioned on a future state (data/future.py) picks, of the demonstrations it adapted on, the one
 # its condition is looked up in (with one demonstration they are the same). The spec's conditioning.select is the
-# bundle's default; older bundles, which do not record it, look up by step.
+# bundle's default: "episode" for new bundles (chosen on the Kitchen validation splits,
+# experiments/kitchen-validation/README.md); a spec written before select was recorded looks up by step.
 LOOKUP_SELECT = {
     "step": "the demonstration whose state is nearest at this step",
     "episode": "the demonstration whose states have been nearest over the episode so far (the sum of the distances)",
 }
-DEFAULT_LOOKUP = "step"
+DEFAULT_LOOKUP = "episode"
+
+
+def spec_lookup(conditioning: dict[str, Any]) -> str:
+    """The select a spec's `conditioning` records ("step" where it records none: a bundle from before)."""
+    return conditioning.get("select", "step")
 
 
 class InputError(ValueError):

@@ -63,10 +63,10 @@ def test_the_lookup_follows_the_demonstration_forward_within_its_window() -> Non
     assert end.condition(np.array([3.0]))[0] == 3  # the last state once the demonstration is over
 
 
-def test_the_nearest_of_several_demonstrations_gives_the_condition() -> None:
+def test_by_step_the_nearest_of_several_demonstrations_gives_the_condition() -> None:
     a, b = np.zeros((20, 2), np.float32), np.ones((20, 2), np.float32) * 10
     a[:, 0], b[:, 0] = np.arange(20), 100 + np.arange(20)
-    lookup = FutureLookup([a, b], np.array([0, 1]), 2, np.ones(2, np.float32))
+    lookup = FutureLookup([a, b], np.array([0, 1]), 2, np.ones(2, np.float32), select="step")
     assert lookup.condition(np.array([101.0, 10.0]))[0] == 103  # b's state 1, then 2 ahead
     # a's index moved on meanwhile to its state nearest that observation (its last), and never goes back
     assert lookup.last == [19, 1] and lookup.condition(np.array([4.0, 0.0]))[0] == 19
@@ -106,7 +106,7 @@ def test_a_conditioned_bundle_records_its_horizon_and_its_graph_takes_the_condit
     import onnxruntime as ort
 
     bundle = load_bundle(conditioned_bundle)
-    assert bundle.spec["conditioning"] == {"horizon": HORIZON, "window": 20, "select": "step"}
+    assert bundle.spec["conditioning"] == {"horizon": HORIZON, "window": 20, "select": "episode"}
     assert bundle.normalizer.condition.tolist() == list(range(bundle.obs_dim))  # default: every slot
     session = ort.InferenceSession(str(conditioned_bundle / "hierarchy.onnx"), providers=["CPUExecutionProvider"])
     assert session.get_inputs()[0].shape == ["batch", 2 * bundle.obs_dim]
@@ -133,7 +133,7 @@ def test_every_backend_acts_alike_and_a_saved_adaptation_acts_the_same_when_load
     again = np.array([loaded.act(o)[0] for o in demo.observations])
     np.testing.assert_allclose(again, episodes["numpy"], atol=1e-6)
 
-    assert policy.report.lookup == "step" and loaded.lookup.select == "step"  # the spec's default
+    assert policy.report.lookup == "episode" and loaded.lookup.select == "episode"  # the spec's default
     unadapted = meta_trained_policy(bundle, "numpy")  # no demonstration: the condition is the state itself
     assert unadapted.lookup is None and np.isfinite(unadapted.act(demo.observations[0])[0]).all()
 
@@ -154,6 +154,19 @@ def test_a_spec_whose_conditioning_disagrees_with_its_normaliser_is_refused(cond
         (broken / "spec.json").write_text(json.dumps(spec))
         with pytest.raises(BundleError, match=message):
             load_bundle(broken)
+
+
+def test_a_spec_from_before_select_was_recorded_looks_up_by_step(conditioned_bundle, tmp_path) -> None:
+    import shutil
+
+    older = tmp_path / "older"
+    shutil.copytree(conditioned_bundle, older)
+    spec = json.loads((older / "spec.json").read_text())
+    del spec["conditioning"]["select"]
+    (older / "spec.json").write_text(json.dumps(spec))
+    demos = [a_demo(), a_demo(seed=6)]
+    assert adapt(load_bundle(older), demos).lookup.select == "step"
+    assert adapt(load_bundle(older), demos, AdaptSettings(lookup="episode")).report.lookup == "episode"
 
 
 def test_the_options_are_checked_before_training(tmp_path) -> None:

@@ -27,7 +27,7 @@ from dmil_deploy.deploy.adaptation_report import AdaptationReport
 from dmil_deploy.deploy.bundle import OBS_MARGIN_STD, Bundle
 from dmil_deploy.deploy.hierarchy_policy import HierarchyPolicy
 from dmil_deploy.deploy.retrieval import DEFAULT_WEIGHT, packed
-from dmil_deploy.settings import ADAPT_LEVELS, DEFAULT_LOOKUP, AdaptSettings, InputError, check_backend
+from dmil_deploy.settings import ADAPT_LEVELS, AdaptSettings, InputError, check_backend, spec_lookup
 
 # The bound on each test-time step's gradient norm (per level). Ordinary adaptations stay below it, so they are
 # bit-identical to unbounded ones; demonstrations at the edge of the observation limits diverge without it
@@ -323,7 +323,7 @@ def lookup_select(bundle: Bundle, settings: AdaptSettings) -> str | None:
     """How a conditioned hierarchy's lookup will pick its demonstration: the request's, else the spec's (None: the
     hierarchy is not conditioned)."""
     cond = bundle.spec.get("conditioning")
-    return (settings.lookup or cond.get("select", DEFAULT_LOOKUP)) if cond else None
+    return (settings.lookup or spec_lookup(cond)) if cond else None
 
 
 def network_inputs(bundle: Bundle, demos: list[Demo]) -> list[Demo]:

@@ -42,7 +42,7 @@ from dmil_deploy.deploy.retrieval import FILE as RETRIEVAL_FILE
 from dmil_deploy.deploy.retrieval import RetrievalIndex, RetrievalOptions, load_index, retrieval_index
 from dmil_deploy.embodiments import EMBODIMENTS, SLOT_KINDS, Embodiment, EmbodimentMismatch, check_spec, parse_key
 from dmil_deploy.protocol import channel_kinds
-from dmil_deploy.settings import ADAPT_LEVELS, DEFAULT_LOOKUP, LOOKUP_SELECT
+from dmil_deploy.settings import ADAPT_LEVELS, DEFAULT_LOOKUP, LOOKUP_SELECT, spec_lookup
 
 FORMAT = "dmil-bundle/1"
 FILES = ("spec.json", "weights.safetensors", "hierarchy.onnx")
@@ -107,7 +107,7 @@ class Bundle:
             return None
         std = np.asarray(self.normalizer.obs_std, np.float32)[dims]
         window = int(cond.get("window", LOOKUP_WINDOW))
-        select = select or cond.get("select", DEFAULT_LOOKUP)
+        select = select or spec_lookup(cond)
         if demos is not None:
             states = [np.asarray(obs, np.float32)[:, dims] for obs in demos]
         elif states is None and cond.get("states"):
@@ -407,7 +407,7 @@ def check_conditioning(spec: dict[str, Any], norm: Normalizer) -> None:
     horizon, window = cond.get("horizon"), cond.get("window", LOOKUP_WINDOW)
     if type(horizon) is not int or horizon < 1 or type(window) is not int or window < 1:
         raise BundleError("spec.json: conditioning.horizon and conditioning.window must be whole numbers from 1")
-    if cond.get("select", DEFAULT_LOOKUP) not in LOOKUP_SELECT:
+    if spec_lookup(cond) not in LOOKUP_SELECT:
         raise BundleError(f"spec.json: conditioning.select must be one of {sorted(LOOKUP_SELECT)}")
     if len(dims) == 0 or dims.min() < 0 or dims.max() >= obs_dim:
         raise BundleError(f"spec.json: the normalisation's condition must be observation dimensions in [0, {obs_dim})")
