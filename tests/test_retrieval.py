@@ -101,6 +101,8 @@ def test_adaptation_retrieves_from_the_bundles_index_with_a_weight(indexed) -> N
     assert losses[0] != losses[1] != losses[2]  # the segments weigh in, the more the heavier
     obs = demo.observations[0]
     assert not np.allclose(alone.act(obs)[0], helped.act(obs)[0])
+    short = adapt(with_index, [demo], AdaptSettings(retrieve=6, window=5), backend="torch")  # rows shorter than
+    assert short.report.retrieved["segments"] == 6  # a segment: every row padded to the segments' length
     with pytest.raises(InputError, match="carries no retrieval index") as refused:
         adapt(plain, [demo], AdaptSettings(retrieve=6))
     assert refused.value.code == "retrieval_unavailable"

@@ -32,11 +32,18 @@ class Batch:
         return self.mask.reshape(-1)
 
     def joined(self, other: Batch) -> Batch:
-        """This batch's rows, then `other`'s (of the same length)."""
+        """This batch's rows, then `other`'s; the shorter rows padded (masked) to the longer's length."""
         import torch
+        import torch.nn.functional as F
 
-        return Batch(*(torch.cat([a, b]) for a, b in zip((self.obs, self.act, self.mask),
-                                                         (other.obs, other.act, other.mask), strict=True)))  # fmt: skip
+        length = max(self.mask.shape[1], other.mask.shape[1])
+
+        def padded(t):  # [B, L, ...] -> [B, length, ...]
+            extra = length - t.shape[1]
+            return F.pad(t, (0, 0) * (t.dim() - 2) + (0, extra)) if extra else t
+
+        parts = zip((self.obs, self.act, self.mask), (other.obs, other.act, other.mask), strict=True)
+        return Batch(*(torch.cat([padded(a), padded(b)]) for a, b in parts))
 
     def to(self, device: torch.device | str, dtype: torch.dtype | None = None) -> Batch:
         return Batch(*(t.to(device=device, dtype=dtype or t.dtype) for t in (self.obs, self.act, self.mask)))
