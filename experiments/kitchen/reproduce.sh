@@ -22,7 +22,7 @@
 #   sim        dmil-sim kitchen through the server with the shipped bundle on the three unseen orders
 #   bundle_untouched  the shipped bundle's recipe with --randomize-untouched (the option chosen on the validation
 #              splits), at the schedule bundle_schedule chose, on the three unseen orders; ship_untouched makes it
-#              bundles/kitchen
+#              bundles/kitchen (then SIM_OUT=docs/results/kitchen/bundle/sim-untouched sim: through the server)
 # Two sections (or one section on two SPLITS) run side by side fill the 2 cores (each training uses one thread): `dmil` beside `baselines`;
 # `evaluate` skips runs still training and results already written, so it can be run again as runs finish
 # (WORKERS=1 beside two trainings).
@@ -177,12 +177,12 @@ bundle_schedule: 500 steps at lr 0.05); --randomize-untouched chosen on the thre
 ship_untouched() { rm -rf bundles/kitchen && cp -r runs/kitchen/bundle-untouched bundles/kitchen; }
 # dmil-sim kitchen through the server with the shipped bundle on the three unseen orders (5 episodes each, seed
 # block 3, not one the result files use); the logs' summary lines go to docs/results/kitchen/bundle/sim/
-sim() {
+sim() {  # SIM_OUT: where the summaries go (default docs/results/kitchen/bundle/sim)
+  local out=${SIM_OUT:-docs/results/kitchen/bundle/sim}
   OUT=sim-out/kitchen experiments/sim_through_server.sh bundles/kitchen kitchen 3 5 \
     $($PY -c 'from dmil_deploy.envs.kitchen.suites import UNSEEN_ORDERS; print(" ".join(UNSEEN_ORDERS))')
-  mkdir -p docs/results/kitchen/bundle/sim
-  for log in sim-out/kitchen/*,*.log; do sed "s/; skill sequences.*//" "$log" \
-    > "docs/results/kitchen/bundle/sim/$(basename "$log")"; done
+  mkdir -p "$out"
+  for log in sim-out/kitchen/*,*.log; do sed "s/; skill sequences.*//" "$log" > "$out/$(basename "$log")"; done
 }
 
 # The demonstration with no learning (dmil evaluate --playback): replayed open loop, and the nearest-state lookup, on
