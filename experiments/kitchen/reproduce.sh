@@ -18,6 +18,7 @@
 #   final      the four splits' DMIL runs at the test-time schedule chosen on the validation splits, both draws
 #   final_baselines  the baselines at that schedule, both draws (retrained where missing)
 #   train_untouched, final_untouched  DMIL with --randomize-untouched on the four splits, then evaluated as `final`
+#   train_future_untouched, final_future_untouched  the same with --future-horizon 10 as well
 #   bundle_schedule  the shipped bundle at the schedule chosen on Kitchen-Val-Orders, on the three unseen orders
 #   sim        dmil-sim kitchen through the server with the shipped bundle on the three unseen orders
 #   bundle_untouched  the shipped bundle's recipe with --randomize-untouched (the option chosen on the validation
@@ -127,6 +128,17 @@ final_untouched() {
   for split in "${SPLITS[@]}"; do
     train "$split" dmil-untouched --num-skills 4 --randomize-untouched  # resumes; a finished run is kept
     evaluate_final "$split" dmil-untouched
+  done
+}
+# Both candidates together, if the validation splits choose them over --randomize-untouched alone
+# (experiments/kitchen-validation/README.md, "The lookup in one demonstration, and both candidates together"): the
+# same on the four test splits, looked up by episode (the conditioned bundles' default), evaluated once as `final`.
+FUTURE_UNTOUCHED=(--num-skills 4 --future-horizon 10 --future-slots robot_joint_pos object_qpos --randomize-untouched)
+train_future_untouched() { for split in "${SPLITS[@]}"; do train "$split" dmil-future-untouched "${FUTURE_UNTOUCHED[@]}"; done; }
+final_future_untouched() {
+  for split in "${SPLITS[@]}"; do
+    train "$split" dmil-future-untouched "${FUTURE_UNTOUCHED[@]}"  # resumes; a finished run is kept
+    evaluate_final "$split" dmil-future-untouched
   done
 }
 # The baselines at DMIL's chosen schedule (no sweep of their own on Kitchen: the same schedule for every method, as
