@@ -120,10 +120,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     export.add_argument("--adapt-lr", type=float, default=None, help="re-exporting a bundle: its new default lr")
     export.add_argument(
+        "--adapt-window",
+        type=int,
+        default=None,
+        help="re-exporting a bundle: adapt on windows of this many steps by default (settings.window)",
+    )
+    export.add_argument(
         "--schedule-chosen-on",
         default=None,
         metavar="TEXT",
-        help="with --adapt-steps/--adapt-lr: how they were chosen (recorded in the spec's provenance)",
+        help="with --adapt-steps/--adapt-lr/--adapt-window: how they were chosen (recorded in the spec's provenance)",
     )
     list_argument(export, "--gripper-channels", kind=int, help="generic robots: the gripper action channels (e.g. 6)")
     export.add_argument(
@@ -268,12 +274,15 @@ def cmd_export(args: argparse.Namespace) -> int:
         from dmil_deploy.embodiments import resolve_embodiment
 
         emb = resolve_embodiment(args.embodiment) if args.embodiment else None
-        schedule = {"steps": args.adapt_steps, "lr": args.adapt_lr, "chosen_on": args.schedule_chosen_on}
-        given_schedule = args.adapt_steps is not None or args.adapt_lr is not None
+        schedule = {"steps": args.adapt_steps, "lr": args.adapt_lr, "window": args.adapt_window,
+                    "chosen_on": args.schedule_chosen_on}  # fmt: skip
+        given_schedule = any(v is not None for v in (args.adapt_steps, args.adapt_lr, args.adapt_window))
         schedule = schedule if given_schedule else None
         out = reexport_bundle(args.checkpoint, args.out, args.name, emb, schedule, retrieval_options(args))
-    elif args.adapt_steps is not None or args.adapt_lr is not None:
-        raise ValueError("--adapt-steps/--adapt-lr re-export a bundle; a checkpoint exports its training config's")
+    elif any(v is not None for v in (args.adapt_steps, args.adapt_lr, args.adapt_window)):
+        raise ValueError(
+            "--adapt-steps/--adapt-lr/--adapt-window re-export a bundle; a checkpoint exports its training config's"
+        )
     else:
         retrieval = retrieval_options(args)
         out = export_checkpoint(args.checkpoint, args.out, args.name, args.embodiment, grippers, retrieval)

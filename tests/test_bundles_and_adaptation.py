@@ -421,5 +421,14 @@ def test_reexport_records_a_chosen_test_time_schedule_and_evaluation_reads_bundl
     assert out.spec["provenance"]["schedule"] == {"before": {"steps": 50, "lr": 0.05}, "chosen_on": "validation tasks"}
     with pytest.raises(BundleError, match=r"not \['steps_per_demo'\]"):
         reexport_bundle(source, tmp_path / "bad", schedule={"steps_per_demo": 3})
+    windowed = load_bundle(reexport_bundle(source, tmp_path / "windowed", schedule={"window": 7, "chosen_on": "x"}))
+    assert windowed.spec["adaptation"]["window"] == 7  # adaptation cuts the demonstrations into 7-step rows
+    rng = np.random.default_rng(0)
+    demo = Demo(rng.normal(0, 0.5, (30, 3)).astype(np.float32), rng.uniform(-0.5, 0.5, (30, 2)).astype(np.float32))
+    assert adapt(windowed, [demo]).report.high_loss_before == adapt(load_bundle(source), [demo], AdaptSettings(
+        window=7)).report.high_loss_before  # fmt: skip
+    assert adapt(windowed, [demo], AdaptSettings(window=30)).report.high_loss_before == adapt(
+        load_bundle(source), [demo]).report.high_loss_before  # a request's window over the bundle's  # fmt: skip
+    assert adapt(windowed, [demo]).report.high_loss_before != adapt(load_bundle(source), [demo]).report.high_loss_before
     assert load_policy_source(tmp_path / "scheduled").spec["adaptation"]["steps"] == 20
     assert training_record(tmp_path / "scheduled")["bundle_adaptation"]["steps"] == 20

@@ -233,7 +233,8 @@ def adapt_validated(
     start = time.perf_counter()
     torch.manual_seed(seed)
     generated, records = generated_demos(bundle, demos, settings.generate or 0, seed)
-    batch = demos_to_batch(windows(network_inputs(bundle, demos + generated), settings.window), bundle.normalizer)
+    window = settings.window if settings.window is not None else defaults.get("window")  # None: whole
+    batch = demos_to_batch(windows(network_inputs(bundle, demos + generated), window), bundle.normalizer)
     retrieved, weight, retrieval = retrieved_demos(bundle, demos, settings)
     if retrieved:  # the retrieved segments' rows after the demonstrations', as long as theirs
         batch = batch.joined(packed(retrieved, bundle.normalizer, batch.mask.shape[1], weight))

@@ -54,6 +54,9 @@ OPTIONAL_FILES = (RETRIEVAL_FILE,)
 OBS_MARGIN_STD = 10.0
 
 
+SCHEDULE_KEYS = ("steps", "lr", "window")  # the adaptation defaults a re-export may set (window: whole if absent)
+
+
 class BundleError(ValueError):
     """A bundle that cannot be loaded; the message says which file and why."""
 
@@ -303,8 +306,8 @@ def reexport_bundle(
     observation limits (and the ONNX graph's observation clamp) are computed again by this version's rule, with the
     margin the bundle recorded and the slot kinds and least margins of its embodiment: the registered one of its
     name, or `emb` (a file of the same embodiment with other margins: how a slot's limits are widened). `schedule`
-    ({"steps", "lr"}, either): new defaults of test-time adaptation, with `schedule["chosen_on"]` saying how they
-    were chosen (recorded in the spec's provenance). `retrieval`: with an index of its training tasks'
+    ({"steps", "lr", "window"}, any of them): new defaults of test-time adaptation, with `schedule["chosen_on"]`
+    saying how they were chosen (recorded in the spec's provenance). `retrieval`: with an index of its training tasks'
     demonstrations (those its provenance names), made again if it had one; its other optional files are kept."""
     bundle = load_bundle(source)
     spec = json.loads(json.dumps(bundle.spec))
@@ -326,12 +329,15 @@ def reexport_bundle(
             spec["action_model"] = emb.action_model.to_dict()
     spec["name"] = name or spec["name"]
     if schedule:
-        unknown = sorted(set(schedule) - {"steps", "lr", "chosen_on"})
+        unknown = sorted(set(schedule) - {*SCHEDULE_KEYS, "chosen_on"})
         if unknown:
-            raise BundleError(f"a test-time schedule has steps, lr and chosen_on, not {unknown}")
-        before = {k: spec["adaptation"][k] for k in ("steps", "lr")}
-        spec["adaptation"] |= {k: v for k, v in schedule.items() if k in ("steps", "lr") and v is not None}
-        spec["provenance"]["schedule"] = {"before": before, "chosen_on": schedule.get("chosen_on")}
+            raise BundleError(f"a test-time schedule has steps, lr, window and chosen_on, not {unknown}")
+        before = {k: spec["adaptation"][k] for k in SCHEDULE_KEYS if k in spec["adaptation"]}
+        spec["adaptation"] |= {k: v for k, v in schedule.items() if k in SCHEDULE_KEYS and v is not None}
+        earlier = spec["provenance"].get("schedule")  # a schedule chosen before this one stays on record
+        spec["provenance"]["schedule"] = {"before": before, "chosen_on": schedule.get("chosen_on")} | (
+            {"earlier": earlier} if earlier else {}
+        )
     kept = {name: (bundle.path / name).read_bytes() for name in files_of(bundle.path) if name in OPTIONAL_FILES}
     if retrieval is not None:
         made = spec["provenance"]

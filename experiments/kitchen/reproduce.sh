@@ -23,7 +23,9 @@
 #   sim        dmil-sim kitchen through the server with the shipped bundle on the three unseen orders
 #   bundle_untouched  the shipped bundle's recipe with --randomize-untouched (the option chosen on the validation
 #              splits), at the schedule bundle_schedule chose, on the three unseen orders; ship_untouched makes it
-#              bundles/kitchen (then SIM_OUT=docs/results/kitchen/bundle/sim-untouched sim: through the server)
+#              bundles/kitchen (then SIM_OUT=docs/results/kitchen/bundle/sim-untouched sim: through the server);
+#              ship_window100 gives it the fine-tune's batch chosen there (100-step windows)
+#   final_untouched_window100  the untouched runs' final evaluation again with 100-step windows
 # Two sections (or one section on two SPLITS) run side by side fill the 2 cores (each training uses one thread): `dmil` beside `baselines`;
 # `evaluate` skips runs still training and results already written, so it can be run again as runs finish
 # (WORKERS=1 beside two trainings).
@@ -104,10 +106,11 @@ bundle() {
 # 0.05, over two training seeds), applied once to the four test splits' DMIL runs (the `dmil` section's; trained
 # here if they are missing), both demonstration draws, 1 and 3 shots, into docs/results/kitchen/final/.
 SCHEDULE=(--adapt-steps 500 --adapt-lr 0.05)
-evaluate_final() {  # evaluate_final <split> <method>: runs/kitchen/<split>-<method> at SCHEDULE, both draws
+evaluate_final() { evaluate_final_as "$1" "$2" "$2"; }  # <split> <method>: runs/kitchen/<split>-<method>
+evaluate_final_as() {  # evaluate_final_as <split> <method> <name>: that run at SCHEDULE, both draws, as <name>
   mkdir -p docs/results/kitchen/final
   for draw in 0 1; do
-    local out=docs/results/kitchen/final/$1-$2-draw$draw.json
+    local out=docs/results/kitchen/final/$1-$3-draw$draw.json
     [ -f "$out" ] && continue
     $DMIL evaluate "runs/kitchen/$1-$2" --data data/Kitchen --split-of "$1" --splits test --draw "$draw" \
       --workers "${WORKERS:-1}" "${SCHEDULE[@]}" --out "$out"
@@ -129,6 +132,12 @@ final_untouched() {
     train "$split" dmil-untouched --num-skills 4 --randomize-untouched  # resumes; a finished run is kept
     evaluate_final "$split" dmil-untouched
   done
+}
+# The fine-tune's batch the validation splits chose for the --randomize-untouched runs (experiments/kitchen-validation/
+# README.md, "The third candidate"): 100-step windows; the final_untouched runs again with it, both draws.
+final_untouched_window100() {
+  local SCHEDULE=("${SCHEDULE[@]}" --adapt-window 100)  # bash's dynamic scope: what evaluate_final_as reads
+  for split in "${SPLITS[@]}"; do evaluate_final_as "$split" dmil-untouched dmil-untouched-window100; done
 }
 # Both candidates together, if the validation splits choose them over --randomize-untouched alone
 # (experiments/kitchen-validation/README.md, "The lookup in one demonstration, and both candidates together"): the
@@ -187,6 +196,15 @@ bundle_schedule: 500 steps at lr 0.05); --randomize-untouched chosen on the thre
   done
 }
 ship_untouched() { rm -rf bundles/kitchen && cp -r runs/kitchen/bundle-untouched bundles/kitchen; }
+# The shipped bundle's adaptation on 100-step windows (the fine-tune's batch the validation splits chose), same weights
+ship_window100() {
+  rm -rf runs/kitchen/bundle-window100
+  $DMIL export bundles/kitchen --out runs/kitchen/bundle-window100 --name kitchen --adapt-window 100 \
+    --schedule-chosen-on "the fine-tune's batch on the three validation splits (experiments/kitchen-validation/\
+README.md, the third candidate): 100-step windows, the rule's value 1.342 / 1.233 against whole demonstrations' \
+1.300 / 1.221 at the two training seeds"
+  rm -rf bundles/kitchen && mv runs/kitchen/bundle-window100 bundles/kitchen
+}
 # dmil-sim kitchen through the server with the shipped bundle on the three unseen orders (5 episodes each, seed
 # block 3, not one the result files use); the logs' summary lines go to docs/results/kitchen/bundle/sim/
 sim() {  # SIM_OUT: where the summaries go (default docs/results/kitchen/bundle/sim)
