@@ -85,7 +85,7 @@ class AdaptSettings:
     )
     window: int | None = _f(
         "adapt on the demonstrations cut into windows of this many steps, as meta-training's segments are (default: "
-        "each demonstration whole)"
+        "the bundle's adaptation.window; whole where it records none)"
     )
     lookup: str | None = _f(
         "a future-conditioned bundle: which demonstration the condition is looked up in, 'step' (the nearest at "
