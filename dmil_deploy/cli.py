@@ -270,16 +270,15 @@ def cmd_export(args: argparse.Namespace) -> int:
     from dmil_deploy.train.export import export_checkpoint
 
     grippers = tuple(args.gripper_channels or ())
+    given_schedule = any(v is not None for v in (args.adapt_steps, args.adapt_lr, args.adapt_window))
     if (Path(args.checkpoint) / "spec.json").is_file():
         from dmil_deploy.embodiments import resolve_embodiment
 
         emb = resolve_embodiment(args.embodiment) if args.embodiment else None
         schedule = {"steps": args.adapt_steps, "lr": args.adapt_lr, "window": args.adapt_window,
-                    "chosen_on": args.schedule_chosen_on}  # fmt: skip
-        given_schedule = any(v is not None for v in (args.adapt_steps, args.adapt_lr, args.adapt_window))
-        schedule = schedule if given_schedule else None
+                    "chosen_on": args.schedule_chosen_on} if given_schedule else None  # fmt: skip
         out = reexport_bundle(args.checkpoint, args.out, args.name, emb, schedule, retrieval_options(args))
-    elif any(v is not None for v in (args.adapt_steps, args.adapt_lr, args.adapt_window)):
+    elif given_schedule:
         raise ValueError(
             "--adapt-steps/--adapt-lr/--adapt-window re-export a bundle; a checkpoint exports its training config's"
         )
@@ -302,9 +301,9 @@ def retrieval_options(args: argparse.Namespace):
         if args.retrieval_data is not None or args.retrieval_segments is not None:
             raise ValueError("--retrieval-data and --retrieval-segments need --retrieval-index")
         return None
-    options = RetrievalOptions(args.retrieval_data)
-    options.max_segments = args.retrieval_segments if args.retrieval_segments is not None else options.max_segments
-    return options
+    if args.retrieval_segments is None:
+        return RetrievalOptions(args.retrieval_data)
+    return RetrievalOptions(args.retrieval_data, args.retrieval_segments)
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:

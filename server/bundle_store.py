@@ -21,7 +21,16 @@ import tarfile
 import tempfile
 from pathlib import Path, PurePosixPath
 
-from dmil_deploy.deploy.bundle import FILES, OPTIONAL_FILES, Bundle, BundleError, bundle_digest, files_of, load_bundle
+from dmil_deploy.deploy.bundle import (
+    ALL_FILES,
+    FILES,
+    OPTIONAL_FILES,
+    Bundle,
+    BundleError,
+    bundle_digest,
+    files_of,
+    load_bundle,
+)
 from dmil_deploy.files import atomic_write
 from server.errors import ServerError
 
@@ -128,7 +137,7 @@ def tar_files(data: bytes, max_bytes: int) -> dict[str, bytes]:
     try:
         with tarfile.open(fileobj=io.BytesIO(data), mode="r:*") as tar:
             for n, member in enumerate(tar):
-                if n >= 2 * len(FILES + OPTIONAL_FILES) + 2:
+                if n >= 2 * len(ALL_FILES) + 2:
                     raise ServerError(400, "bad_tar", "the tar holds more than a bundle's files")
                 name = tar_member_name(member)
                 if name is None:  # the directory that holds the files
@@ -161,7 +170,6 @@ def tar_member_name(member: tarfile.TarInfo) -> str | None:
         raise ServerError(400, "bad_tar", f"{member.name!r:.100}: a directory inside the bundle")
     if not member.isreg():
         raise ServerError(400, "bad_tar", f"{member.name!r:.100}: a link or special file (only regular files)")
-    if path.name not in FILES + OPTIONAL_FILES:
-        names = list(FILES + OPTIONAL_FILES)
-        raise ServerError(400, "bad_tar", f"{member.name!r:.100}: not one of the bundle's files {names}")
+    if path.name not in ALL_FILES:
+        raise ServerError(400, "bad_tar", f"{member.name!r:.100}: not one of the bundle's files {list(ALL_FILES)}")
     return path.name

@@ -48,6 +48,7 @@ FORMAT = "dmil-bundle/1"
 FILES = ("spec.json", "weights.safetensors", "hierarchy.onnx")
 # What a bundle may also hold: its index of training segments (deploy/retrieval.py), if exported with one
 OPTIONAL_FILES = (RETRIEVAL_FILE,)
+ALL_FILES = FILES + OPTIONAL_FILES
 # How far outside the training range (`obs_bounds`) an observation may lie, in units of the training std of its
 # dimension: the observation limits. A demonstration with a value beyond them is refused (out_of_range) and the
 # serving graph clamps observations to them. Set on the training tasks' demonstrations (docs/bundle.md).
@@ -385,10 +386,9 @@ def bad_states(states: list, width: int) -> int | None:
 def lookup_bytes(lookup: FutureLookup) -> bytes:
     """A lookup's demonstration states as safetensors bytes (`states.0`, `states.1`, ...), its select in the
     metadata: what the server keeps beside an adapted version's weights (`lookup_states` reads them back)."""
-    from safetensors.torch import save
+    from safetensors.numpy import save
 
-    tensors = {f"states.{i}": torch.from_numpy(np.ascontiguousarray(s, np.float32))
-               for i, s in enumerate(lookup.states)}  # fmt: skip
+    tensors = {f"states.{i}": np.ascontiguousarray(s, np.float32) for i, s in enumerate(lookup.states)}
     return save(tensors, metadata={"select": lookup.select})
 
 
@@ -427,7 +427,7 @@ def load_bundle(path: str | Path) -> Bundle:
     if not path.is_dir():
         raise BundleError(f"{path}: not a bundle directory")
     present = {p.name for p in path.iterdir() if not p.name.startswith(".")}
-    missing, extra = sorted(set(FILES) - present), sorted(present - set(FILES) - set(OPTIONAL_FILES))
+    missing, extra = sorted(set(FILES) - present), sorted(present - set(ALL_FILES))
     if missing:
         raise BundleError(f"{path}: missing file(s) {missing} (a bundle holds {list(FILES)})")
     if extra:

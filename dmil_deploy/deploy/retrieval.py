@@ -50,7 +50,7 @@ class RetrievalIndex:
         sq = (self.keys**2).sum(1)[:, None] - 2.0 * self.keys @ query.T + (query**2).sum(1)[None, :]
         dist = np.sqrt(np.maximum(sq.min(1), 0.0))
         count = min(count, len(self))
-        picks = np.argpartition(dist, count - 1)[:count] if count < len(self) else np.arange(len(self))
+        picks = np.argpartition(dist, count - 1)[:count]
         picks = picks[np.argsort(dist[picks], kind="stable")]
         demos = [Demo(self.obs[i].astype(np.float32), self.act[i].astype(np.float32), {"retrieved": int(i)})
                  for i in picks]  # fmt: skip
