@@ -145,10 +145,13 @@ def reader_pid(server_pid: int) -> int | None:
     """The server's upload reader: its spawned child (multiprocessing's spawn_main) that has not loaded torch, as
     the adaptation workers have."""
     for task in Path(f"/proc/{server_pid}/task").iterdir():
-        for pid in (task / "children").read_text().split():
-            spawned = b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes()
-            if spawned and "libtorch" not in Path(f"/proc/{pid}/maps").read_text():
-                return int(pid)
+        try:  # a thread or a child may end between the listing and the read: it is not the reader then
+            for pid in (task / "children").read_text().split():
+                spawned = b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes()
+                if spawned and "libtorch" not in Path(f"/proc/{pid}/maps").read_text():
+                    return int(pid)
+        except (FileNotFoundError, ProcessLookupError):
+            continue
     return None
 
 
